@@ -1,0 +1,291 @@
+"""Forward pass of an explicit graph: ``n`` joint samples, or an exact enumeration.
+
+The sample dimension is the leading one. A node is *batched* when one of its parents is (or, for
+inputs, when declared ``batched=True``); an unbatched stochastic node draws ``n`` samples with
+``sample((n,))``. Runtime checks back up the static Condition 1 check of the graph: a parameter
+reaching a step without a gradient path is reported, not silently dropped.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import torch
+from torch import Tensor
+from torch.distributions import Distribution
+
+from .baselines import check_baseline_inputs
+from .errors import Condition1Error, NodeSpecError, NonScalarCostError, ReparamError
+from .graph import Graph, Node, NodeKind
+from .sample import Sample, StochasticRecord
+
+__all__ = ["run_graph"]
+
+
+def _needs_grad(x: Any) -> bool:
+    return isinstance(x, Tensor) and x.requires_grad
+
+
+def _reduce_log_prob(lp: Tensor, n: int, name: str) -> Tensor:
+    """Sum a log-prob of shape ``[n, ...]`` over the node's own dimensions → ``[n]``."""
+    if lp.dim() == 0 or lp.shape[0] != n:
+        raise NodeSpecError(
+            f"node {name!r}: log_prob has shape {list(lp.shape)}; expected a leading sample"
+            f" dimension of size {n}"
+        )
+    return lp.reshape(n, -1).sum(1)
+
+
+def _tile(x: Any, m: int) -> Any:
+    return x.repeat_interleave(m, dim=0) if isinstance(x, Tensor) else x
+
+
+def _support_grid(dist: Distribution, name: str, batch_shape: torch.Size) -> Tensor:
+    """All joint configurations of a discrete node with per-sample shape ``batch_shape``."""
+    if not dist.has_enumerate_support or dist.event_shape != torch.Size():
+        raise NodeSpecError(
+            f"node {name!r}: exact enumeration needs a discrete distribution with scalar events"
+            f" (Bernoulli, Categorical, ...), got {type(dist).__name__}"
+        )
+    sup = dist.enumerate_support(expand=False).reshape(-1)
+    k, e = sup.numel(), int(torch.Size(batch_shape).numel())
+    if k**e > 1_000_000:
+        raise NodeSpecError(f"node {name!r}: {k}^{e} configurations are too many to enumerate")
+    idx = torch.tensor(list(itertools.product(range(k), repeat=e)), dtype=torch.long)
+    return sup[idx.reshape(-1, *batch_shape)] if e else sup
+
+
+def run_graph(
+    graph: Graph,
+    n: int | None,
+    seed: int | None,
+    *,
+    fixed: dict[str, Tensor] | None = None,
+    rng_states: dict[str, Tensor] | None = None,
+    weights: Tensor | None = None,
+    enumerate_: bool = False,
+) -> Sample:
+    """Evaluate ``graph`` once for ``n`` joint samples (see module docstring).
+
+    Args:
+        graph: the graph.
+        n: number of samples (``None``: from a batched input; ignored when enumerating).
+        seed: seeds torch's generator inside a forked RNG state (``None``: use the global state).
+        fixed: values for score-function nodes (replays keep the old samples).
+        rng_states: RNG states to reuse for pathwise nodes (replays keep the old noise).
+        weights: carried into the returned sample (enumeration weights of a replayed sample).
+        enumerate_: enumerate every configuration of the discrete stochastic nodes instead.
+    """
+    order = graph.validate()
+    nodes = graph.nodes
+    for name in order:
+        node = nodes[name]
+        if node.baseline is not None:
+            check_baseline_inputs(graph, name, node.baseline)
+    if enumerate_:
+        n = 1
+    elif n is None:
+        sizes = {nodes[k].value.shape[0] for k in order if nodes[k].batched}
+        if len(sizes) != 1:
+            raise NodeSpecError(
+                "sample(n=None) needs exactly one leading size among batched inputs, got"
+                f" {sorted(sizes)}; pass n"
+            )
+        n = sizes.pop()
+    if not isinstance(n, int) or n < 1:
+        raise NodeSpecError(f"n={n!r} is not allowed; use a positive int")
+    fixed = fixed or {}
+    rng_states = rng_states or {}
+    with torch.random.fork_rng(devices=[], enabled=seed is not None):
+        if seed is not None:
+            torch.manual_seed(seed)
+        return _forward(graph, order, nodes, n, fixed, rng_states, weights, enumerate_)
+
+
+def _forward(
+    graph: Graph,
+    order: list[str],
+    nodes: dict[str, Node],
+    n: int,
+    fixed: dict[str, Tensor],
+    rng_states: dict[str, Tensor],
+    weights: Tensor | None,
+    enumerate_: bool,
+) -> Sample:
+    vals: dict[str, Any] = {}
+    batched: dict[str, bool] = {}
+    log_probs: dict[str, Tensor | None] = {}
+    states: dict[str, Tensor] = {}
+    grad_on = torch.is_grad_enabled()
+    for name in order:
+        node = nodes[name]
+        args = [vals[p] for p in node.parents]
+        is_b = any(batched[p] for p in node.parents)
+        if node.kind is NodeKind.INPUT:
+            vals[name] = node.value
+            batched[name] = node.batched
+            if node.batched and node.value.shape[0] != n:
+                raise NodeSpecError(
+                    f"input {name!r}: batched value has leading size {node.value.shape[0]}; the"
+                    f" sample has n={n}"
+                )
+            continue
+        if node.kind in (NodeKind.DETERMINISTIC, NodeKind.COST):
+            out = node.fn(*args)  # type: ignore[misc]
+            if grad_on and node.kind is NodeKind.DETERMINISTIC:
+                grad_parents = [
+                    p for p, a in zip(node.parents, args, strict=True) if _needs_grad(a)
+                ]
+                if grad_parents and not node.differentiable:
+                    raise Condition1Error(
+                        f"Condition 1 fails: non-differentiable node {name!r} receives gradients"
+                        f" from {grad_parents}; block the path with a stochastic node"
+                    )
+                if grad_parents and not _needs_grad(out):
+                    raise Condition1Error(
+                        f"Condition 1 fails: node {name!r} drops the gradient of its parents"
+                        f" {grad_parents} (a non-differentiable step such as round/argmax/detach"
+                        " on an unblocked path); block the path with a stochastic node"
+                    )
+            if node.kind is NodeKind.COST:
+                out = _check_cost(name, out, is_b, n)
+                is_b = True
+            elif is_b and (not isinstance(out, Tensor) or out.dim() == 0 or out.shape[0] != n):
+                shape = list(out.shape) if isinstance(out, Tensor) else type(out).__name__
+                raise NodeSpecError(
+                    f"node {name!r} has batched parents but returned {shape}; keep the leading"
+                    f" sample dimension of size {n} (do not reduce over samples)"
+                )
+            vals[name], batched[name] = out, is_b
+            continue
+        # ---- stochastic node
+        if not node.likelihood:
+            if grad_on:
+                grad_parents = [
+                    p for p, a in zip(node.parents, args, strict=True) if _needs_grad(a)
+                ]
+                if grad_parents:
+                    raise Condition1Error(
+                        f"Condition 1 fails: node {name!r} has no likelihood but its parents"
+                        f" {grad_parents} carry gradients; block the path with a stochastic node"
+                    )
+            if enumerate_:
+                raise NodeSpecError(f"node {name!r}: likelihood=False nodes cannot be enumerated")
+            if name in fixed:
+                out = fixed[name]
+            elif is_b:
+                out = node.fn(*args)  # type: ignore[misc]
+            else:
+                out = torch.stack([torch.as_tensor(node.fn(*args)) for _ in range(n)])  # type: ignore[misc]
+            out = torch.as_tensor(out).detach()
+            if out.dim() == 0 or out.shape[0] != n:
+                raise NodeSpecError(
+                    f"node {name!r}: sampler returned shape {list(out.shape)};"
+                    f" expected [n={n}, ...]"
+                )
+            vals[name], batched[name], log_probs[name] = out, True, None
+            continue
+        dist = node.fn(*args)  # type: ignore[misc]
+        if not isinstance(dist, Distribution):
+            raise NodeSpecError(
+                f"node {name!r}: function returned {type(dist).__name__}; a stochastic node must"
+                " return a torch.distributions.Distribution (or use likelihood=False)"
+            )
+        shape = torch.Size() if is_b else torch.Size([n])
+        if enumerate_:
+            if node.reparam:
+                raise NodeSpecError(f"node {name!r}: pathwise nodes cannot be enumerated")
+            bshape = dist.batch_shape[1:] if is_b else dist.batch_shape
+            grid = _support_grid(dist, name, bshape)  # [m, *bshape]
+            m = grid.shape[0]
+            k_old = n
+            n = n * m
+            for k in vals:
+                if batched[k]:
+                    vals[k] = _tile(vals[k], m)
+            for k, lp in log_probs.items():
+                log_probs[k] = _tile(lp, m)
+            value = grid.repeat(k_old, *([1] * (grid.dim() - 1)))
+            args = [vals[p] for p in node.parents]
+            dist = node.fn(*args)  # type: ignore[misc]
+            is_b = True
+        elif node.reparam:
+            if not dist.has_rsample:
+                raise ReparamError(
+                    f"node {name!r}: reparam=True but {type(dist).__name__} has no rsample; use"
+                    " reparam=False (score function) or a reparameterizable distribution"
+                )
+            if name in rng_states:
+                torch.set_rng_state(rng_states[name])
+            states[name] = torch.get_rng_state()
+            value = dist.rsample(shape)
+        elif name in fixed:
+            value = fixed[name]
+        else:
+            value = dist.sample(shape)
+        lp = _reduce_log_prob(dist.log_prob(value), n, name)
+        if grad_on and not node.reparam:
+            grad_parents = [p for p, a in zip(node.parents, args, strict=True) if _needs_grad(a)]
+            if grad_parents and not lp.requires_grad:
+                raise Condition1Error(
+                    f"Condition 1 fails: log p({name} | parents) is not differentiable w.r.t."
+                    f" {grad_parents}; build the distribution from its parents with torch ops"
+                )
+        vals[name], batched[name], log_probs[name] = value, True, lp
+    cost_values = {c: vals[c] for c in graph.names(NodeKind.COST)}
+    ref = next(iter(cost_values.values()))
+    records: dict[str, StochasticRecord] = {}
+    for name in order:
+        node = nodes[name]
+        if node.kind is not NodeKind.STOCHASTIC:
+            continue
+        base = node.baseline
+        records[name] = StochasticRecord(
+            name=name,
+            value=vals[name],
+            log_prob=log_probs[name],
+            reparam=node.reparam,
+            influenced_costs=tuple(graph.q_hat_costs(name)),
+            baseline=base,
+            baseline_inputs=tuple(vals[i] for i in base.inputs) if base is not None else (),
+        )
+    if enumerate_:
+        total = torch.zeros(n, dtype=ref.dtype)
+        for lp in log_probs.values():
+            if lp is not None:
+                total = total + lp.detach()
+        weights = total.exp()
+    return Sample(
+        n=n,
+        stochastic=records,
+        cost_values=cost_values,
+        weights=weights,
+        graph=graph,
+        values=vals,
+        batched=batched,
+        rng_states=states,
+    )
+
+
+def _check_cost(name: str, out: Any, is_b: bool, n: int) -> Tensor:
+    """A cost is one scalar per sample: shape ``[n]`` (batched) or ``[]`` (shared)."""
+    if not isinstance(out, Tensor):
+        try:
+            out = torch.as_tensor(out, dtype=torch.get_default_dtype())
+        except (TypeError, ValueError, RuntimeError):
+            raise NonScalarCostError(
+                f"cost {name!r} returned {type(out).__name__}; a cost must be a real scalar per"
+                " sample"
+            ) from None
+    if not torch.is_floating_point(out):
+        raise NonScalarCostError(
+            f"cost {name!r} has dtype {out.dtype}; costs must be floating point"
+        )
+    expected = [n] if is_b else []
+    if list(out.shape) != expected:
+        raise NonScalarCostError(
+            f"cost {name!r} has shape {list(out.shape)}; a cost must be one scalar per sample,"
+            f" shape {expected} here (sum or average the extra dimensions inside the cost)"
+        )
+    return out if is_b else out.expand(n)

@@ -1,0 +1,475 @@
+"""Explicit stochastic computation graphs (thesis Definition 3) and their analysis (sec. 5.3).
+
+A :class:`Graph` holds four kinds of nodes:
+
+* input nodes (set externally; tensors with ``requires_grad=True`` are the parameters Θ),
+* deterministic nodes (functions of their parents),
+* stochastic nodes (a function of the parents that returns a ``torch.distributions.Distribution``,
+  or, with ``likelihood=False``, a function that returns a sample whose likelihood is unknown, such
+  as the dynamics of an MDP),
+* cost nodes (scalar deterministic nodes; we minimize the expected sum of costs).
+
+Parents may be given as :class:`NodeRef` handles or as names; names may refer to nodes added later,
+so unknown parents and cycles are reported when the graph is first analysed or sampled.
+
+Analysis follows sec. 5.3.1: influence ``v ≺ w`` (:meth:`Graph.influences`), deterministic
+influence ``v ≺ᴰ w`` (:meth:`Graph.det_influences`), ``DEPS_v`` (:meth:`Graph.deps`), the costs that
+make up ``Q̂_v`` (:meth:`Graph.q_hat_costs`) and Condition 1 (:meth:`Graph.check_condition1`).
+A pathwise stochastic node (``reparam=True``) is analysed after the graph transformation of
+sec. 5.10.1: it is a deterministic function of its parents and of an exogenous noise node.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import Tensor
+
+from .errors import (
+    Condition1Error,
+    CycleError,
+    DuplicateNodeError,
+    NodeSpecError,
+    UnknownParentError,
+)
+
+if TYPE_CHECKING:
+    from .baselines import Baseline
+    from .sample import Sample
+
+__all__ = ["Graph", "Node", "NodeKind", "NodeRef"]
+
+
+class NodeKind(StrEnum):
+    """The node types of Definition 3 (plus cost nodes, which are deterministic)."""
+
+    INPUT = "input"
+    DETERMINISTIC = "deterministic"
+    STOCHASTIC = "stochastic"
+    COST = "cost"
+
+
+@dataclass(frozen=True)
+class NodeRef:
+    """Handle to a node, returned by the ``Graph`` builder methods and accepted as a parent.
+
+    For an input node, ``ref.value`` is its value and ``ref.grad`` that tensor's ``.grad``.
+    """
+
+    name: str
+    graph_id: int
+    graph: Graph | None = field(default=None, compare=False, repr=False)
+
+    def __repr__(self) -> str:
+        return f"NodeRef({self.name!r})"
+
+    @property
+    def value(self) -> Any:
+        """The value of an input node (``None`` for other nodes)."""
+        return None if self.graph is None else self.graph.node(self.name).value
+
+    @property
+    def grad(self) -> Tensor | None:
+        """``.grad`` of an input node's tensor (the gradient estimate after ``backward()``)."""
+        v = self.value
+        return v.grad if isinstance(v, Tensor) else None
+
+
+@dataclass
+class Node:
+    """One node of a stochastic computation graph.
+
+    Attributes:
+        name: unique name.
+        kind: input / deterministic / stochastic / cost.
+        parents: names of the parents, in the order they are passed to ``fn``.
+        fn: node function (``None`` for inputs).
+        value: tensor of an input node.
+        batched: for inputs, whether the leading dimension of ``value`` is the sample dimension.
+        reparam: stochastic node sampled with ``rsample`` (pathwise derivative, sec. 5.10.1).
+        likelihood: stochastic node whose ``fn`` returns a Distribution (``False``: a sampler).
+        differentiable: deterministic node whose Jacobian exists (Condition 1).
+        baseline: Theorem-2 baseline of a stochastic node.
+    """
+
+    name: str
+    kind: NodeKind
+    parents: tuple[str, ...] = ()
+    fn: Callable[..., Any] | None = None
+    value: Any = None
+    batched: bool = False
+    reparam: bool = False
+    likelihood: bool = True
+    differentiable: bool = True
+    baseline: Baseline | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def is_score(self) -> bool:
+        """A stochastic node that takes a score-function term in the surrogate."""
+        return self.kind is NodeKind.STOCHASTIC and not self.reparam
+
+    @property
+    def acts_deterministic(self) -> bool:
+        """Deterministic for the ≺ᴰ relation: deterministic, cost or pathwise stochastic nodes."""
+        return self.kind in (NodeKind.DETERMINISTIC, NodeKind.COST) or (
+            self.kind is NodeKind.STOCHASTIC and self.reparam
+        )
+
+
+ParentLike = NodeRef | str
+
+
+class Graph:
+    """A stochastic computation graph (Definition 3), built node by node.
+
+    Example::
+
+        g = scg.Graph()
+        theta = g.input("theta", torch.tensor(0.3, requires_grad=True))
+        x = g.stochastic("x", lambda theta: torch.distributions.Normal(theta, 1.0), theta)
+        g.cost("f", lambda x: x**2, x)
+        s = g.sample(n=1000, seed=0)
+        s.surrogate().backward()
+    """
+
+    def __init__(self) -> None:
+        self._nodes: dict[str, Node] = {}
+        self._cache: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ building
+    def _add(self, node: Node) -> NodeRef:
+        if not isinstance(node.name, str) or not node.name:
+            raise NodeSpecError(f"node name {node.name!r} is not allowed; use a non-empty string")
+        if node.name in self._nodes:
+            raise DuplicateNodeError(
+                f"node name {node.name!r} is already used by a {self._nodes[node.name].kind.value}"
+                " node; names must be unique"
+            )
+        if node.fn is not None and not callable(node.fn):
+            raise NodeSpecError(
+                f"node {node.name!r}: function {node.fn!r} is not callable; pass a function of the"
+                " parents"
+            )
+        self._nodes[node.name] = node
+        self._cache.clear()
+        return NodeRef(node.name, id(self), self)
+
+    def _parent_names(self, child: str, parents: tuple[ParentLike, ...]) -> tuple[str, ...]:
+        names = []
+        for p in parents:
+            if isinstance(p, NodeRef):
+                if p.graph_id != id(self):
+                    raise UnknownParentError(
+                        f"node {child!r}: parent {p.name!r} belongs to another Graph; use nodes of"
+                        " this graph"
+                    )
+                names.append(p.name)
+            elif isinstance(p, str):
+                names.append(p)
+            else:
+                raise UnknownParentError(
+                    f"node {child!r}: parent {p!r} is not a NodeRef or a node name"
+                )
+        return tuple(names)
+
+    def input(self, name: str, value: Any, *, batched: bool = False) -> NodeRef:
+        """Add an input node. Tensors with ``requires_grad=True`` are parameters Θ.
+
+        Args:
+            name: node name.
+            value: any value passed to the children (usually a tensor of shape ``[...]``).
+            batched: the leading dimension of ``value`` is the sample dimension ``n`` (e.g. a
+                minibatch of data points, one joint sample per data point).
+        """
+        if batched and not isinstance(value, torch.Tensor):
+            raise NodeSpecError(
+                f"input {name!r}: batched=True needs a tensor with a leading sample dimension,"
+                f" got {type(value).__name__}"
+            )
+        return self._add(Node(name, NodeKind.INPUT, value=value, batched=batched))
+
+    def deterministic(
+        self,
+        name: str,
+        fn: Callable[..., Any],
+        *parents: ParentLike,
+        differentiable: bool = True,
+    ) -> NodeRef:
+        """Add a deterministic node ``name = fn(*parents)``.
+
+        ``differentiable=False`` declares a step without a Jacobian (e.g. ``round``); Condition 1
+        then requires that every path from an input to it is blocked by a stochastic node.
+        """
+        return self._add(
+            Node(
+                name,
+                NodeKind.DETERMINISTIC,
+                self._parent_names(name, parents),
+                fn,
+                differentiable=differentiable,
+            )
+        )
+
+    def stochastic(
+        self,
+        name: str,
+        fn: Callable[..., Any],
+        *parents: ParentLike,
+        reparam: bool = False,
+        likelihood: bool = True,
+        baseline: Baseline | str | None = None,
+    ) -> NodeRef:
+        """Add a stochastic node distributed as ``fn(*parents)``.
+
+        Args:
+            fn: returns a ``torch.distributions.Distribution`` (or, with ``likelihood=False``, a
+                sampled tensor of shape ``[n, ...]``).
+            reparam: sample with ``rsample`` and use the pathwise derivative (sec. 5.10.1).
+            likelihood: ``False`` for a node whose likelihood is unknown (simulator dynamics);
+                allowed only where every path from an input is blocked (Condition 1).
+            baseline: Theorem-2 baseline: ``None``, ``"running"``, ``"loo"`` or a
+                :class:`~optexp.scg.baselines.Baseline` (e.g. ``LearnedBaseline``).
+        """
+        from .baselines import make_baseline
+
+        if reparam and not likelihood:
+            raise NodeSpecError(
+                f"node {name!r}: reparam=True needs a distribution with rsample; likelihood=False"
+                " nodes return samples only"
+            )
+        node = Node(
+            name,
+            NodeKind.STOCHASTIC,
+            self._parent_names(name, parents),
+            fn,
+            reparam=reparam,
+            likelihood=likelihood,
+        )
+        node.baseline = make_baseline(baseline, name, self)
+        if node.baseline is not None and reparam:
+            raise NodeSpecError(
+                f"node {name!r}: a baseline is only used by score-function nodes; remove it or set"
+                " reparam=False"
+            )
+        return self._add(node)
+
+    def cost(self, name: str, fn: Callable[..., Any], *parents: ParentLike) -> NodeRef:
+        """Add a cost node ``name = fn(*parents)``: one scalar per sample (``[n]`` or ``[]``)."""
+        return self._add(Node(name, NodeKind.COST, self._parent_names(name, parents), fn))
+
+    # ------------------------------------------------------------------ access
+    @property
+    def nodes(self) -> dict[str, Node]:
+        """Nodes by name, in insertion order."""
+        return dict(self._nodes)
+
+    def node(self, name: str | NodeRef) -> Node:
+        """The node called ``name``."""
+        key = name.name if isinstance(name, NodeRef) else name
+        if key not in self._nodes:
+            raise UnknownParentError(f"no node named {key!r}; known nodes: {sorted(self._nodes)}")
+        return self._nodes[key]
+
+    def names(self, kind: NodeKind) -> list[str]:
+        """Names of all nodes of one kind, in insertion order."""
+        return [n for n, node in self._nodes.items() if node.kind is kind]
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> list[str]:
+        """Check parents and acyclicity; return the nodes in topological order.
+
+        Raises:
+            UnknownParentError: a parent name is not a node of this graph.
+            CycleError: the graph has a directed cycle.
+            NodeSpecError: a cost node is used as a parent, or the graph has no cost node.
+        """
+        if "topo" in self._cache:
+            return list(self._cache["topo"])
+        for node in self._nodes.values():
+            for p in node.parents:
+                if p not in self._nodes:
+                    raise UnknownParentError(
+                        f"node {node.name!r}: unknown parent {p!r}; known nodes:"
+                        f" {sorted(self._nodes)}"
+                    )
+                if self._nodes[p].kind is NodeKind.COST:
+                    raise NodeSpecError(
+                        f"node {node.name!r}: parent {p!r} is a cost node; costs are sinks, add a"
+                        " deterministic node for the shared value instead"
+                    )
+        if not self.names(NodeKind.COST):
+            raise NodeSpecError("the graph has no cost node; add one with Graph.cost(...)")
+        order = self._toposort()
+        self._cache["topo"] = order
+        return list(order)
+
+    def _toposort(self) -> list[str]:
+        # Depth-first search; a grey node met again closes a cycle, which we report in full.
+        state: dict[str, int] = {}
+        order: list[str] = []
+        for root in self._nodes:
+            if state.get(root):
+                continue
+            stack: list[tuple[str, int]] = [(root, 0)]
+            path: list[str] = []
+            while stack:
+                name, i = stack.pop()
+                if i == 0:
+                    if state.get(name) == 2:
+                        continue
+                    state[name] = 1
+                    path.append(name)
+                parents = self._nodes[name].parents
+                if i < len(parents):
+                    stack.append((name, i + 1))
+                    p = parents[i]
+                    if state.get(p) == 1:
+                        cycle = [*path[path.index(p) :], p]
+                        raise CycleError(
+                            "the graph has a cycle "
+                            + " <- ".join(repr(c) for c in cycle)
+                            + "; Definition 3 requires a directed acyclic graph"
+                        )
+                    if not state.get(p):
+                        stack.append((p, 0))
+                else:
+                    state[name] = 2
+                    path.pop()
+                    order.append(name)
+        return order
+
+    def topological_order(self) -> list[str]:
+        """Node names, every parent before its children."""
+        return self.validate()
+
+    def children(self) -> dict[str, list[str]]:
+        """Map from each node to its children."""
+        if "children" not in self._cache:
+            self.validate()
+            ch: dict[str, list[str]] = {n: [] for n in self._nodes}
+            for node in self._nodes.values():
+                for p in node.parents:
+                    ch[p].append(node.name)
+            self._cache["children"] = ch
+        return self._cache["children"]
+
+    # ------------------------------------------------------------------ sec. 5.3 relations
+    def influenced(self, v: str | NodeRef) -> set[str]:
+        """``{w | v ≺ w}``: nodes reachable from ``v`` by a directed path (sec. 5.3.1)."""
+        v = self.node(v).name
+        key = f"infl:{v}"
+        if key not in self._cache:
+            ch = self.children()
+            seen: set[str] = set()
+            stack = list(ch[v])
+            while stack:
+                w = stack.pop()
+                if w not in seen:
+                    seen.add(w)
+                    stack.extend(ch[w])
+            self._cache[key] = seen
+        return set(self._cache[key])
+
+    def det_influenced(self, v: str | NodeRef) -> set[str]:
+        """``{w | v ≺ᴰ w}``: reachable by a path whose intermediate nodes are deterministic.
+
+        Pathwise (``reparam=True``) stochastic nodes count as deterministic (sec. 5.10.1).
+        """
+        v = self.node(v).name
+        key = f"dinfl:{v}"
+        if key not in self._cache:
+            ch = self.children()
+            seen: set[str] = set()
+            stack = list(ch[v])
+            while stack:
+                w = stack.pop()
+                if w in seen:
+                    continue
+                seen.add(w)
+                if self._nodes[w].acts_deterministic:
+                    stack.extend(ch[w])
+            self._cache[key] = seen
+        return set(self._cache[key])
+
+    def influences(self, v: str | NodeRef, w: str | NodeRef) -> bool:
+        """``v ≺ w``."""
+        return self.node(w).name in self.influenced(v)
+
+    def det_influences(self, v: str | NodeRef, w: str | NodeRef) -> bool:
+        """``v ≺ᴰ w``."""
+        return self.node(w).name in self.det_influenced(v)
+
+    def noninfluenced(self, v: str | NodeRef) -> set[str]:
+        """``NONINFLUENCED(v) = {w | not v ≺ w}`` minus ``v`` itself (Theorem 2)."""
+        name = self.node(v).name
+        return set(self._nodes) - self.influenced(name) - {name}
+
+    def deps(self, v: str | NodeRef) -> set[str]:
+        """``DEPS_v = {w ∈ Θ ∪ S | w ≺ᴰ v}`` (sec. 5.3.1); pathwise nodes are not in S here."""
+        name = self.node(v).name
+        out = set()
+        for w, node in self._nodes.items():
+            if (node.kind is NodeKind.INPUT or node.is_score) and name in self.det_influenced(w):
+                out.add(w)
+        return out
+
+    def q_hat_costs(self, v: str | NodeRef) -> list[str]:
+        """Names of the costs summed in ``Q̂_v = Σ_{c ≻ v} ĉ`` (sec. 5.3.1), in insertion order."""
+        infl = self.influenced(v)
+        return [c for c in self.names(NodeKind.COST) if c in infl]
+
+    def parameters(self) -> list[str]:
+        """Input nodes whose tensor has ``requires_grad=True`` (the Θ we differentiate)."""
+        return [
+            n
+            for n in self.names(NodeKind.INPUT)
+            if isinstance(self._nodes[n].value, torch.Tensor) and self._nodes[n].value.requires_grad
+        ]
+
+    def check_condition1(self, inputs: list[str] | None = None) -> None:
+        """Check Condition 1 for each input θ (default: every input that requires grad).
+
+        For all edges ``(v, w)`` with ``θ ≺ᴰ v`` (or ``v = θ``) and ``θ ≺ᴰ w``: a deterministic
+        ``w`` must be differentiable and a stochastic ``w`` must have a known likelihood.
+
+        Raises:
+            Condition1Error: naming θ, the offending node and the unblocked path's kind.
+        """
+        self.validate()
+        for theta in self.parameters() if inputs is None else inputs:
+            for w in sorted(self.det_influenced(theta)):
+                node = self._nodes[w]
+                if node.kind is NodeKind.DETERMINISTIC and not node.differentiable:
+                    raise Condition1Error(
+                        f"Condition 1 fails: non-differentiable node {w!r} is deterministically"
+                        f" influenced by input {theta!r}; block the path with a stochastic node or"
+                        " make the step differentiable"
+                    )
+                if node.kind is NodeKind.STOCHASTIC and not node.likelihood:
+                    raise Condition1Error(
+                        f"Condition 1 fails: stochastic node {w!r} has no likelihood but is"
+                        f" deterministically influenced by input {theta!r}; give it a Distribution"
+                        " or block the path with a stochastic node"
+                    )
+
+    # ------------------------------------------------------------------ sampling
+    def sample(self, n: int | None = None, seed: int | None = None) -> Sample:
+        """Draw ``n`` independent joint samples along a leading dimension.
+
+        Args:
+            n: number of samples; may be omitted when a ``batched=True`` input fixes it.
+            seed: seed for torch's global generator, restored afterwards (``None``: use it as is).
+
+        Returns:
+            A :class:`~optexp.scg.sample.Sample` with ``.costs`` of shape ``[n]`` and
+            ``.surrogate()``.
+        """
+        from .execute import run_graph
+
+        self.check_condition1()
+        return run_graph(self, n=n, seed=seed)

@@ -1,0 +1,140 @@
+"""The sampled graph: what every surrogate loss is built from.
+
+Both front ends (the explicit :class:`~optexp.scg.graph.Graph` and the tracer) produce a
+:class:`Sample`: per stochastic node its value, its log-probability (one number per sample) and the
+costs it influences; per cost node its value (one number per sample).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import Tensor
+
+if TYPE_CHECKING:
+    from .baselines import Baseline
+    from .graph import Graph
+
+__all__ = ["Sample", "StochasticRecord"]
+
+
+@dataclass
+class StochasticRecord:
+    """One sampled stochastic node.
+
+    Attributes:
+        name: node name.
+        value: sampled value, shape ``[n, ...]`` (``[...]`` for a node shared by all samples).
+        log_prob: ``log p(v | DEPS_v)`` summed over the node's own dimensions, shape ``[n]``
+            (``[]`` if shared); ``None`` for a node without likelihood.
+        reparam: pathwise node (no score-function term).
+        influenced_costs: names of the costs ``c`` with ``v ≺ c`` (they make up ``Q̂_v``).
+        baseline: Theorem-2 baseline or ``None``.
+        baseline_inputs: values the baseline is a function of (all non-influenced by ``v``).
+    """
+
+    name: str
+    value: Tensor
+    log_prob: Tensor | None
+    reparam: bool
+    influenced_costs: tuple[str, ...]
+    baseline: Baseline | None = None
+    baseline_inputs: tuple[Tensor, ...] = ()
+
+    @property
+    def is_score(self) -> bool:
+        """Takes a score-function term (has a likelihood and is not pathwise)."""
+        return self.log_prob is not None and not self.reparam
+
+
+@dataclass
+class Sample:
+    """``n`` joint samples of a stochastic computation graph.
+
+    Attributes:
+        n: number of samples (leading dimension).
+        stochastic: records of the stochastic nodes, in sampling order.
+        cost_values: each cost node's value, shape ``[n]``.
+        weights: ``None`` for Monte-Carlo samples (each weighs ``1/n``); for an exact enumeration,
+            the probability of each configuration, shape ``[n]``, summing to one.
+        graph: the explicit graph this came from (``None`` for traced programs).
+        values: every node's value (explicit graphs only).
+        batched: which node values carry the leading sample dimension.
+        rng_states: torch RNG state before each pathwise node's ``rsample`` (for replays).
+    """
+
+    n: int
+    stochastic: dict[str, StochasticRecord]
+    cost_values: dict[str, Tensor]
+    weights: Tensor | None = None
+    graph: Graph | None = None
+    values: dict[str, Any] = field(default_factory=dict)
+    batched: dict[str, bool] = field(default_factory=dict)
+    rng_states: dict[str, Tensor] = field(default_factory=dict)
+    baseline_values: dict[str, Tensor] = field(default_factory=dict)
+
+    @property
+    def costs(self) -> Tensor:
+        """Per-sample sum of all costs, shape ``[n]``."""
+        vals = list(self.cost_values.values())
+        total = vals[0]
+        for v in vals[1:]:
+            total = total + v
+        return total
+
+    def q_hat(self, name: str) -> Tensor:
+        """``Q̂_v``: sum of the sampled costs influenced by ``v``, detached, shape ``[n]``."""
+        rec = self.stochastic[name]
+        ref = next(iter(self.cost_values.values()))
+        q = torch.zeros(self.n, dtype=ref.dtype, device=ref.device)
+        for c in rec.influenced_costs:
+            q = q + self.cost_values[c].detach()
+        return q
+
+    def sample_weights(self) -> Tensor:
+        """Weight of each sample in the mean: ``1/n`` or the exact enumeration weights."""
+        if self.weights is not None:
+            return self.weights.detach()
+        ref = next(iter(self.cost_values.values()))
+        return torch.full((self.n,), 1.0 / self.n, dtype=ref.dtype, device=ref.device)
+
+    def surrogate(
+        self,
+        form: str = "logprob",
+        *,
+        baselines: bool = True,
+        fit_baselines: bool = True,
+        reduction: str = "mean",
+    ) -> Tensor:
+        """Surrogate loss whose gradient is an unbiased estimate of ``∇ E[Σ costs]``.
+
+        See :func:`optexp.scg.surrogate.surrogate` for the forms (``"logprob"``, ``"ratio"``,
+        ``"dice"``) and options.
+        """
+        from .surrogate import surrogate
+
+        return surrogate(
+            self, form=form, baselines=baselines, fit_baselines=fit_baselines, reduction=reduction
+        )
+
+    def replay(self) -> Sample:
+        """Re-evaluate the graph at the current parameters with the same samples (explicit graphs).
+
+        Score-function nodes keep their sampled values; pathwise nodes reuse their noise.
+        """
+        from .errors import NodeSpecError
+        from .execute import run_graph
+
+        if self.graph is None:
+            raise NodeSpecError("replay() needs a Sample of an explicit Graph; got a traced one")
+        fixed = {k: r.value for k, r in self.stochastic.items() if not r.reparam}
+        return run_graph(
+            self.graph,
+            n=self.n,
+            seed=None,
+            fixed=fixed,
+            rng_states=self.rng_states,
+            weights=self.weights,
+        )

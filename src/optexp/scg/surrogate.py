@@ -1,0 +1,169 @@
+"""Surrogate losses of a sampled stochastic computation graph (sec. 5.3.2, 5.3.3, 5.4, 5.9).
+
+All forms share one convention: we *minimize* ``E[Σ_c c]``; the gradient of the returned scalar is
+an unbiased estimate of ``∇_Θ E[Σ_c c]`` (Corollary 1), averaged over the ``n`` samples.
+
+* ``form="logprob"``: ``L = Σ_w log p(w | DEPS_w) (Q̂_w − b_w) + Σ_c c`` (Corollary 1, Theorem 2).
+* ``form="ratio"``: ``L = Σ_w p(w | DEPS_w)/p̂_w (Q̂_w − b_w) + Σ_c c`` (the ratio form after
+  Corollary 1); its value at the sampling point is ``Σ_w (Q̂_w − b_w) + Σ_c ĉ``.
+* ``form="dice"``: ``L = Σ_c □(Σ_{w ≺ c} log p_w) c + Σ_w (1 − □(log p_w)) b_w`` with the MagicBox
+  ``□(τ) = exp(τ − ⊥τ)``: every derivative order is unbiased (sec. 5.3.3), so Hessian-vector
+  products of ``E[Σ c]`` come from double backprop; its value equals ``Σ_c ĉ``.
+
+The plain forms treat ``Q̂`` as a constant, so their *second* derivatives miss the terms in which
+θ changes the distribution of the costs; only ``"dice"`` is valid for higher order.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .errors import MMBoundError, NodeSpecError
+from .graph import NodeKind
+from .sample import Sample
+
+__all__ = ["FORMS", "magic_box", "mm_bound", "surrogate"]
+
+FORMS = ("logprob", "ratio", "dice")
+
+
+def magic_box(tau: Tensor) -> Tensor:
+    """DiCE MagicBox ``□(τ) = exp(τ − stop_grad(τ))``: value 1, ``∇□(τ) = □(τ) ∇τ`` (sec. 5.3.3)."""
+    return torch.exp(tau - tau.detach())
+
+
+def _reduce(sample: Sample, per: Tensor, reduction: str) -> Tensor:
+    if reduction == "none":
+        return per
+    if reduction == "mean":
+        return (sample.sample_weights() * per).sum()
+    if reduction == "sum":
+        return per.sum()
+    raise NodeSpecError(f"reduction={reduction!r} is not allowed; use 'mean', 'sum' or 'none'")
+
+
+def baseline_values(sample: Sample, *, fit: bool = True) -> tuple[dict[str, Tensor], Tensor | None]:
+    """Evaluate every Theorem-2 baseline once: ``({node: b [n] detached}, fit loss [n] or None)``.
+
+    Each baseline sees ``Q̂_v`` only after its prediction, so running averages use earlier batches.
+    """
+    out: dict[str, Tensor] = {}
+    fit_total: Tensor | None = None
+    for name, rec in sample.stochastic.items():
+        if rec.baseline is None or not rec.is_score:
+            continue
+        q = sample.q_hat(name)
+        pred = rec.baseline.predict(rec.baseline_inputs, q)
+        if fit:
+            loss = rec.baseline.fit_loss(pred, q)
+            if loss is not None:
+                fit_total = loss if fit_total is None else fit_total + loss
+        rec.baseline.update(q)
+        out[name] = pred.detach()
+    sample.baseline_values = out
+    return out, fit_total
+
+
+def surrogate(
+    sample: Sample,
+    *,
+    form: str = "logprob",
+    baselines: bool = True,
+    fit_baselines: bool = True,
+    reduction: str = "mean",
+) -> Tensor:
+    """Surrogate loss of ``sample`` (see module docstring).
+
+    Args:
+        sample: a sampled graph (``Graph.sample`` or a trace).
+        form: ``"logprob"`` | ``"ratio"`` | ``"dice"``.
+        baselines: subtract the nodes' Theorem-2 baselines (``False``: ignore them).
+        fit_baselines: add the learned baselines' squared error onto ``Q̂`` (its gradient reaches
+            only the baseline modules), so one ``backward()`` also fits the baselines.
+        reduction: ``"mean"`` (weighted by ``sample.weights`` for an enumeration), ``"sum"`` or
+            ``"none"`` (per-sample surrogates, shape ``[n]``).
+
+    Returns:
+        Scalar (or ``[n]`` for ``reduction="none"``).
+    """
+    if form not in FORMS:
+        raise NodeSpecError(f"form={form!r} is not allowed; use one of {FORMS}")
+    b, fit = baseline_values(sample, fit=fit_baselines) if baselines else ({}, None)
+    per = sample.costs.clone() if form != "dice" else torch.zeros_like(sample.costs)
+    if form == "dice":
+        tau: dict[str, Tensor] = {c: torch.zeros_like(per) for c in sample.cost_values}
+        for name, rec in sample.stochastic.items():
+            if not rec.is_score:
+                continue
+            assert rec.log_prob is not None
+            for c in rec.influenced_costs:
+                tau[c] = tau[c] + rec.log_prob  # Σ_{w ≺ c} log p(w | DEPS_w)
+            if name in b:
+                per = per + (1.0 - magic_box(rec.log_prob)) * b[name]  # baseline, any order
+        for c, value in sample.cost_values.items():
+            per = per + magic_box(tau[c]) * value  # DiCE: □(τ_c) c  (sec. 5.3.3)
+    else:
+        for name, rec in sample.stochastic.items():
+            if not rec.is_score:
+                continue
+            assert rec.log_prob is not None
+            adv = sample.q_hat(name) - b[name] if name in b else sample.q_hat(name)
+            if form == "logprob":
+                per = per + rec.log_prob * adv  # Corollary 1 / Theorem 2
+            else:
+                per = per + torch.exp(rec.log_prob - rec.log_prob.detach()) * adv  # ratio form
+    if fit is not None:
+        per = per + fit
+    return _reduce(sample, per, reduction)
+
+
+def mm_bound(old: Sample, new: Sample | None = None) -> Tensor:
+    """Eq. (41): an upper bound on ``E_{θ_new}[Σ c]`` from samples drawn at ``θ_old``.
+
+    ``U(θ_new) = mean[Σ_c ĉ + Σ_v log(p(v | ·, θ_new) / p(v | ·, θ_old)) Q̂_v]``
+    ≥ ``E_{θ_new}[Σ c]``, with equality at ``θ_new = θ_old``; minimizing it is a
+    majorization-minimization step (sec. 5.9).
+
+    Args:
+        old: samples drawn at ``θ_old`` (an explicit graph's sample).
+        new: the same samples re-evaluated at ``θ_new``; default ``old.replay()`` at the current
+            parameter values.
+
+    Raises:
+        MMBoundError: a sampled cost is positive (condition 1) or a cost is deterministically
+            influenced by a parameter (condition 2).
+    """
+    graph = old.graph
+    for c, v in old.cost_values.items():
+        if bool((v.detach() > 0).any()):
+            raise MMBoundError(
+                f"MM bound (Eq. 41) refused: cost {c!r} takes the positive value"
+                f" {float(v.detach().max()):.4g}; it needs every cost <= 0"
+            )
+    if graph is not None:
+        for theta in graph.parameters():
+            bad = [c for c in graph.names(NodeKind.COST) if graph.det_influences(theta, c)]
+            if bad:
+                raise MMBoundError(
+                    f"MM bound (Eq. 41) refused: costs {bad} are deterministically influenced by"
+                    f" input {theta!r}; it needs costs that parameters reach only through"
+                    " stochastic nodes"
+                )
+    if new is None:
+        new = old.replay()
+    for c, v in new.cost_values.items():
+        if v.requires_grad:
+            raise MMBoundError(
+                f"MM bound (Eq. 41) refused: cost {c!r} depends differentiably on parameters;"
+                " it needs costs that parameters reach only through stochastic nodes"
+            )
+    per = old.costs.detach().clone()
+    for name, rec in new.stochastic.items():
+        if not rec.is_score:
+            continue
+        assert rec.log_prob is not None
+        old_lp = old.stochastic[name].log_prob
+        assert old_lp is not None
+        per = per + (rec.log_prob - old_lp.detach()) * old.q_hat(name)  # Eq. (41)
+    return (old.sample_weights() * per).sum()
