@@ -1,0 +1,57 @@
+"""Function approximators: the tanh MLP of the thesis's experiments (sec. 3.14, 4.6.2)."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+
+def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], out_gain: float = 1.0) -> nn.Sequential:
+    """A tanh MLP ``[B, in_dim] -> [B, out_dim]``; ``hidden=()`` gives a linear map.
+
+    Hidden layers use orthogonal init with gain √2; the output layer uses ``out_gain`` (small for
+    policy means, so the initial policy is close to state-independent).
+    """
+    layers: list[nn.Module] = []
+    sizes = [in_dim, *hidden]
+    for a, b in itertools.pairwise(sizes):
+        lin = nn.Linear(a, b)
+        nn.init.orthogonal_(lin.weight, gain=2.0**0.5)
+        nn.init.zeros_(lin.bias)
+        layers += [lin, nn.Tanh()]
+    out = nn.Linear(sizes[-1], out_dim)
+    nn.init.orthogonal_(out.weight, gain=out_gain)
+    nn.init.zeros_(out.bias)
+    layers.append(out)
+    return nn.Sequential(*layers)
+
+
+def flat_params(module: nn.Module) -> torch.Tensor:
+    """All parameters of ``module`` as one flat vector ``[P]`` (a copy)."""
+    return torch.cat([p.detach().reshape(-1) for p in module.parameters()])
+
+
+def set_flat_params(module: nn.Module, flat: torch.Tensor) -> None:
+    """Write a flat vector ``[P]`` back into ``module``'s parameters, in place."""
+    i = 0
+    with torch.no_grad():
+        for p in module.parameters():
+            n = p.numel()
+            p.copy_(flat[i : i + n].view_as(p))
+            i += n
+    if i != flat.numel():
+        raise ValueError(f"flat vector has {flat.numel()} entries, the module has {i} parameters")
+
+
+def flat_grad(output: torch.Tensor, params: Sequence[torch.Tensor], **kwargs: bool) -> torch.Tensor:
+    """∂output/∂params flattened to ``[P]``; unused parameters get zeros."""
+    grads = torch.autograd.grad(output, list(params), allow_unused=True, **kwargs)
+    return torch.cat(
+        [
+            (g if g is not None else torch.zeros_like(p)).reshape(-1)
+            for g, p in zip(grads, params, strict=True)
+        ]
+    )

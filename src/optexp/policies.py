@@ -1,0 +1,78 @@
+"""Stochastic policies: a network mapping states to distribution parameters μ (sec. 3.13)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from optexp.distributions import Categorical, DiagGaussian, FactoredCategorical
+from optexp.networks import mlp
+
+
+class GaussianPolicy(nn.Module):
+    """π(a|s) = N(NeuralNet(s), diag(exp(r))²) with a state-independent log std r (sec. 3.13).
+
+    ``hidden=()`` gives the linear policy the thesis uses for cart-pole (sec. 4.6.2).
+    """
+
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (64, 64), log_std: float = 0.0
+    ) -> None:
+        super().__init__()
+        self.mean_net = mlp(obs_dim, act_dim, hidden, out_gain=0.01)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std)))
+
+    def forward(self, obs: Tensor) -> DiagGaussian:
+        """``obs [B, obs_dim]`` -> a distribution with mean ``[B, act_dim]``."""
+        return DiagGaussian(self.mean_net(obs), self.log_std)
+
+
+class CategoricalPolicy(nn.Module):
+    """π(a|s) = softmax(NeuralNet(s)) over ``n`` discrete actions."""
+
+    def __init__(self, obs_dim: int, n: int, hidden: Sequence[int] = (64, 64)) -> None:
+        super().__init__()
+        self.logits_net = mlp(obs_dim, n, hidden, out_gain=0.01)
+
+    def forward(self, obs: Tensor) -> Categorical:
+        return Categorical(self.logits_net(obs))
+
+
+class FactoredCategoricalPolicy(nn.Module):
+    """Independent categorical factors (e.g. Atari's 3 + 3 + 2 = 8 outputs, sec. 3.13)."""
+
+    def __init__(self, obs_dim: int, sizes: Sequence[int], hidden: Sequence[int] = (64, 64)):
+        super().__init__()
+        self.sizes = tuple(int(s) for s in sizes)
+        self.logits_net = mlp(obs_dim, sum(self.sizes), hidden, out_gain=0.01)
+
+    def forward(self, obs: Tensor) -> FactoredCategorical:
+        return FactoredCategorical(self.logits_net(obs), self.sizes)
+
+
+Policy = GaussianPolicy | CategoricalPolicy | FactoredCategoricalPolicy
+
+
+def make_policy(
+    observation_space: gym.Space,
+    action_space: gym.Space,
+    hidden: Sequence[int] = (64, 64),
+    log_std: float = 0.0,
+) -> nn.Module:
+    """Pick the policy class that matches a Gymnasium action space."""
+    if not isinstance(observation_space, gym.spaces.Box) or len(observation_space.shape) != 1:
+        raise ValueError(f"observation space {observation_space} is not supported: need a flat Box")
+    obs_dim = int(observation_space.shape[0])
+    if isinstance(action_space, gym.spaces.Box):
+        return GaussianPolicy(obs_dim, int(np.prod(action_space.shape)), hidden, log_std)
+    if isinstance(action_space, gym.spaces.Discrete):
+        return CategoricalPolicy(obs_dim, int(action_space.n), hidden)
+    if isinstance(action_space, gym.spaces.MultiDiscrete):
+        return FactoredCategoricalPolicy(obs_dim, [int(n) for n in action_space.nvec], hidden)
+    raise ValueError(
+        f"action space {action_space} is not supported: use Box, Discrete or MultiDiscrete"
+    )

@@ -1,0 +1,1 @@
+"""The training loop, its logging, checkpoints, evaluation and plots."""

@@ -1,0 +1,146 @@
+"""Per-iteration logging: progress.csv (flushed each row), TensorBoard, a console table."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from optexp.run.checkpoint import atomic_write_bytes
+
+COLUMNS = (
+    "iteration",
+    "env_steps",
+    "wall_time",
+    "return_mean",
+    "return_std",
+    "episode_length_mean",
+    "episodes",
+    "kl",
+    "entropy",
+    "surrogate_gain",
+    "expected_gain",
+    "line_search_steps",
+    "step_accepted",
+    "cg_residual",
+    "vf_explained_variance",
+    "vf_loss_before",
+    "vf_loss_after",
+    "time_sampling",
+    "time_policy",
+    "time_value",
+    "steps_per_second",
+)
+# what the console shows: (column, header, format)
+CONSOLE = (
+    ("iteration", "iter", "{:>4.0f}"),
+    ("env_steps", "steps", "{:>8.0f}"),
+    ("return_mean", "return", "{:>8.1f}"),
+    ("episode_length_mean", "len", "{:>6.0f}"),
+    ("kl", "kl", "{:>7.4f}"),
+    ("entropy", "ent", "{:>6.2f}"),
+    ("line_search_steps", "ls", "{:>2.0f}"),
+    ("vf_explained_variance", "vf_ev", "{:>5.2f}"),
+    ("steps_per_second", "st/s", "{:>6.0f}"),
+    ("time_sampling", "samp", "{:>5.2f}"),
+    ("time_policy", "pol", "{:>5.2f}"),
+    ("time_value", "vf", "{:>5.2f}"),
+)
+
+
+def read_progress(path: Path) -> list[dict[str, float]]:
+    """Rows of a progress.csv as floats (empty cells become NaN)."""
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return [
+            {k: float(v) if v not in ("", None) else math.nan for k, v in r.items()}
+            for r in csv.DictReader(f)
+        ]
+
+
+class RunLogger:
+    """Writes one row per iteration to ``progress.csv`` (and TensorBoard) and shows it.
+
+    Args:
+        run_dir: the run folder.
+        total_iters: for the progress bar.
+        start_iter: on resume, rows at or past this iteration are dropped first (they belong
+            to an iteration whose checkpoint was never written).
+        show: print the progress bar and table.
+    """
+
+    def __init__(self, run_dir: Path, total_iters: int, start_iter: int = 0, show: bool = True):
+        self.path = run_dir / "progress.csv"
+        kept = [r for r in read_progress(self.path) if r["iteration"] < start_iter]
+        lines = [",".join(COLUMNS)] + [",".join(_fmt(r.get(c)) for c in COLUMNS) for r in kept]
+        atomic_write_bytes(self.path, ("\n".join(lines) + "\n").encode())
+        self.file = self.path.open("a", newline="")
+        self.writer = csv.writer(self.file)
+        self.tb = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(run_dir / "events"), purge_step=start_iter)
+        except ImportError:
+            pass
+        self.console = Console(stderr=False, highlight=False)
+        self.show = show
+        self.progress: Progress | None = None
+        if show:
+            self.progress = Progress(
+                TextColumn("[bold]training"),
+                BarColumn(),
+                TextColumn("{task.completed}/{task.total}"),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+                console=self.console,
+                transient=True,
+            )
+            self.task = self.progress.add_task("train", total=total_iters, completed=start_iter)
+            self.progress.start()
+            self.progress.console.print(" ".join(f"{h:>{len(f.format(0))}}" for _, h, f in CONSOLE))
+
+    def log(self, row: dict[str, Any]) -> None:
+        self.writer.writerow([_fmt(row.get(c)) for c in COLUMNS])
+        self.file.flush()
+        if self.tb is not None:
+            it = int(row["iteration"])
+            for k, v in row.items():
+                if k != "iteration" and isinstance(v, int | float) and math.isfinite(v):
+                    self.tb.add_scalar(k, v, it)
+            self.tb.flush()
+        if self.progress is not None:
+            cells = []
+            for c, _, f in CONSOLE:
+                v = row.get(c, math.nan)
+                cells.append(
+                    f.format(v)
+                    if v is not None and not _isnan(v)
+                    else " " * (len(f.format(0)) - 1) + "-"
+                )
+            self.progress.console.print(" ".join(cells))
+            self.progress.advance(self.task)
+
+    def close(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+        self.file.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _isnan(v: Any) -> bool:
+    return isinstance(v, float) and math.isnan(v)
+
+
+def _fmt(v: Any) -> str:
+    if v is None or _isnan(v):
+        return ""
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)

@@ -1,0 +1,121 @@
+"""Single-path sampling (sec. 3.5.1): simulate π_old and keep every (s_t, a_t) pair.
+
+Episodes continue across batches; a batch that ends mid-episode bootstraps from V(s_T), so
+``n_steps`` need not be a multiple of the episode length. Inference is batched over the ``N``
+environments: one forward pass per vector step, not one per observation.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from optexp.envs.base import VecEnv
+from optexp.normalization import Identity, Normalizer
+from optexp.sampling.batch import Batch
+
+
+class SinglePathSampler:
+    """Collects time-major batches from a :class:`VecEnv` with a stochastic policy.
+
+    Args:
+        env: the vector environment (already reset).
+        normalizer: observation normalizer, updated with every observation seen.
+        seed: seeds the action noise.
+    """
+
+    def __init__(self, env: VecEnv, normalizer: Normalizer | None = None, seed: int = 0) -> None:
+        self.env = env
+        self.normalizer = normalizer if normalizer is not None else Identity()
+        self.generator = torch.Generator().manual_seed(seed)
+        n = env.num_envs
+        self.raw_obs = env.reset(seed=seed)
+        self.normalizer.update(self.raw_obs)
+        self.ep_return = np.zeros(n)
+        self.ep_length = np.zeros(n, dtype=np.int64)
+        space = env.single_action_space
+        self.continuous = isinstance(space, gym.spaces.Box)
+        self.act_shape = tuple(space.shape) if space.shape is not None else ()
+
+    def collect(self, policy: nn.Module, n_steps: int) -> Batch:
+        """Run ``ceil(n_steps / N)`` vector steps of ``policy`` and return the batch."""
+        if n_steps < 1:
+            raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+        env, norm = self.env, self.normalizer
+        n = env.num_envs
+        T = -(-n_steps // n)
+        obs_dim = self.raw_obs.shape[1]
+        obs = np.empty((T, n, obs_dim), np.float32)
+        next_obs = np.empty((T, n, obs_dim), np.float32)
+        act_dtype = np.float32 if self.continuous else np.int64
+        actions = np.empty((T, n, *self.act_shape), act_dtype)
+        log_probs = np.empty((T, n), np.float32)
+        rewards = np.empty((T, n), np.float32)
+        terminated = np.empty((T, n), bool)
+        truncated = np.empty((T, n), bool)
+        timesteps = np.empty((T, n), np.int64)
+        ep_returns: list[float] = []
+        ep_lengths: list[int] = []
+        o = norm(self.raw_obs)
+        with torch.inference_mode():
+            for t in range(T):
+                dist = policy(torch.from_numpy(o))
+                a = dist.sample(self.generator)
+                log_probs[t] = dist.log_prob(a).numpy()
+                a_np = a.numpy()
+                obs[t] = o
+                actions[t] = a_np
+                timesteps[t] = self.ep_length
+                res = env.step(a_np)
+                norm.update(res.obs)
+                done = res.terminated | res.truncated
+                o = norm(res.obs)
+                next_obs[t] = norm(res.final_obs) if done.any() else o
+                rewards[t] = res.rewards
+                terminated[t] = res.terminated
+                truncated[t] = res.truncated
+                self.ep_return += res.rewards
+                self.ep_length += 1
+                if done.any():
+                    for i in np.flatnonzero(done):
+                        ep_returns.append(float(self.ep_return[i]))
+                        ep_lengths.append(int(self.ep_length[i]))
+                    self.ep_return[done] = 0.0
+                    self.ep_length[done] = 0
+                self.raw_obs = res.obs
+        return Batch(
+            obs=torch.from_numpy(obs),
+            next_obs=torch.from_numpy(next_obs),
+            actions=torch.from_numpy(actions),
+            log_probs=torch.from_numpy(log_probs),
+            rewards=torch.from_numpy(rewards),
+            terminated=torch.from_numpy(terminated),
+            truncated=torch.from_numpy(truncated),
+            timesteps=torch.from_numpy(timesteps),
+            episode_returns=ep_returns,
+            episode_lengths=ep_lengths,
+        )
+
+    def get_state(self) -> dict[str, Any]:
+        """The sampler's whole state: env physics and RNGs, current observations, episode
+        accumulators, action-noise RNG and the normalizer."""
+        return {
+            "env": self.env.get_state(),
+            "raw_obs": self.raw_obs.copy(),
+            "ep_return": self.ep_return.copy(),
+            "ep_length": self.ep_length.copy(),
+            "generator": self.generator.get_state(),
+            "normalizer": self.normalizer.state_dict(),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.env.set_state(state["env"])
+        self.raw_obs = np.array(state["raw_obs"])
+        self.ep_return = np.array(state["ep_return"])
+        self.ep_length = np.array(state["ep_length"])
+        self.generator.set_state(state["generator"])
+        self.normalizer.load_state_dict(state["normalizer"])

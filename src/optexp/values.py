@@ -1,0 +1,151 @@
+"""State-value function V_φ(s) and its fitting (thesis sec. 4.5).
+
+Two fitting methods on the regression problem of Eq. (32):
+
+* ``trust_region`` — Eq. (33-34): minimize Σ‖V_φ(s_n) − V̂_n‖² subject to the mean KL between
+  the Gaussians N(V_φold(s), σ²) and N(V_φ(s), σ²) staying below ε, where σ² is the old mean
+  squared error. The constraint's Hessian at φ_old is the Gauss-Newton matrix JᵀJ/(Nσ²)
+  (j_n = ∇_φ V_φ(s_n)); the step is the CG solution rescaled to the boundary and line-searched,
+  by the same :func:`trust_region_step` as the policy.
+* ``adam`` — plain minibatch regression with Adam.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from optexp.networks import flat_grad, mlp
+from optexp.optim.trust_region import trust_region_step
+
+
+class ValueFunction(nn.Module):
+    """V_φ: ``[B, obs_dim] -> [B]``, a tanh MLP with a linear scalar output."""
+
+    def __init__(self, obs_dim: int, hidden: Sequence[int] = (64, 64)) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, 1, hidden, out_gain=1.0)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+def explained_variance(pred: Tensor, target: Tensor) -> float:
+    """1 − Var[target − pred] / Var[target] (1 is perfect, ≤ 0 is no better than a constant)."""
+    var = float(target.var())
+    return float("nan") if var == 0 else 1.0 - float((target - pred).var()) / var
+
+
+class ValueFitter:
+    """Fits a :class:`ValueFunction` to targets after each policy step (sec. 4.6.1).
+
+    Args:
+        vf: the value function.
+        method: ``trust_region`` (Eq. 33-34) or ``adam``.
+        max_kl: ε of Eq. (33) for ``trust_region``.
+        iters: trust-region steps, or Adam epochs over the batch.
+        lr, batch_size: Adam's step size and minibatch size.
+        cg_iters, damping: conjugate gradient for Eq. (34).
+        seed: seeds the minibatch order.
+    """
+
+    def __init__(
+        self,
+        vf: ValueFunction,
+        method: str = "trust_region",
+        max_kl: float = 0.1,
+        iters: int = 5,
+        lr: float = 1e-3,
+        batch_size: int = 64,
+        cg_iters: int = 10,
+        damping: float = 1e-3,
+        seed: int = 0,
+    ) -> None:
+        if method not in ("trust_region", "adam"):
+            raise ValueError(f"value fit method {method!r} unknown: use trust_region or adam")
+        self.vf = vf
+        self.method = method
+        self.max_kl = max_kl
+        self.iters = iters
+        self.batch_size = batch_size
+        self.cg_iters = cg_iters
+        self.damping = damping
+        self.optimizer = torch.optim.Adam(vf.parameters(), lr=lr) if method == "adam" else None
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def fit(self, obs: Tensor, targets: Tensor) -> dict[str, float]:
+        """Fit V to ``targets [B]`` on ``obs [B, obs_dim]``; returns fit statistics.
+
+        ``vf_explained_variance`` is measured *before* the fit, i.e. for the V that the policy
+        step used (the honest out-of-sample figure).
+        """
+        with torch.no_grad():
+            pred_before = self.vf(obs)
+        ev = explained_variance(pred_before, targets)
+        if self.method == "adam":
+            self._fit_adam(obs, targets)
+        else:
+            self._fit_trust_region(obs, targets)
+        with torch.no_grad():
+            loss_after = float((self.vf(obs) - targets).pow(2).mean())
+        return {
+            "vf_explained_variance": ev,
+            "vf_loss_before": float((pred_before - targets).pow(2).mean()),
+            "vf_loss_after": loss_after,
+        }
+
+    def _fit_adam(self, obs: Tensor, targets: Tensor) -> None:
+        assert self.optimizer is not None
+        n = obs.shape[0]
+        for _ in range(self.iters):
+            perm = torch.randperm(n, generator=self.generator)
+            for i in range(0, n, self.batch_size):
+                idx = perm[i : i + self.batch_size]
+                loss = (self.vf(obs[idx]) - targets[idx]).pow(2).mean()  # Eq. (32)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+
+    def _fit_trust_region(self, obs: Tensor, targets: Tensor) -> None:
+        for _ in range(self.iters):
+            self._trust_region_step(obs, targets)
+
+    def _trust_region_step(self, obs: Tensor, targets: Tensor) -> None:
+        """One solve of Eq. (34) from the current φ, rescaled to ε and line-searched."""
+        params = list(self.vf.parameters())
+        with torch.no_grad():
+            v_old = self.vf(obs)
+        sigma2 = float((v_old - targets).pow(2).mean()) + 1e-8  # σ² of Eq. (33)
+
+        def objective() -> Tensor:
+            return -(self.vf(obs) - targets).pow(2).mean()  # Eq. (32), maximized
+
+        def divergence() -> Tensor:
+            # Eq. (33): mean KL between N(V_old, σ²) and N(V_φ, σ²)
+            return (self.vf(obs) - v_old).pow(2).mean() / (2.0 * sigma2)
+
+        g = flat_grad(objective(), params)
+        kl_grad = flat_grad(divergence(), params, create_graph=True)
+
+        def fvp(v: Tensor) -> Tensor:
+            # Gauss-Newton product H v = JᵀJ v / (Nσ²) (Eq. 34): the Hessian of the
+            # divergence at φ_old, where the residual V_φ − V_old is zero.
+            return flat_grad(kl_grad @ v, params, retain_graph=True) + self.damping * v
+
+        trust_region_step(
+            self.vf, objective, divergence, g, fvp, self.max_kl, cg_iters=self.cg_iters
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "optimizer": None if self.optimizer is None else self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        if self.optimizer is not None and s["optimizer"] is not None:
+            self.optimizer.load_state_dict(s["optimizer"])
+        self.generator.set_state(s["generator"])

@@ -1,0 +1,66 @@
+"""Both Fisher-vector products against the explicit Hessian of the mean KL on small networks."""
+
+import pytest
+import torch
+from torch.autograd.functional import hessian
+from torch.func import functional_call
+
+from optexp.networks import flat_params
+from optexp.optim.fisher import analytic_fvp, kl_hessian_fvp, subsample_indices
+from optexp.policies import CategoricalPolicy, FactoredCategoricalPolicy, GaussianPolicy
+
+
+def _explicit_kl_hessian(policy, obs):
+    names = [n for n, _ in policy.named_parameters()]
+    shapes = [p.shape for _, p in policy.named_parameters()]
+    theta0 = flat_params(policy)
+    with torch.no_grad():
+        old = policy(obs)
+
+    def kl(theta):
+        d, i = {}, 0
+        for n, s in zip(names, shapes, strict=True):
+            k = int(torch.tensor(s).prod()) if len(s) else 1
+            d[n] = theta[i : i + k].view(s)
+            i += k
+        return old.kl(functional_call(policy, d, (obs,))).mean()
+
+    return hessian(kl, theta0)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: GaussianPolicy(3, 2, (5,), log_std=-0.3),
+        lambda: CategoricalPolicy(3, 4, (5,)),
+        lambda: FactoredCategoricalPolicy(3, (3, 3, 2), (4,)),
+    ],
+)
+@pytest.mark.parametrize("kind", ["analytic", "hessian"])
+def test_fvp_equals_explicit_hessian(make, kind):
+    torch.manual_seed(0)
+    torch.set_default_dtype(torch.float64)
+    try:
+        policy = make()
+        # perturb the small output init so the Jacobian is not degenerate
+        with torch.no_grad():
+            for p in policy.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+        obs = torch.randn(7, 3)
+        H = _explicit_kl_hessian(policy, obs)
+        fvp = (analytic_fvp if kind == "analytic" else kl_hessian_fvp)(policy, obs, damping=0.05)
+        for seed in range(3):
+            v = torch.randn(H.shape[0], generator=torch.Generator().manual_seed(seed))
+            torch.testing.assert_close(fvp(v), H @ v + 0.05 * v, rtol=1e-7, atol=1e-9)
+    finally:
+        torch.set_default_dtype(torch.float32)
+
+
+def test_subsample_fraction():
+    g = torch.Generator().manual_seed(0)
+    idx = subsample_indices(1000, 0.1, g)
+    assert idx is not None and idx.numel() == 100 and idx.unique().numel() == 100
+    assert subsample_indices(1000, 1.0, g) is None
+    assert subsample_indices(3, 0.01, g).numel() == 1
+    with pytest.raises(ValueError, match="fvp_subsample"):
+        subsample_indices(10, 0.0, g)

@@ -1,0 +1,119 @@
+"""End to end: the cart-pole learns; same seed, same numbers; resume continues bit for bit."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+import optexp
+from optexp.run.logger import read_progress
+from optexp.run.trainer import CHECKPOINT
+
+SMALL = {"steps_per_iter": 2000, "num_envs": 4, "progress": False}
+TIMING = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+def test_cartpole_learns(tmp_path):
+    """The embedded default reaches a mean return ≥ 950 (of 1000) within 40 iterations."""
+    res = optexp.train(out=str(tmp_path / "run"), iters=40, target_return=950, progress=False)
+    returns = [r["return_mean"] for r in res.rows]
+    assert max(returns) >= 950, returns
+    assert (tmp_path / "run" / "learning_curve.png").is_file()
+    cols = set(res.rows[0])
+    for c in (
+        "iteration",
+        "env_steps",
+        "wall_time",
+        "return_mean",
+        "return_std",
+        "episode_length_mean",
+        "kl",
+        "entropy",
+        "surrogate_gain",
+        "line_search_steps",
+        "vf_explained_variance",
+        "time_sampling",
+        "time_policy",
+        "time_value",
+    ):
+        assert c in cols
+    # KL never exceeds δ on an accepted step
+    assert all(r["kl"] <= 0.01 for r in res.rows)
+
+
+def test_same_seed_same_numbers(tmp_path):
+    a = optexp.train(out=str(tmp_path / "a"), iters=3, seed=7, **SMALL)
+    b = optexp.train(out=str(tmp_path / "b"), iters=3, seed=7, **SMALL)
+    c = optexp.train(out=str(tmp_path / "c"), iters=3, seed=8, **SMALL)
+    assert _strip(a.rows) == _strip(b.rows)
+    assert _strip(a.rows) != _strip(c.rows)
+
+
+@pytest.mark.parametrize("vf_fit", ["trust_region", "adam"])
+def test_resume_is_bit_for_bit(tmp_path, vf_fit):
+    full = optexp.train(out=str(tmp_path / "full"), iters=4, vf_fit=vf_fit, **SMALL)
+    optexp.train(out=str(tmp_path / "part"), iters=2, vf_fit=vf_fit, **SMALL)
+    resumed = optexp.train(resume=tmp_path / "part", iters=4, progress=False)
+    assert _strip(resumed.rows) == _strip(full.rows)
+    p1 = torch.load(tmp_path / "full" / CHECKPOINT, weights_only=False)["components"]["policy"]
+    p2 = torch.load(tmp_path / "part" / CHECKPOINT, weights_only=False)["components"]["policy"]
+    for k in p1:
+        assert torch.equal(p1[k], p2[k])
+
+
+def test_resume_after_sigkill(tmp_path):
+    """Kill a training process with SIGKILL mid-run; the resumed run matches an unbroken one."""
+    out = tmp_path / "killed"
+    cmd = [
+        sys.executable,
+        "-m",
+        "optexp.cli",
+        "train",
+        "--out",
+        str(out),
+        "--iters",
+        "200",
+        "--steps-per-iter",
+        "2000",
+        "--num-envs",
+        "4",
+        "--no-progress",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(read_progress(out / "progress.csv")) < 3:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = json.loads(json.dumps(len(read_progress(out / "progress.csv"))))
+    assert done >= 3
+    target = done + 2
+    resumed = optexp.train(resume=out, iters=target, progress=False)
+    unbroken = optexp.train(out=str(tmp_path / "unbroken"), iters=target, **SMALL)
+    assert _strip(resumed.rows) == _strip(unbroken.rows)
+
+
+def test_existing_run_folder_is_refused(tmp_path):
+    optexp.train(out=str(tmp_path / "r"), iters=1, **SMALL)
+    with pytest.raises(optexp.ConfigError, match="already holds a run"):
+        optexp.train(out=str(tmp_path / "r"), iters=1, **SMALL)
+
+
+def test_evaluate_reports_both_modes(tmp_path):
+    from optexp.run.evaluate import evaluate
+
+    optexp.train(out=str(tmp_path / "r"), iters=2, **SMALL)
+    res = evaluate(tmp_path / "r", episodes=3)
+    assert set(res) == {"stochastic", "deterministic"}
+    for r in res.values():
+        assert r["episodes"] == 3 and r["return_mean"] >= 1
+    assert (tmp_path / "r" / "eval.json").is_file()
