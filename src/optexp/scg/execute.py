@@ -146,7 +146,8 @@ def _forward(
                     raise Condition1Error(
                         f"Condition 1 fails: node {name!r} drops the gradient of its parents"
                         f" {grad_parents} (a non-differentiable step such as round/argmax/detach"
-                        " on an unblocked path); block the path with a stochastic node"
+                        " on an unblocked path); block the path with a stochastic node (a parent"
+                        " the function ignores should not be listed)"
                     )
             if node.kind is NodeKind.COST:
                 out = _check_cost(name, out, is_b, n)
@@ -230,7 +231,8 @@ def _forward(
             if grad_parents and not lp.requires_grad:
                 raise Condition1Error(
                     f"Condition 1 fails: log p({name} | parents) is not differentiable w.r.t."
-                    f" {grad_parents}; build the distribution from its parents with torch ops"
+                    f" {grad_parents}; build the distribution from its parents with torch ops (a"
+                    " parent the function ignores should not be listed)"
                 )
         vals[name], batched[name], log_probs[name] = value, True, lp
     cost_values = {c: vals[c] for c in graph.names(NodeKind.COST)}
