@@ -28,7 +28,7 @@ def test_full_step_lands_on_quadratic_boundary():
     b = torch.randn(5, generator=g, dtype=torch.float64)
     m = Vec(5)
     res = trust_region_step(
-        m, lambda: b @ m.x, lambda: 0.5 * m.x @ A @ m.x, b, lambda v: A @ v, 0.02, cg_iters=20
+        m, lambda: (b @ m.x, 0.5 * m.x @ A @ m.x), b, lambda v: A @ v, 0.02, cg_iters=20
     )
     s = torch.linalg.solve(A, b)
     beta = math.sqrt(2 * 0.02 / float(s @ A @ s))
@@ -45,8 +45,7 @@ def test_line_search_shrinks_until_divergence_satisfied():
     m = Vec(3)
     res = trust_region_step(
         m,
-        lambda: b @ m.x,
-        lambda: 4.0 * m.x @ m.x,
+        lambda: (b @ m.x, 4.0 * m.x @ m.x),
         b,
         lambda v: A @ v,
         0.01,
@@ -66,7 +65,7 @@ def test_failed_search_restores_parameters_exactly():
     b = torch.ones(4, dtype=torch.float64)
     # the objective never improves along the step: the search must give up and restore θ_old
     res = trust_region_step(
-        m, lambda: -(m.x - before).pow(2).sum(), lambda: 0.0 * m.x.sum(), b, lambda v: v, 0.01
+        m, lambda: (-(m.x - before).pow(2).sum(), 0.0 * m.x.sum()), b, lambda v: v, 0.01
     )
     assert not res.accepted
     assert torch.equal(flat_params(m), before)

@@ -8,47 +8,53 @@ import numpy as np
 
 
 class RunningNormalizer:
-    """Normalizes ``x [B, D]`` by a running mean and variance (Chan et al.'s parallel update).
+    """Normalizes ``x [B, D]`` by the running mean and variance of every row seen so far.
 
     Every strong published TRPO result uses this (ANCHORS.md); it is part of the policy, so it is
-    saved in checkpoints and applied at evaluation.
+    saved in checkpoints and applied at evaluation. Statistics are kept as float64 sums (two
+    reductions per update, cheap enough to run on every vector step).
     """
 
     def __init__(self, dim: int, clip: float = 10.0, eps: float = 1e-8) -> None:
-        self.mean = np.zeros(dim)
-        self.var = np.ones(dim)
-        self.count = eps
+        self.sum = np.zeros(dim)
+        self.sumsq = np.zeros(dim)
+        self.count = 0.0
         self.clip = clip
         self.eps = eps
 
+    @property
+    def mean(self) -> np.ndarray:
+        return self.sum / max(self.count, 1.0)
+
+    @property
+    def var(self) -> np.ndarray:
+        if self.count < 2:
+            return np.ones_like(self.sum)
+        m = self.sum / self.count
+        return np.maximum(self.sumsq / self.count - m * m, 0.0)
+
     def update(self, x: np.ndarray) -> None:
         """Fold a batch ``[B, D]`` into the running statistics."""
-        b = x.shape[0]
-        b_mean = x.mean(0)
-        b_var = x.var(0)
-        delta = b_mean - self.mean
-        tot = self.count + b
-        self.mean = self.mean + delta * b / tot
-        m2 = self.var * self.count + b_var * b + delta**2 * self.count * b / tot
-        self.var = m2 / tot
-        self.count = tot
+        self.sum += x.sum(0)
+        self.sumsq += np.einsum("bd,bd->d", x, x)
+        self.count += x.shape[0]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """``[B, D] -> [B, D]`` float32, standardized and clipped to ±clip."""
         z = (x - self.mean) / np.sqrt(self.var + self.eps)
-        return np.clip(z, -self.clip, self.clip).astype(np.float32)
+        return np.clip(z, -self.clip, self.clip, out=z).astype(np.float32)
 
     def state_dict(self) -> dict[str, Any]:
         return {
-            "mean": self.mean.copy(),
-            "var": self.var.copy(),
+            "sum": self.sum.copy(),
+            "sumsq": self.sumsq.copy(),
             "count": self.count,
             "clip": self.clip,
         }
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
-        self.mean = np.array(s["mean"])
-        self.var = np.array(s["var"])
+        self.sum = np.array(s["sum"], dtype=np.float64)
+        self.sumsq = np.array(s["sumsq"], dtype=np.float64)
         self.count = float(s["count"])
         self.clip = float(s["clip"])
 

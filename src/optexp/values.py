@@ -120,24 +120,22 @@ class ValueFitter:
             v_old = self.vf(obs)
         sigma2 = float((v_old - targets).pow(2).mean()) + 1e-8  # σ² of Eq. (33)
 
-        def objective() -> Tensor:
-            return -(self.vf(obs) - targets).pow(2).mean()  # Eq. (32), maximized
+        def evaluate() -> tuple[Tensor, Tensor]:
+            v = self.vf(obs)
+            # Eq. (32) (maximized as its negative) and Eq. (33)'s mean KL between
+            # N(V_old, σ²) and N(V_φ, σ²)
+            return -(v - targets).pow(2).mean(), (v - v_old).pow(2).mean() / (2.0 * sigma2)
 
-        def divergence() -> Tensor:
-            # Eq. (33): mean KL between N(V_old, σ²) and N(V_φ, σ²)
-            return (self.vf(obs) - v_old).pow(2).mean() / (2.0 * sigma2)
-
-        g = flat_grad(objective(), params)
-        kl_grad = flat_grad(divergence(), params, create_graph=True)
+        objective, divergence = evaluate()
+        g = flat_grad(objective, params, retain_graph=True)
+        kl_grad = flat_grad(divergence, params, create_graph=True)
 
         def fvp(v: Tensor) -> Tensor:
             # Gauss-Newton product H v = JᵀJ v / (Nσ²) (Eq. 34): the Hessian of the
             # divergence at φ_old, where the residual V_φ − V_old is zero.
             return flat_grad(kl_grad @ v, params, retain_graph=True) + self.damping * v
 
-        trust_region_step(
-            self.vf, objective, divergence, g, fvp, self.max_kl, cg_iters=self.cg_iters
-        )
+        trust_region_step(self.vf, evaluate, g, fvp, self.max_kl, cg_iters=self.cg_iters)
 
     def state_dict(self) -> dict[str, Any]:
         return {

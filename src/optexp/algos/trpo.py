@@ -82,13 +82,12 @@ class TRPO:
             dist_old = policy(obs)
             logp_old = dist_old.log_prob(actions)
 
-        def objective() -> Tensor:
-            return surrogate_loss(policy(obs), logp_old, actions, adv)
+        def evaluate() -> tuple[Tensor, Tensor]:
+            dist = policy(obs)
+            # L_θold(θ) and D̄_KL(θ_old, θ) of Eq. (35) from one forward pass
+            return surrogate_loss(dist, logp_old, actions, adv), dist_old.kl(dist).mean()
 
-        def mean_kl() -> Tensor:
-            return dist_old.kl(policy(obs)).mean()  # D̄_KL(θ_old, θ) of Eq. (35)
-
-        g = flat_grad(objective(), params)
+        g = flat_grad(surrogate_loss(policy(obs), logp_old, actions, adv), params)
         t0 = time.perf_counter()
         idx = subsample_indices(obs.shape[0], self.fvp_subsample, self.generator)
         fvp_obs = obs if idx is None else obs[idx]
@@ -97,8 +96,7 @@ class TRPO:
         t_setup = time.perf_counter() - t0
         res = trust_region_step(
             policy,
-            objective,
-            mean_kl,
+            evaluate,
             g,
             fvp,
             self.max_kl,

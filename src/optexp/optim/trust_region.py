@@ -45,8 +45,7 @@ class TrustRegionResult:
 
 def trust_region_step(
     module: nn.Module,
-    objective: Callable[[], Tensor],
-    divergence: Callable[[], Tensor],
+    evaluate: Callable[[], tuple[Tensor, Tensor]],
     grad: Tensor,
     fvp: Callable[[Tensor], Tensor],
     max_divergence: float,
@@ -58,8 +57,8 @@ def trust_region_step(
 
     Args:
         module: holds θ; its parameters are read as θ_old and overwritten with θ_new.
-        objective: evaluates L(θ) at the module's current parameters (no grad needed).
-        divergence: evaluates D(θ_old, θ) at the current parameters (e.g. the mean KL).
+        evaluate: returns (L(θ), D(θ_old, θ)) at the module's current parameters, from one
+            forward pass (called under ``no_grad``).
         grad: g = ∇L(θ_old), flat ``[P]``.
         fvp: v -> A v, with A the Hessian of D at θ_old (plus damping).
         max_divergence: δ.
@@ -84,14 +83,14 @@ def trust_region_step(
     full_step = beta * s
     expected_full = float(grad @ full_step)
     with torch.no_grad():
-        l_old = float(objective())
+        l_old = float(evaluate()[0])
     # Line search on L(θ) − X[D(θ_old, θ) ≤ δ] (sec. 3.12): shrink until L improves and D ≤ δ.
     for k in range(max_backtracks):
         frac = backtrack_ratio**k
         set_flat_params(module, theta_old + frac * full_step)
         with torch.no_grad():
-            l_new = float(objective())
-            d_new = float(divergence())
+            l_t, d_t = evaluate()
+        l_new, d_new = float(l_t), float(d_t)
         improvement = l_new - l_old
         ok = math.isfinite(l_new) and math.isfinite(d_new) and d_new <= max_divergence
         if ok and improvement > 0:

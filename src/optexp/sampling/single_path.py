@@ -17,6 +17,7 @@ from torch import nn
 from optexp.envs.base import VecEnv
 from optexp.normalization import Identity, Normalizer
 from optexp.sampling.batch import Batch
+from optexp.sampling.numpy_actor import NumpyActor
 
 
 class SinglePathSampler:
@@ -26,12 +27,22 @@ class SinglePathSampler:
         env: the vector environment (already reset).
         normalizer: observation normalizer, updated with every observation seen.
         seed: seeds the action noise.
+        numpy_inference: act with a numpy copy of the policy when it is a plain tanh MLP
+            (several times faster per vector step; see :mod:`optexp.sampling.numpy_actor`).
     """
 
-    def __init__(self, env: VecEnv, normalizer: Normalizer | None = None, seed: int = 0) -> None:
+    def __init__(
+        self,
+        env: VecEnv,
+        normalizer: Normalizer | None = None,
+        seed: int = 0,
+        numpy_inference: bool = True,
+    ) -> None:
         self.env = env
         self.normalizer = normalizer if normalizer is not None else Identity()
         self.generator = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.numpy_inference = numpy_inference
         n = env.num_envs
         self.raw_obs = env.reset(seed=seed)
         self.normalizer.update(self.raw_obs)
@@ -61,12 +72,16 @@ class SinglePathSampler:
         ep_returns: list[float] = []
         ep_lengths: list[int] = []
         o = norm(self.raw_obs)
+        actor = NumpyActor.from_policy(policy) if self.numpy_inference else None
         with torch.inference_mode():
             for t in range(T):
-                dist = policy(torch.from_numpy(o))
-                a = dist.sample(self.generator)
-                log_probs[t] = dist.log_prob(a).numpy()
-                a_np = a.numpy()
+                if actor is not None:
+                    a_np, log_probs[t] = actor.act(o, self.rng)
+                else:
+                    dist = policy(torch.from_numpy(o))
+                    a = dist.sample(self.generator)
+                    log_probs[t] = dist.log_prob(a).numpy()
+                    a_np = a.numpy()
                 obs[t] = o
                 actions[t] = a_np
                 timesteps[t] = self.ep_length
@@ -109,6 +124,7 @@ class SinglePathSampler:
             "ep_return": self.ep_return.copy(),
             "ep_length": self.ep_length.copy(),
             "generator": self.generator.get_state(),
+            "rng": self.rng.bit_generator.state,
             "normalizer": self.normalizer.state_dict(),
         }
 
@@ -118,4 +134,5 @@ class SinglePathSampler:
         self.ep_return = np.array(state["ep_return"])
         self.ep_length = np.array(state["ep_length"])
         self.generator.set_state(state["generator"])
+        self.rng.bit_generator.state = state["rng"]
         self.normalizer.load_state_dict(state["normalizer"])

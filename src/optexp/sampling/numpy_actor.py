@@ -1,0 +1,86 @@
+"""A numpy copy of a tanh-MLP policy for acting during sampling.
+
+For the small networks of policy-gradient work, acting on a handful of observations per vector
+step is dominated by framework overhead: one PyTorch forward pass costs ~100 µs here, the same
+arithmetic in numpy ~15 µs. Stable-Baselines3 spends 39% of a Hopper run in one-observation
+policy inference (ANCHORS.md). The sampler therefore copies the weights into numpy once per
+batch (the policy is fixed while a batch is collected) and acts with this; any policy it does
+not recognize falls back to PyTorch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from torch import nn
+
+from optexp.policies import CategoricalPolicy, GaussianPolicy
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _layers(seq: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray, bool]] | None:
+    """(Wᵀ, b, tanh-after) per linear layer, or None if ``seq`` is not Linear/Tanh only."""
+    out: list[tuple[np.ndarray, np.ndarray, bool]] = []
+    mods = list(seq)
+    for i, m in enumerate(mods):
+        if isinstance(m, nn.Linear):
+            tanh = i + 1 < len(mods) and isinstance(mods[i + 1], nn.Tanh)
+            out.append(
+                (
+                    m.weight.detach().numpy().T.astype(np.float64),
+                    m.bias.detach().numpy().astype(np.float64),
+                    tanh,
+                )
+            )
+        elif not isinstance(m, nn.Tanh):
+            return None
+    return out
+
+
+class NumpyActor:
+    """Samples actions and their log-probabilities for ``obs [N, obs_dim]`` in numpy."""
+
+    def __init__(self, layers, kind: str, log_std: np.ndarray | None = None) -> None:
+        self.layers = layers
+        self.kind = kind
+        self.log_std = log_std
+        if log_std is not None:
+            self.std = np.exp(log_std)
+            self.logp_const = -log_std.sum() - 0.5 * log_std.size * LOG_2PI
+
+    @classmethod
+    def from_policy(cls, policy: nn.Module) -> NumpyActor | None:
+        """A numpy copy of ``policy``'s current weights, or None if it is not supported."""
+        if isinstance(policy, GaussianPolicy):
+            layers = _layers(policy.mean_net)
+            log_std = policy.log_std.detach().numpy().astype(np.float64)
+            return None if layers is None else cls(layers, "gaussian", log_std)
+        if isinstance(policy, CategoricalPolicy):
+            layers = _layers(policy.logits_net)
+            return None if layers is None else cls(layers, "categorical")
+        return None
+
+    def _net(self, obs: np.ndarray) -> np.ndarray:
+        h = obs.astype(np.float64)
+        for W, b, tanh in self.layers:
+            h = h @ W + b
+            if tanh:
+                np.tanh(h, out=h)
+        return h
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Returns actions (``[N, d]`` float32 or ``[N]`` int64) and log π(a|s) ``[N]``."""
+        out = self._net(obs)
+        if self.kind == "gaussian":
+            z = rng.standard_normal(out.shape)
+            a = out + z * self.std
+            logp = -0.5 * (z * z).sum(-1) + self.logp_const
+            return a.astype(np.float32), logp
+        out = out - out.max(-1, keepdims=True)
+        logp_all = out - np.log(np.exp(out).sum(-1, keepdims=True))
+        u = rng.random((out.shape[0], 1))
+        a = (np.exp(logp_all).cumsum(-1) < u).sum(-1)
+        a = np.minimum(a, out.shape[1] - 1)
+        return a.astype(np.int64), logp_all[np.arange(out.shape[0]), a]
