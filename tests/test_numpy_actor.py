@@ -42,7 +42,7 @@ def test_categorical_log_probs_and_frequencies():
     with torch.no_grad():
         dist = policy(torch.from_numpy(obs))
         probs = torch.softmax(dist.logits, -1)[0].numpy()
-        ref = dist.log_prob(torch.from_numpy(a[:50]))
+        ref = policy(torch.from_numpy(rep[:50])).log_prob(torch.from_numpy(a[:50]))
     np.testing.assert_allclose(logp[:50], ref.numpy(), rtol=1e-4, atol=1e-5)
     freq = np.bincount(a, minlength=4) / a.size
     se = np.sqrt(probs * (1 - probs) / a.size)
