@@ -181,3 +181,16 @@ def test_reducing_over_samples_is_refused() -> None:
     g.cost("f", lambda m: m, m)
     with pytest.raises(scg.NodeSpecError, match="do not reduce over samples"):
         g.sample(n=3)
+
+
+def test_set_value_replaces_inputs_only() -> None:
+    g = scg.Graph()
+    d = g.input("d", torch.zeros(3, 1, dtype=D), batched=True)
+    x = g.stochastic("x", lambda d: Normal(d[:, 0], 1.0), d)
+    g.cost("f", lambda x: x, x)
+    g.set_value("d", torch.ones(5, 1, dtype=D))
+    assert g.sample(seed=0).n == 5
+    with pytest.raises(scg.NodeSpecError, match="'x' is a stochastic node"):
+        g.set_value(x, torch.zeros(2))
+    with pytest.raises(scg.NodeSpecError, match="needs a tensor"):
+        g.set_value("d", 3.0)

@@ -262,6 +262,20 @@ class Graph:
         """Add a cost node ``name = fn(*parents)``: one scalar per sample (``[n]`` or ``[]``)."""
         return self._add(Node(name, NodeKind.COST, self._parent_names(name, parents), fn))
 
+    def set_value(self, name: str | NodeRef, value: Any) -> None:
+        """Replace the value of an input node (e.g. the next minibatch of a ``batched`` input)."""
+        node = self.node(name)
+        if node.kind is not NodeKind.INPUT:
+            raise NodeSpecError(
+                f"set_value: node {node.name!r} is a {node.kind.value} node; only inputs have"
+                " values"
+            )
+        if node.batched and not isinstance(value, torch.Tensor):
+            raise NodeSpecError(
+                f"set_value: batched input {node.name!r} needs a tensor, got {type(value).__name__}"
+            )
+        node.value = value
+
     # ------------------------------------------------------------------ access
     @property
     def nodes(self) -> dict[str, Node]:
