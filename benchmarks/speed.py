@@ -101,6 +101,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--sb3", action="store_true", help="also time SB3-contrib TRPO (e)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--big-batch", type=int, default=50_000, help="batch size for (c')")
     args = ap.parse_args()
     torch.set_num_threads(1)
     cfg = make_config({"env": args.env, "progress": False})
@@ -148,6 +149,18 @@ def main() -> None:
     res.update(costs)
     for k in settings:
         res[k.removesuffix("_s") + "_x_grad"] = costs[k] / costs["plain_gradient_s"]
+
+    # (c') the same at the thesis's batch sizes (sec. 3.14: 50k-1M steps per iteration), on a
+    # synthetic batch of the same shapes
+    big = args.big_batch
+    g = torch.Generator().manual_seed(1)
+    obs_b = torch.randn(big, obs.shape[1], generator=g)
+    act_b = torch.randn(big, *act.shape[1:], generator=g)
+    adv_b = torch.randn(big, generator=g)
+    costs_b = update_cost(cfg, obs_b, act_b, adv_b, settings, max(2, args.repeats // 2))
+    res["big_batch"] = big
+    for k in settings:
+        res[k.removesuffix("_s") + f"_x_grad_at_{big}"] = costs_b[k] / costs_b["plain_gradient_s"]
 
     if args.sb3:
         total = cfg.steps_per_iter * 6
