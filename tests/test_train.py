@@ -117,3 +117,15 @@ def test_evaluate_reports_both_modes(tmp_path):
     for r in res.values():
         assert r["episodes"] == 3 and r["return_mean"] >= 1
     assert (tmp_path / "r" / "eval.json").is_file()
+
+
+def test_console_table_and_tensorboard_events(tmp_path, capsys):
+    optexp.train(out=str(tmp_path / "r"), iters=2, steps_per_iter=2000, num_envs=4, progress=True)
+    out = capsys.readouterr().out
+    assert "return" in out and "kl" in out  # the per-iteration table's header
+    assert len([ln for ln in out.splitlines() if ln.strip().startswith(("0 ", "1 "))]) == 2
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return
+    assert any((tmp_path / "r" / "events").iterdir())
