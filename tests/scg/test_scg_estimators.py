@@ -124,3 +124,17 @@ def test_bernoulli_batched_data_input() -> None:
     # Corollary 1 by hand: mean_i[∂/∂θ log p(h_i | d_i, θ) · Q̂_i], score of Bern(σ(dθ)) = (h − σ)d.
     expected = ((hv - torch.sigmoid(dv * 0.1)) * dv * (hv * dv)).mean()
     torch.testing.assert_close(grad, expected)
+
+
+def test_importance_surrogate_matches_ratio_form_and_is_exact_off_policy() -> None:
+    case = fig11_5_discrete()
+    enum = scg.enumerate_graph(case.graph)
+    (g_ratio,) = torch.autograd.grad(enum.surrogate("ratio"), case.theta)
+    (g_imp,) = torch.autograd.grad(scg.importance_surrogate(enum), case.theta)
+    torch.testing.assert_close(g_imp, g_ratio)
+    # At θ_old every ratio is 1: the value is E[Σ c] + Σ_w E[Q̂_w].
+    value = scg.importance_surrogate(enum)
+    expected = scg.expectation(case.graph) + sum(
+        (enum.weights * enum.q_hat(w)).sum() for w in ("x1", "x2")
+    )
+    torch.testing.assert_close(value, expected)

@@ -33,7 +33,7 @@ from .errors import (
 from .exact import enumerate_graph, expectation
 from .graph import Graph, Node, NodeKind, NodeRef
 from .sample import Sample, StochasticRecord
-from .surrogate import magic_box, mm_bound, surrogate
+from .surrogate import importance_surrogate, magic_box, mm_bound, surrogate
 from .trace import Tracer, cost, provenance, sample, trace
 
 __all__ = [
@@ -66,6 +66,7 @@ __all__ = [
     "enumerate_graph",
     "estimator_stats",
     "expectation",
+    "importance_surrogate",
     "magic_box",
     "mm_bound",
     "per_sample_gradients",

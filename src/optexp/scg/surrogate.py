@@ -23,7 +23,7 @@ from .errors import MMBoundError, NodeSpecError
 from .graph import NodeKind
 from .sample import Sample
 
-__all__ = ["FORMS", "magic_box", "mm_bound", "surrogate"]
+__all__ = ["FORMS", "importance_surrogate", "magic_box", "mm_bound", "surrogate"]
 
 FORMS = ("logprob", "ratio", "dice")
 
@@ -166,4 +166,27 @@ def mm_bound(old: Sample, new: Sample | None = None) -> Tensor:
         old_lp = old.stochastic[name].log_prob
         assert old_lp is not None
         per = per + (rec.log_prob - old_lp.detach()) * old.q_hat(name)  # Eq. (41)
+    return (old.sample_weights() * per).sum()
+
+
+def importance_surrogate(old: Sample, new: Sample | None = None) -> Tensor:
+    """The ratio form of Corollary 1 evaluated away from the sampling point (cf. Eq. 35).
+
+    ``L(θ) = mean[Σ_w p_θ(ŵ | DEPS_w) / p̂_w · (Q̂_w − b_w) + Σ_c c_θ(DEPS_c)]`` with the samples,
+    ``Q̂_w`` and the baselines ``b_w`` of ``old`` held fixed; ``new`` is ``old`` re-evaluated at
+    θ (default ``old.replay()``). At θ = θ_old it has the value and gradient of
+    ``old.surrogate("ratio")``, so a line search or trust-region step can use it.
+    """
+    if new is None:
+        new = old.replay()
+    per = new.costs.clone()
+    for name, rec in new.stochastic.items():
+        if not rec.is_score:
+            continue
+        old_lp = old.stochastic[name].log_prob
+        assert rec.log_prob is not None and old_lp is not None
+        adv = old.q_hat(name)
+        if name in old.baseline_values:
+            adv = adv - old.baseline_values[name]
+        per = per + torch.exp(rec.log_prob - old_lp.detach()) * adv  # ratio form, Corollary 1
     return (old.sample_weights() * per).sum()

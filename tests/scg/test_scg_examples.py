@@ -1,0 +1,72 @@
+"""The examples' graphs, CI-sized: NVIL (Algorithm 4 cross-check), REINFORCE vs the RL code, GRU."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import pytest
+import torch
+
+from optexp import scg
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "examples"))
+
+
+def test_nvil_two_layer_graph_algorithm4_and_eq43_structure() -> None:
+    from nvil import SBN, BaselineMLP, build_graph
+
+    torch.manual_seed(0)
+    model = SBN((12, 6, 4))
+    x = (torch.rand(10, 12) > 0.5).float()
+    nets = [BaselineMLP(12, 8), BaselineMLP(6, 8)]
+    g, _ = build_graph(model, x, nets)
+    # Eq. (43): Q̂_1 = r1 + r2, Q̂_2 = r2.
+    assert g.q_hat_costs("h1") == ["r1", "r2"] and g.q_hat_costs("h2") == ["r2"]
+    s = g.sample(seed=0)
+    loss = s.surrogate(fit_baselines=False)
+    params = list(model.parameters())
+    ref = torch.autograd.grad(loss, params)
+    out = scg.algorithm4(s, baselines=True)
+    for p, r in zip(params, ref, strict=True):
+        got = out.param_grad(p)
+        assert got is not None
+        torch.testing.assert_close(got, r, rtol=1e-4, atol=1e-6)
+
+
+def test_reinforce_mdp_gradient_equals_rl_policy_gradient() -> None:
+    pytest.importorskip("optexp.algos.trpo")
+    from reinforce_mdp import T, build_graph, make_mdp, rl_gradient
+
+    from optexp.policies import CategoricalPolicy
+
+    torch.manual_seed(0)
+    policy = CategoricalPolicy(6, 3, hidden=(16,))
+    params = list(policy.parameters())
+    s = build_graph(policy, make_mdp(), seed=0).sample(n=256, seed=0)
+    scg_grad = torch.autograd.grad(s.surrogate(), params)
+    rl = rl_gradient(policy, s)
+    for a, b in zip(scg_grad, rl, strict=True):
+        # SCG: mean over trajectories of Σ_t costs; RL: mean over T·N steps of rewards.
+        torch.testing.assert_close(a, -T * b, rtol=1e-4, atol=1e-6)
+
+
+def test_gru_pomdp_one_iteration() -> None:
+    pytest.importorskip("gymnasium")
+    from gru_pomdp import RecurrentPolicy, TimeValue, rollout
+
+    from optexp.envs.cartpole import ContinuousCartPole
+
+    torch.manual_seed(0)
+    pol = RecurrentPolicy()
+    base = scg.LearnedBaseline(TimeValue(pol.hidden), center=False)
+    env = ContinuousCartPole(num_envs=8, max_steps=20, hide_velocities=True)
+    env.reset(seed=0)
+    tr, mean_len = rollout(pol, base, env, horizon=20)
+    tr.surrogate().backward()
+    assert 1 <= mean_len <= 20
+    assert pol.cell.weight_ih.grad is not None  # type: ignore[union-attr]
+    # Eq. (45) with dependencies="time": a_k's Q̂ is the reward-to-go from step k.
+    smp = tr.to_sample()
+    assert smp.stochastic["a3"].influenced_costs[0] == "c3"
+    assert "c2" not in smp.stochastic["a3"].influenced_costs
