@@ -58,10 +58,12 @@ def test_same_seed_same_numbers(tmp_path):
     assert _strip(a.rows) != _strip(c.rows)
 
 
-@pytest.mark.parametrize("vf_fit", ["trust_region", "adam"])
-def test_resume_is_bit_for_bit(tmp_path, vf_fit):
-    full = optexp.train(out=str(tmp_path / "full"), iters=4, vf_fit=vf_fit, **SMALL)
-    optexp.train(out=str(tmp_path / "part"), iters=2, vf_fit=vf_fit, **SMALL)
+@pytest.mark.parametrize(
+    "extra", [{"vf_fit": "trust_region"}, {"vf_fit": "adam", "normalize_rewards": True}]
+)
+def test_resume_is_bit_for_bit(tmp_path, extra):
+    full = optexp.train(out=str(tmp_path / "full"), iters=4, **extra, **SMALL)
+    optexp.train(out=str(tmp_path / "part"), iters=2, **extra, **SMALL)
     resumed = optexp.train(resume=tmp_path / "part", iters=4, progress=False)
     assert _strip(resumed.rows) == _strip(full.rows)
     p1 = torch.load(tmp_path / "full" / CHECKPOINT, weights_only=False)["components"]["policy"]

@@ -57,6 +57,9 @@ class TrainConfig:
     vf_lr: float = _doc("Adam step size for value fitting", default=1e-3)
     vf_batch_size: int = _doc("Adam minibatch size for value fitting", default=64)
     normalize_obs: bool = _doc("running observation normalization", default=True)
+    normalize_rewards: bool = _doc(
+        "scale rewards by the running std of the discounted return", default=False
+    )
     obs_clip: float = _doc("clip normalized observations to ±obs_clip", default=10.0)
     checkpoint_every: int = _doc("write a checkpoint every k iterations", default=1)
     torch_threads: int = _doc("torch intra-op threads (0 = torch's default)", default=1)

@@ -73,7 +73,12 @@ def build(cfg: TrainConfig) -> Components:
         if cfg.normalize_obs
         else Identity()
     )
-    sampler = SinglePathSampler(env, normalizer, seed=cfg.seed)
+    sampler = SinglePathSampler(
+        env,
+        normalizer,
+        seed=cfg.seed,
+        reward_scale_gamma=cfg.gamma if cfg.normalize_rewards else None,
+    )
     algo = TRPO(
         policy,
         cfg.max_kl,

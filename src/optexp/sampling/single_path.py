@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from optexp.envs.base import VecEnv
-from optexp.normalization import Identity, Normalizer
+from optexp.normalization import Identity, Normalizer, RunningNormalizer
 from optexp.sampling.batch import Batch
 from optexp.sampling.numpy_actor import NumpyActor
 
@@ -27,6 +27,9 @@ class SinglePathSampler:
         env: the vector environment (already reset).
         normalizer: observation normalizer, updated with every observation seen.
         seed: seeds the action noise.
+        reward_scale_gamma: if set, rewards handed to learning are divided by the running
+            standard deviation of the discounted return Σ γ^k r (Stable-Baselines3's
+            VecNormalize does the same); ``episode_returns`` stay raw.
         numpy_inference: act with a numpy copy of the policy when it is a plain tanh MLP
             (several times faster per vector step; see :mod:`optexp.sampling.numpy_actor`).
     """
@@ -37,6 +40,7 @@ class SinglePathSampler:
         normalizer: Normalizer | None = None,
         seed: int = 0,
         numpy_inference: bool = True,
+        reward_scale_gamma: float | None = None,
     ) -> None:
         self.env = env
         self.normalizer = normalizer if normalizer is not None else Identity()
@@ -46,6 +50,9 @@ class SinglePathSampler:
         n = env.num_envs
         self.raw_obs = env.reset(seed=seed)
         self.normalizer.update(self.raw_obs)
+        self.reward_scale_gamma = reward_scale_gamma
+        self.disc_return = np.zeros(env.num_envs)
+        self.return_stats = RunningNormalizer(1)
         self.ep_return = np.zeros(n)
         self.ep_length = np.zeros(n, dtype=np.int64)
         space = env.single_action_space
@@ -90,7 +97,13 @@ class SinglePathSampler:
                 done = res.terminated | res.truncated
                 o = norm(res.obs)
                 next_obs[t] = norm(res.final_obs) if done.any() else o
-                rewards[t] = res.rewards
+                if self.reward_scale_gamma is None:
+                    rewards[t] = res.rewards
+                else:
+                    self.disc_return = self.disc_return * self.reward_scale_gamma + res.rewards
+                    self.return_stats.update(self.disc_return[:, None])
+                    rewards[t] = res.rewards / np.sqrt(self.return_stats.var[0] + 1e-8)
+                    self.disc_return[res.terminated | res.truncated] = 0.0
                 terminated[t] = res.terminated
                 truncated[t] = res.truncated
                 self.ep_return += res.rewards
@@ -126,6 +139,8 @@ class SinglePathSampler:
             "generator": self.generator.get_state(),
             "rng": self.rng.bit_generator.state,
             "normalizer": self.normalizer.state_dict(),
+            "disc_return": self.disc_return.copy(),
+            "return_stats": self.return_stats.state_dict(),
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -136,3 +151,5 @@ class SinglePathSampler:
         self.generator.set_state(state["generator"])
         self.rng.bit_generator.state = state["rng"]
         self.normalizer.load_state_dict(state["normalizer"])
+        self.disc_return = np.array(state["disc_return"])
+        self.return_stats.load_state_dict(state["return_stats"])
