@@ -134,6 +134,7 @@ _MUJOCO = {
     "iters": 488,
     "lam": 0.95,
     "normalize_obs": True,
+    "normalize_rewards": True,
     "cg_iters": 15,
     "fvp_subsample": 1.0,
     "vf_fit": "adam",
