@@ -57,6 +57,7 @@ def test_precedence_defaults_preset_file_flags(tmp_path):
     assert cfg.max_kl == 0.02  # file
     assert cfg.cg_iters == 12  # flag beats file
     assert make_config().env == TrainConfig().env
+    assert make_config({"env": "Acrobot-v1"}).policy_hidden == (64, 64)  # generic preset
 
 
 def test_train_evaluate_plot_through_cli(tmp_path, capsys):

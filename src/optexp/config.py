@@ -170,6 +170,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "Swimmer-v5": {**_MUJOCO, "gamma": 0.9999},
 }
+# Any other Gymnasium id: 64-64 networks (the cart-pole's linear policy is no general default).
+GENERIC_PRESET: dict[str, Any] = {
+    "policy_hidden": (64, 64),
+    "vf_hidden": (64, 64),
+    "steps_per_iter": 4000,
+    "num_envs": 8,
+    "iters": 100,
+}
 
 
 def _coerce(name: str, value: Any) -> Any:
@@ -242,7 +250,8 @@ def make_config(
     env = overrides.get("env", file_values.get("env", DEFAULT_ENV))
     from optexp.envs.make import ENV_ALIASES
 
-    preset = PRESETS.get(ENV_ALIASES.get(env, env), {})
+    canonical = ENV_ALIASES.get(env, env)
+    preset = PRESETS.get(canonical, GENERIC_PRESET)
     values: dict[str, Any] = {}
     for source in (preset, file_values, overrides):
         for k, v in source.items():
