@@ -122,7 +122,6 @@ def build_graph(
     g = scg.Graph()
     below = g.input("x", x, batched=True)
     hs = [below]
-    qlogits: list[scg.NodeRef] = []
     bls: list[scg.Baseline] = []
     for k in range(1, model.layers + 1):
         base = None
@@ -130,22 +129,21 @@ def build_graph(
             # Theorem 2: b_l reads h_{l-1}, which h_l does not influence.
             base = scg.LearnedBaseline(baselines[k - 1], hs[-1])
             bls.append(base)
-        # q's logits are a deterministic node, shared by the sampler and the cost r_l.
-        logits = g.deterministic(f"q{k}_logits", (lambda b, k=k: model.inf[k - 1](b)), hs[-1])
-        qlogits.append(logits)
-        h = g.stochastic(f"h{k}", lambda z: Bernoulli(logits=z), logits, baseline=base)
+        h = g.stochastic(f"h{k}", (lambda b, k=k: model.q(k, b)), hs[-1], baseline=base)
         hs.append(h)
     for k in range(1, model.layers + 1):
         top = k == model.layers
+        # log q(h_k | h_{k−1}), reused from the sampler (a deterministic node of DEPS_{h_k})
+        lq = g.log_prob(f"log_q{k}", hs[k])
 
-        def r(below: Tensor, h: Tensor, z: Tensor, k: int = k, top: bool = top) -> Tensor:
-            # r_l = −log p(h_{l−1} | h_l) + log q(h_l | h_{l−1}) (− log p(h_L) on top), Eq. (42)
+        def r(below: Tensor, h: Tensor, lq: Tensor, k: int = k, top: bool = top) -> Tensor:
+            # r_k = −log p(h_{k−1} | h_k) + log q(h_k | h_{k−1}) (− log p(h_L) on top), Eq. (42)
             lp = Bernoulli(logits=model.gen[k - 1](h)).log_prob(below).sum(-1)
             if top:
                 lp = lp + Bernoulli(logits=model.prior).log_prob(h).sum(-1)
-            return -lp + Bernoulli(logits=z).log_prob(h).sum(-1)
+            return lq - lp
 
-        g.cost(f"r{k}", r, hs[k - 1], hs[k], qlogits[k - 1])
+        g.cost(f"r{k}", r, hs[k - 1], hs[k], lq)
     return g, bls
 
 

@@ -64,7 +64,14 @@ def build(model: VAE, reparam: bool, baseline: scg.Baseline | None) -> scg.Graph
         return Independent(Normal(mu, log_sigma.clamp(-6, 2).exp()), 1)
 
     z = g.stochastic("z", qdist, q, reparam=reparam, baseline=None if reparam else baseline)
-    g.cost("neg_elbo", lambda x, z, p: model.neg_elbo(x, z, qdist(p)), x, z, q)
+    lq = g.log_prob("log_q", z)  # log q(z|x) as computed by the sampler
+
+    def neg_elbo(x: Tensor, z: Tensor, lq: Tensor) -> Tensor:
+        log_px = Bernoulli(logits=model.dec(z)).log_prob(x).sum(-1)
+        log_pz = Normal(0.0, 1.0).log_prob(z).sum(-1)
+        return lq - log_px - log_pz
+
+    g.cost("neg_elbo", neg_elbo, x, z, lq)
     return g
 
 

@@ -194,3 +194,19 @@ def test_set_value_replaces_inputs_only() -> None:
         g.set_value(x, torch.zeros(2))
     with pytest.raises(scg.NodeSpecError, match="needs a tensor"):
         g.set_value("d", 3.0)
+
+
+def test_log_prob_node_reuses_the_sampler_value() -> None:
+    th = torch.tensor(0.4, dtype=D, requires_grad=True)
+    g = scg.Graph()
+    t = g.input("t", th)
+    x = g.stochastic("x", lambda t: Normal(t, 2.0), t)
+    lq = g.log_prob("lq", x)
+    g.cost("f", lambda x, lq: x**2 + lq, x, lq)
+    assert g.deps("lq") == {"t", "x"} and g.influences("x", "f")
+    s = g.sample(n=64, seed=0)
+    torch.testing.assert_close(s.values["lq"], s.stochastic["x"].log_prob)
+    (ref,) = torch.autograd.grad(s.surrogate(), th)
+    torch.testing.assert_close(scg.algorithm4(s).inputs["t"], ref)
+    with pytest.raises(scg.NodeSpecError, match="not a stochastic node"):
+        g.log_prob("bad", t)

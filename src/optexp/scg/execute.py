@@ -132,7 +132,8 @@ def _forward(
                 )
             continue
         if node.kind in (NodeKind.DETERMINISTIC, NodeKind.COST):
-            out = node.fn(*args)  # type: ignore[misc]
+            of = node.extra.get("log_prob_of")
+            out = log_probs[of] if of is not None else node.fn(*args)  # type: ignore[misc]
             if grad_on and node.kind is NodeKind.DETERMINISTIC:
                 grad_parents = [
                     p for p, a in zip(node.parents, args, strict=True) if _needs_grad(a)

@@ -258,6 +258,29 @@ class Graph:
             )
         return self._add(node)
 
+    def log_prob(self, name: str, of: ParentLike) -> NodeRef:
+        """Add a deterministic node ``name = log p(of | PARENTS_of)``, shape ``[n]``.
+
+        Its value is the log-probability the sampler already computed (no second evaluation),
+        differentiable in ``DEPS_of`` — the ``log q`` term of a variational bound, for example.
+        """
+        (of_name,) = self._parent_names(name, (of,))
+        target = self.node(of_name)
+        if target.kind is not NodeKind.STOCHASTIC or not target.likelihood:
+            raise NodeSpecError(
+                f"log_prob node {name!r}: {of_name!r} is not a stochastic node with a likelihood"
+            )
+        target_fn = target.fn
+        assert target_fn is not None
+
+        def fn(value: Any, *parent_values: Any) -> Any:
+            lp = target_fn(*parent_values).log_prob(value)
+            return lp.reshape(lp.shape[0], -1).sum(1)
+
+        node = Node(name, NodeKind.DETERMINISTIC, (of_name, *target.parents), fn)
+        node.extra["log_prob_of"] = of_name
+        return self._add(node)
+
     def cost(self, name: str, fn: Callable[..., Any], *parents: ParentLike) -> NodeRef:
         """Add a cost node ``name = fn(*parents)``: one scalar per sample (``[n]`` or ``[]``)."""
         return self._add(Node(name, NodeKind.COST, self._parent_names(name, parents), fn))
