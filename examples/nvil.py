@@ -257,7 +257,7 @@ def plot(results: list[RunResult], path: str) -> None:
     for r in results:
         t, _, e = zip(*r.curve, strict=True)
         ax.plot(t, e, label=r.name)
-    ax.set_xlabel("training wall time (s), 2 threads")
+    ax.set_xlabel("training wall time (s)")
     ax.set_ylabel("held-out ELBO (nats)")
     ax.set_ylim(bottom=max(-300, min(e for r in results for *_, e in r.curve)))
     ax.legend()

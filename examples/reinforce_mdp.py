@@ -127,9 +127,10 @@ def optimal_return(mdp: tuple[np.ndarray, np.ndarray, np.ndarray]) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--iterations", type=int, default=300)
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=os.path.join(HERE, "out"))
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
     mdp = make_mdp()
     torch.manual_seed(0)
@@ -168,10 +169,14 @@ def main() -> None:
     res["max_abs_z"] = float(z[mask].max())
     res["n_params_checked"] = int(mask.sum())
     res["frac_within_4_se"] = float((z[mask] < 4).float().mean())
+    # Power of the check: a gradient 10% too small is rejected.
+    z_wrong = ((st.mean - 0.9 * ex) / st.stderr.clamp_min(1e-12)).abs()
+    res["max_abs_z_vs_0.9_exact"] = float(z_wrong[mask].max())
     print(
         f"(2) 100 batches x 500 trajectories vs exact DP gradient: max |z| {res['max_abs_z']:.2f}"
         f" over {res['n_params_checked']} parameters,"
-        f" {100 * res['frac_within_4_se']:.1f}% within 4 SE"
+        f" {100 * res['frac_within_4_se']:.1f}% within 4 SE;"
+        f" against 0.9 x exact: max |z| {res['max_abs_z_vs_0.9_exact']:.1f}"
     )
 
     # (3) training, with and without a learned baseline b_t(s_t).
@@ -196,10 +201,11 @@ def main() -> None:
         curves[key] = curve
         print(f"(3) {key}: exact return after {args.iterations} iterations {curve[-1][1]:.3f}")
     res["curves"] = curves
-    res["initial_return"] = float(Jx)
+    res["initial_return"] = float(Jx.detach())
     res["optimal_return"] = optimal_return(mdp)
     print(
-        f"    initial {float(Jx):.3f}, optimal (time-dependent policy) {res['optimal_return']:.3f}"
+        f"    initial {float(Jx.detach()):.3f},"
+        f" optimal (time-dependent policy) {res['optimal_return']:.3f}"
     )
     with open(os.path.join(args.out, "reinforce_mdp.json"), "w") as f:
         json.dump(res, f, indent=1)

@@ -68,7 +68,14 @@ class TrustRegionNVIL(NVILTrainer):
         def objective() -> Tensor:
             return -scg.importance_surrogate(s)  # samples and Q̂ of s, q and costs at current φ
 
-        res = trust_region_step(self.model.inf, objective, kl, g, fvp, self.max_kl, cg_iters=10)
+        res = trust_region_step(
+            self.model.inf,
+            evaluate=lambda: (objective(), kl()),  # (L(φ), mean KL(q_old ‖ q_φ)), no grad
+            grad=g,
+            fvp=fvp,
+            max_divergence=self.max_kl,
+            cg_iters=10,
+        )
         self.stats.append(res.divergence)
         self.opt.step()  # generative model and baselines: Adam, gradients from the old point
         return float(s.costs.detach().mean())
@@ -106,9 +113,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--max-kl", type=float, default=0.05)
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=os.path.join(HERE, "out"))
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
     train_x, test_x = load_digits()
     res = {

@@ -10,8 +10,9 @@ cost is the single-sample negative ELBO ``−log p(x|z) − log p(z) + log q(z|x
 score-function run also gets NVIL's baselines (running average + learned MLP of x).
 
 Measured: the variance of the encoder-weight gradient on one fixed minibatch at the same
-parameters (ratio score-function / pathwise), and held-out ELBO learning curves.
-Run ``python examples/vae.py --seconds 45``; writes ``examples/out/vae.png`` and ``vae.json``.
+parameters (ratio score-function / pathwise), and held-out ELBO learning curves over the same
+number of gradient steps.
+Run ``python examples/vae.py --steps 3000``; writes ``examples/out/vae.png`` and ``vae.json``.
 """
 
 from __future__ import annotations
@@ -101,11 +102,12 @@ def grad_variance(g: scg.Graph, model: VAE, x: Tensor, repeats: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=45.0)
+    ap.add_argument("--steps", type=int, default=3000, help="gradient steps per estimator")
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--out", default=os.path.join(HERE, "out"))
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     train_x, test_x = load_digits()
     os.makedirs(args.out, exist_ok=True)
     res: dict[str, object] = {}
@@ -138,29 +140,27 @@ def main() -> None:
     res["variance"] = var
     res["ratio_score_over_pathwise"] = var["score"] / var["pathwise"]
     res["ratio_score_baseline_over_pathwise"] = var["score+baseline"] / var["pathwise"]
-    # 2. Learning curves from the same initialization, equal training time.
+    # 2. Learning curves from the same initialization, equal number of steps.
     curves = {}
     for kind in ("pathwise", "score", "score+baseline"):
         model, g, params = make(kind)
         opt = torch.optim.Adam(params, lr=1e-3)
         gen = torch.Generator().manual_seed(0)
-        elapsed, steps, next_eval, curve = 0.0, 0, 0.0, []
-        while elapsed < args.seconds:
-            if elapsed >= next_eval:
+        curve, elapsed = [], 0.0
+        for step in range(args.steps + 1):
+            if step % 250 == 0:
                 torch.manual_seed(5)
-                curve.append((elapsed, steps, float(model.elbo(test_x).mean())))
-                next_eval += 5.0
+                curve.append((elapsed, step, float(model.elbo(test_x).mean())))
+            if step == args.steps:
+                break
             t0 = time.perf_counter()
             g.set_value("x", train_x[torch.randint(0, 4000, (100,), generator=gen)])
             opt.zero_grad()
             g.sample().surrogate().backward()
             opt.step()
             elapsed += time.perf_counter() - t0
-            steps += 1
-        torch.manual_seed(5)
-        curve.append((elapsed, steps, float(model.elbo(test_x).mean())))
         curves[kind] = curve
-        print(f"{kind:15s} {steps} steps  held-out ELBO {curve[-1][2]:.2f}", flush=True)
+        print(f"{kind:15s} {args.steps} steps  held-out ELBO {curve[-1][2]:.2f}", flush=True)
     res["curves"] = curves
     with open(os.path.join(args.out, "vae.json"), "w") as f:
         json.dump(res, f, indent=1)
@@ -182,7 +182,7 @@ def plot(res: dict[str, object], path: str) -> None:
     ax.set_xlabel("gradient steps (minibatch 100, Adam 1e-3)")
     ax.set_ylabel("held-out ELBO (nats)")
     ax.set_title("VAE (20 Gaussian latents): score function vs pathwise")
-    ax.set_ylim(bottom=-300)
+    ax.set_ylim(-300, -90)  # the score-function run without baseline diverges below this
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
