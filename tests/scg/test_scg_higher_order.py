@@ -68,3 +68,36 @@ def test_dice_hvp_continuous_within_4_stderr(build) -> None:  # type: ignore[no-
     p = scg.estimator_stats(torch.stack(plain))
     assert abs(d.mean - target) < 4 * d.stderr, (d.mean, target, d.stderr)
     assert abs(p.mean - target) > 10 * p.stderr, (p.mean, target, p.stderr)
+
+
+def test_dice_hvp_mixed_pathwise_and_score_within_4_stderr() -> None:
+    # x = θ + ε (pathwise), y ~ Bern(σ(x)) (score function), f = y·x².
+    # E(θ) = E_ε[σ(θ + ε)(θ + ε)²], by 80-point Gauss-Hermite quadrature (differentiable).
+    import numpy as np
+    from torch.distributions import Bernoulli, Normal
+
+    nodes, w = np.polynomial.hermite_e.hermegauss(80)
+    z = torch.tensor(nodes, dtype=D)
+    wq = torch.tensor(w / np.sqrt(2 * np.pi), dtype=D)
+
+    def exact(t: torch.Tensor) -> torch.Tensor:
+        x = t + z
+        return (wq * torch.sigmoid(x) * x**2).sum()
+
+    th = torch.tensor(0.4, dtype=D, requires_grad=True)
+    g = scg.Graph()
+    t = g.input("theta", th)
+    x = g.stochastic("x", lambda t: Normal(t, 1.0), t, reparam=True)
+    y = g.stochastic("y", lambda x: Bernoulli(logits=x), x)
+    g.cost("f", lambda y, x: y * x**2, y, x)
+    target = torch.autograd.functional.hessian(exact, th.detach())
+    v = torch.tensor(1.0, dtype=D)
+    dice, plain = [], []
+    for b in range(200):
+        s = g.sample(n=200, seed=b)
+        dice.append(hvp(s.surrogate("dice"), th, v))
+        plain.append(hvp(s.replay().surrogate("logprob"), th, v))
+    d = scg.estimator_stats(torch.stack(dice))
+    p = scg.estimator_stats(torch.stack(plain))
+    assert abs(d.mean - target) < 4 * d.stderr, (d.mean, target, d.stderr)
+    assert abs(p.mean - target) > 10 * p.stderr, (p.mean, target, p.stderr)
