@@ -168,7 +168,9 @@ PRESETS: dict[str, dict[str, Any]] = {
             "Reacher-v5",
         )
     },
-    "Swimmer-v5": {**_MUJOCO, "gamma": 0.9999},
+    # Swimmer: long-horizon credit assignment; λ 0.95 stalls at return ≈ 125, λ 0.99 reaches ≈ 355
+    # (BENCHMARKS.md).
+    "Swimmer-v5": {**_MUJOCO, "gamma": 0.9999, "lam": 0.99},
 }
 # Any other Gymnasium id: 64-64 networks (the cart-pole's linear policy is no general default).
 GENERIC_PRESET: dict[str, Any] = {
