@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-import torch
 from torch import Tensor
 
 
@@ -46,8 +44,3 @@ class Batch:
     def flat(self, x: Tensor) -> Tensor:
         """``[T, N, ...] -> [T·N, ...]``."""
         return x.reshape(-1, *x.shape[2:])
-
-
-def stack_steps(rows: list[np.ndarray], dtype: torch.dtype) -> Tensor:
-    """Stack ``T`` arrays ``[N, ...]`` into one ``[T, N, ...]`` tensor."""
-    return torch.as_tensor(np.stack(rows), dtype=dtype)
