@@ -112,17 +112,23 @@ def main() -> None:
     }
 
     # (d) raw vector env vs our sampler (policy inference included), interleaved
-    raw, samp = [], []
+    raw, samp, samp_torch = [], [], []
     c = build(cfg)
+    c_torch = build(cfg)
+    c_torch.sampler.numpy_inference = False  # act through PyTorch, for comparison
     for r in range(args.repeats):
         raw.append(raw_env_rate(args.env, cfg.num_envs, cfg.steps_per_iter, seed=r))
-        t0 = time.perf_counter()
-        c.sampler.collect(c.policy, cfg.steps_per_iter)
-        samp.append(cfg.steps_per_iter / (time.perf_counter() - t0))
+        for comp, out in ((c, samp), (c_torch, samp_torch)):
+            t0 = time.perf_counter()
+            comp.sampler.collect(comp.policy, cfg.steps_per_iter)
+            out.append(cfg.steps_per_iter / (time.perf_counter() - t0))
     res["raw_env_steps_per_s"] = statistics.median(raw)
     res["sampler_steps_per_s"] = statistics.median(samp)
     res["sampling_fraction_of_raw"] = statistics.median(
         s / r for s, r in zip(samp, raw, strict=True)
+    )
+    res["sampling_fraction_of_raw_torch_inference"] = statistics.median(
+        s / r for s, r in zip(samp_torch, raw, strict=True)
     )
 
     # (b) time split over training iterations
