@@ -26,16 +26,28 @@ def main() -> None:
             res = optexp.train(seed=seed, out=f"{d}/run", progress=False)
             total = time.perf_counter() - t0
         hit = next((r for r in res.rows if r["return_mean"] >= args.target), None)
-        rows.append((seed, hit["iteration"] if hit else None, hit["env_steps"] if hit else None,
-                     hit["wall_time"] if hit else None, res.rows[-1]["return_mean"], total))
-        print(f"seed {seed}: reached {args.target:g} at iteration {rows[-1][1]}, "
-              f"{rows[-1][2]} steps, {rows[-1][3] and round(rows[-1][3], 1)} s; "
-              f"final return {rows[-1][4]:.1f}; whole run {total:.1f} s")
+        rows.append(
+            (
+                seed,
+                hit["iteration"] if hit else None,
+                hit["env_steps"] if hit else None,
+                hit["wall_time"] if hit else None,
+                res.rows[-1]["return_mean"],
+                total,
+            )
+        )
+        print(
+            f"seed {seed}: reached {args.target:g} at iteration {rows[-1][1]}, "
+            f"{rows[-1][2]} steps, {rows[-1][3] and round(rows[-1][3], 1)} s; "
+            f"final return {rows[-1][4]:.1f}; whole run {total:.1f} s"
+        )
     hits = [r for r in rows if r[1] is not None]
-    print(f"reached in {len(hits)}/{len(rows)} seeds; median time to {args.target:g}: "
-          f"{statistics.median(r[3] for r in hits):.1f} s, median steps "
-          f"{statistics.median(r[2] for r in hits):.0f}; median whole run "
-          f"{statistics.median(r[5] for r in rows):.1f} s")
+    print(
+        f"reached in {len(hits)}/{len(rows)} seeds; median time to {args.target:g}: "
+        f"{statistics.median(r[3] for r in hits):.1f} s, median steps "
+        f"{statistics.median(r[2] for r in hits):.0f}; median whole run "
+        f"{statistics.median(r[5] for r in rows):.1f} s"
+    )
 
 
 if __name__ == "__main__":
