@@ -101,10 +101,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--sb3", action="store_true", help="also time SB3-contrib TRPO (e)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--num-envs", type=int, default=0, help="override the preset's num_envs")
     ap.add_argument("--big-batch", type=int, default=50_000, help="batch size for (c')")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    cfg = make_config({"env": args.env, "progress": False})
+    extra = {"num_envs": args.num_envs} if args.num_envs else {}
+    cfg = make_config({"env": args.env, "progress": False, **extra})
     res: dict[str, object] = {
         "env": args.env,
         "steps_per_iter": cfg.steps_per_iter,

@@ -21,6 +21,7 @@ class RunningNormalizer:
         self.count = 0.0
         self.clip = clip
         self.eps = eps
+        self._cache: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def mean(self) -> np.ndarray:
@@ -38,10 +39,14 @@ class RunningNormalizer:
         self.sum += x.sum(0)
         self.sumsq += np.einsum("bd,bd->d", x, x)
         self.count += x.shape[0]
+        self._cache = None
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """``[B, D] -> [B, D]`` float32, standardized and clipped to ±clip."""
-        z = (x - self.mean) / np.sqrt(self.var + self.eps)
+        if self._cache is None:
+            self._cache = (self.mean, 1.0 / np.sqrt(self.var + self.eps))
+        mean, inv_std = self._cache
+        z = (x - mean) * inv_std
         return np.clip(z, -self.clip, self.clip, out=z).astype(np.float32)
 
     def state_dict(self) -> dict[str, Any]:
@@ -57,6 +62,7 @@ class RunningNormalizer:
         self.sumsq = np.array(s["sumsq"], dtype=np.float64)
         self.count = float(s["count"])
         self.clip = float(s["clip"])
+        self._cache = None
 
 
 class Identity:
