@@ -49,9 +49,19 @@ def _add_config_flags(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="optexp", description=__doc__)
+    parser = _Parser(
+        prog="optexp",
+        description="TRPO, GAE and stochastic computation graphs (Schulman, Optimizing "
+        "Expectations, 2016).",
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    t = sub.add_parser("train", help="train a policy (default: TRPO + GAE on continuous cart-pole)")
+    t = sub.add_parser(
+        "train",
+        help="train a policy (default: TRPO + GAE on continuous cart-pole)",
+        epilog="Defaults shown are the field defaults (the cart-pole's). --env selects a preset "
+        "that overrides them (optexp.config.PRESETS); a --config file overrides the preset; "
+        "flags override the file.",
+    )
     t.add_argument(
         "--config", default=None, metavar="FILE", help="JSON or TOML file of config keys"
     )
