@@ -1,6 +1,5 @@
 """End to end: the cart-pole learns; same seed, same numbers; resume continues bit for bit."""
 
-import json
 import os
 import signal
 import subprocess
@@ -96,7 +95,7 @@ def test_resume_after_sigkill(tmp_path):
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    done = json.loads(json.dumps(len(read_progress(out / "progress.csv"))))
+    done = len(read_progress(out / "progress.csv"))
     assert done >= 3
     target = done + 2
     resumed = optexp.train(resume=out, iters=target, progress=False)

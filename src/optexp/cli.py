@@ -8,6 +8,7 @@ import sys
 from typing import Any, NoReturn
 
 from optexp.config import FIELD_NAMES, ConfigError, TrainConfig
+from optexp.envs.base import EnvError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -131,14 +132,9 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
         {"train": _train, "evaluate": _evaluate, "plot": _plot}[args.command](args)
-    except ConfigError as e:
+    except (ConfigError, EnvError) as e:
         sys.stderr.write(f"optexp: error: {e}\n")
         sys.exit(2)
-    except ValueError as e:  # EnvError and other input errors raised below the config layer
-        if type(e).__name__ in ("EnvError",):
-            sys.stderr.write(f"optexp: error: {e}\n")
-            sys.exit(2)
-        raise
     except KeyboardInterrupt:
         sys.stderr.write("optexp: interrupted; resume with optexp train --resume <run folder>\n")
         sys.exit(130)

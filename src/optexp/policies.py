@@ -54,9 +54,6 @@ class FactoredCategoricalPolicy(nn.Module):
         return FactoredCategorical(self.logits_net(obs), self.sizes)
 
 
-Policy = GaussianPolicy | CategoricalPolicy | FactoredCategoricalPolicy
-
-
 def make_policy(
     observation_space: gym.Space,
     action_space: gym.Space,

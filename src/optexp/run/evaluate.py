@@ -10,9 +10,8 @@ import torch
 
 from optexp.config import ConfigError, make_config
 from optexp.envs.make import make_env
-from optexp.normalization import Identity, RunningNormalizer
-from optexp.policies import make_policy
 from optexp.run.checkpoint import load_checkpoint
+from optexp.run.trainer import make_actor
 
 
 def evaluate(
@@ -40,19 +39,10 @@ def evaluate(
     state = load_checkpoint(ckpt)["components"]
     seed = cfg.seed + 1_000_003 if seed is None else seed
     probe = make_env(cfg.env, 1, seed=seed)
-    policy = make_policy(
-        probe.single_observation_space,
-        probe.single_action_space,
-        cfg.policy_hidden,
-        cfg.log_std_init,
-    )
+    policy, norm = make_actor(cfg, probe)
     probe.close()
     policy.load_state_dict(state["policy"])
-    dim = int(probe.single_observation_space.shape[0])
-    norm: RunningNormalizer | Identity = (
-        RunningNormalizer(dim, cfg.obs_clip) if cfg.normalize_obs else Identity()
-    )
-    norm.load_state_dict(state["sampler"]["normalizer"])
+    norm.load_state_dict(state["sampler"]["normalizer"])  # frozen: evaluation does not update it
     gen = torch.Generator().manual_seed(seed)
     out: dict[str, dict[str, float]] = {}
     for mode in modes:
@@ -61,9 +51,9 @@ def evaluate(
         round_seed = seed
         while remaining > 0:
             n = min(remaining, 16)
-            env = make_env(cfg.env, n, seed=round_seed)
-            round_seed += n
+            env = make_env(cfg.env, n)
             obs = env.reset(seed=round_seed)
+            round_seed += n
             ret, length = np.zeros(n), np.zeros(n, dtype=np.int64)
             active = np.ones(n, dtype=bool)
             with torch.inference_mode():

@@ -21,8 +21,9 @@ import torch
 from optexp.advantages import gae
 from optexp.algos.trpo import TRPO
 from optexp.config import ConfigError, TrainConfig, make_config
+from optexp.envs.base import VecEnv
 from optexp.envs.make import make_env
-from optexp.normalization import Identity, RunningNormalizer
+from optexp.normalization import Identity, Normalizer, RunningNormalizer
 from optexp.policies import make_policy
 from optexp.run.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from optexp.run.logger import RunLogger, read_progress
@@ -61,18 +62,23 @@ class Components:
         self.fitter.load_state_dict(s["fitter"])
 
 
+def make_actor(cfg: TrainConfig, env: VecEnv) -> tuple[torch.nn.Module, Normalizer]:
+    """The policy network and the observation normalizer the config describes for ``env``."""
+    obs_space = env.single_observation_space
+    policy = make_policy(obs_space, env.single_action_space, cfg.policy_hidden, cfg.log_std_init)
+    dim = int(obs_space.shape[0])
+    normalizer: Normalizer = (
+        RunningNormalizer(dim, clip=cfg.obs_clip) if cfg.normalize_obs else Identity()
+    )
+    return policy, normalizer
+
+
 def build(cfg: TrainConfig) -> Components:
     """Construct environment, networks, sampler and optimizers; all seeded from ``cfg.seed``."""
     torch.manual_seed(cfg.seed)
     env = make_env(cfg.env, cfg.num_envs, seed=cfg.seed)
-    obs_space = env.single_observation_space
-    policy = make_policy(obs_space, env.single_action_space, cfg.policy_hidden, cfg.log_std_init)
-    vf = ValueFunction(int(obs_space.shape[0]), cfg.vf_hidden)
-    normalizer = (
-        RunningNormalizer(int(obs_space.shape[0]), clip=cfg.obs_clip)
-        if cfg.normalize_obs
-        else Identity()
-    )
+    policy, normalizer = make_actor(cfg, env)
+    vf = ValueFunction(int(env.single_observation_space.shape[0]), cfg.vf_hidden)
     sampler = SinglePathSampler(
         env,
         normalizer,

@@ -1,8 +1,9 @@
 """A numpy copy of a tanh-MLP policy for acting during sampling.
 
 For the small networks of policy-gradient work, acting on a handful of observations per vector
-step is dominated by framework overhead: one PyTorch forward pass costs ~100 µs here, the same
-arithmetic in numpy ~15 µs. Stable-Baselines3 spends 39% of a Hopper run in one-observation
+step is dominated by framework overhead rather than arithmetic (on Hopper with 8 environments,
+sampling reaches 0.88 of the raw environment rate with this path and 0.77 acting through
+PyTorch; ``benchmarks/speed.py``). Stable-Baselines3 spends 39% of a Hopper run in one-observation
 policy inference (ANCHORS.md). The sampler therefore copies the weights into numpy once per
 batch (the policy is fixed while a batch is collected) and acts with this; any policy it does
 not recognize falls back to PyTorch.
