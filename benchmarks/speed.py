@@ -23,11 +23,13 @@ import time
 import numpy as np
 import torch
 
-from optexp.algos.trpo import TRPO, surrogate_loss
+from optexp.algos.problem import PolicyGradientProblem, surrogate_loss
+from optexp.algos.steps import TrustRegionRule
 from optexp.config import make_config
 from optexp.envs import make_env
 from optexp.networks import flat_grad
 from optexp.run.trainer import build, iteration
+from optexp.sampling.batch import UpdateBatch
 
 
 def raw_env_rate(env_id: str, num_envs: int, steps: int, seed: int) -> float:
@@ -66,16 +68,17 @@ def update_cost(cfg, batch_obs, batch_act, adv, settings, repeats):
         times = []
         for _ in range(repeats):
             policy.load_state_dict(state)
-            algo = TRPO(
-                policy,
-                cfg.max_kl,
-                kw.get("cg_iters", cfg.cg_iters),
-                cfg.cg_damping,
-                kw["fvp_subsample"],
-                kw["fvp"],
-            )
+            rule = TrustRegionRule(max_kl=cfg.max_kl, cg_iters=kw.get("cg_iters", cfg.cg_iters))
             t0 = time.perf_counter()
-            algo.update(batch_obs, batch_act, adv)
+            problem = PolicyGradientProblem(
+                policy=policy,
+                batch=UpdateBatch(obs=batch_obs, actions=batch_act, scores=adv),
+                fisher=kw["fisher"],
+                damping=cfg.cg_damping,
+                fvp_subsample=kw["fvp_subsample"],
+                generator=torch.Generator().manual_seed(0),
+            )
+            rule.step(problem)
             times.append(time.perf_counter() - t0)
         out[name] = statistics.median(times)
     policy.load_state_dict(state)
@@ -117,12 +120,12 @@ def main() -> None:
     raw, samp, samp_torch = [], [], []
     c = build(cfg)
     c_torch = build(cfg)
-    c_torch.sampler.numpy_inference = False  # act through PyTorch, for comparison
+    c_torch.algo.source.sampler.numpy_inference = False  # act through PyTorch, for comparison
     for r in range(args.repeats):
         raw.append(raw_env_rate(args.env, cfg.num_envs, cfg.steps_per_iter, seed=r))
         for comp, out in ((c, samp), (c_torch, samp_torch)):
             t0 = time.perf_counter()
-            comp.sampler.collect(comp.policy, cfg.steps_per_iter)
+            comp.algo.source.sampler.collect(comp.policy, cfg.steps_per_iter)
             out.append(cfg.steps_per_iter / (time.perf_counter() - t0))
     res["raw_env_steps_per_s"] = statistics.median(raw)
     res["sampler_steps_per_s"] = statistics.median(samp)
@@ -144,14 +147,14 @@ def main() -> None:
     res["optexp_steps_per_s"] = statistics.median(cfg.steps_per_iter / t for t in tot)
 
     # (c) update cost vs one plain gradient on the same batch
-    batch = c.sampler.collect(c.policy, cfg.steps_per_iter)
+    batch = c.algo.source.sampler.collect(c.policy, cfg.steps_per_iter)
     obs, act = batch.flat(batch.obs), batch.flat(batch.actions)
     adv = torch.randn(obs.shape[0], generator=torch.Generator().manual_seed(0))
     settings = {
-        "update_analytic_sub0.1_s": {"fvp": "analytic", "fvp_subsample": 0.1, "cg_iters": 10},
-        "update_hessian_sub0.1_s": {"fvp": "hessian", "fvp_subsample": 0.1, "cg_iters": 10},
-        "update_analytic_sub1.0_s": {"fvp": "analytic", "fvp_subsample": 1.0, "cg_iters": 10},
-        "update_hessian_sub1.0_s": {"fvp": "hessian", "fvp_subsample": 1.0, "cg_iters": 10},
+        "update_analytic_sub0.1_s": {"fisher": "analytic", "fvp_subsample": 0.1, "cg_iters": 10},
+        "update_hessian_sub0.1_s": {"fisher": "hessian", "fvp_subsample": 0.1, "cg_iters": 10},
+        "update_analytic_sub1.0_s": {"fisher": "analytic", "fvp_subsample": 1.0, "cg_iters": 10},
+        "update_hessian_sub1.0_s": {"fisher": "hessian", "fvp_subsample": 1.0, "cg_iters": 10},
     }
     costs = update_cost(cfg, obs, act, adv, settings, args.repeats)
     res.update(costs)

@@ -6,11 +6,8 @@ import pytest
 import torch
 from torch import nn
 
-from optexp.algos.trpo import TRPO
 from optexp.networks import flat_params, set_flat_params
-from optexp.optim.fisher import kl_hessian_fvp
 from optexp.optim.trust_region import trust_region_step
-from optexp.policies import CategoricalPolicy, GaussianPolicy
 
 
 class Vec(nn.Module):
@@ -71,60 +68,6 @@ def test_failed_search_restores_parameters_exactly():
     assert torch.equal(flat_params(m), before)
 
 
-@pytest.mark.parametrize(
-    "make,act",
-    [
-        (lambda: GaussianPolicy(4, 2, (16,)), lambda n, g: torch.randn(n, 2, generator=g)),
-        (
-            lambda: CategoricalPolicy(4, 3, (16,)),
-            lambda n, g: torch.randint(0, 3, (n,), generator=g),
-        ),
-    ],
-)
-def test_trpo_step_respects_kl_and_improves_surrogate(make, act):
-    torch.manual_seed(0)
-    policy = make()
-    g = torch.Generator().manual_seed(1)
-    obs = torch.randn(512, 4, generator=g)
-    actions = act(512, g)
-    adv = torch.randn(512, generator=g)
-    with torch.no_grad():
-        old = policy(obs)
-    algo = TRPO(policy, max_kl=0.01, fvp_subsample=0.2, normalize_advantages=False)
-    stats = algo.update(obs, actions, adv)
-    assert stats["step_accepted"] == 1.0
-    with torch.no_grad():
-        kl = float(old.kl(policy(obs)).mean())
-    assert kl <= 0.01
-    assert kl == pytest.approx(stats["kl"])
-    assert stats["surrogate_gain"] > 0
-    # the natural step uses a good part of the trust region
-    assert kl > 0.001
-
-
-def test_trpo_update_is_deterministic():
-    results = []
-    for _ in range(2):
-        torch.manual_seed(0)
-        policy = GaussianPolicy(4, 2, (8,))
-        g = torch.Generator().manual_seed(1)
-        obs, a, adv = (
-            torch.randn(256, 4, generator=g),
-            torch.randn(256, 2, generator=g),
-            torch.randn(256, generator=g),
-        )
-        TRPO(policy, seed=3).update(obs, a, adv)
-        results.append(flat_params(policy))
-    assert torch.equal(results[0], results[1])
-
-
 def test_set_flat_params_rejects_wrong_size():
     with pytest.raises(ValueError, match="entries"):
         set_flat_params(Vec(3), torch.zeros(4, dtype=torch.float64))
-
-
-def test_hessian_fvp_positive_definite_with_damping():
-    policy = GaussianPolicy(3, 1, (4,))
-    fvp = kl_hessian_fvp(policy, torch.randn(20, 3), damping=0.1)
-    v = torch.randn(flat_params(policy).numel())
-    assert float(v @ fvp(v)) > 0

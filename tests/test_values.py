@@ -5,7 +5,7 @@ import torch
 from torch.func import functional_call, jacrev
 
 from optexp.networks import flat_params
-from optexp.values import ValueFitter, ValueFunction, explained_variance
+from optexp.values import ValueFitter, ValueFunction, explained_variance, gauss_newton_fvp
 
 
 def _data(seed=0, n=200):
@@ -14,42 +14,61 @@ def _data(seed=0, n=200):
     return obs, torch.sin(obs[:, 0]) + 0.5 * obs[:, 1] ** 2
 
 
-def test_trust_region_fit_reduces_loss_and_stays_in_region():
+def _jacobian(vf, obs):
+    params = {k: p.detach() for k, p in vf.named_parameters()}
+    J = jacrev(lambda p: functional_call(vf, p, (obs,)))(params)
+    return torch.cat([J[k].reshape(obs.shape[0], -1) for k in params], 1)
+
+
+def test_gauss_newton_product_is_jtj():
+    """The fitter's own product is (JᵀJ/N + damping·I)/σ² (Eq. 34, damping scaled by 1/σ²),
+    against an explicit Jacobian."""
+    torch.manual_seed(1)
+    vf = ValueFunction(3, (4,)).double()
+    obs, _ = _data(1, 30)
+    obs = obs.double()
+    J = _jacobian(vf, obs)
+    sigma2, damping = 0.7, 0.05
+    fvp, v_old = gauss_newton_fvp(vf, obs, sigma2, damping)
+    torch.testing.assert_close(v_old, vf(obs).detach())
+    GN = (J.T @ J / 30 + damping * torch.eye(J.shape[1], dtype=torch.float64)) / sigma2
+    for seed in range(3):
+        v = torch.randn(J.shape[1], generator=torch.Generator().manual_seed(seed)).double()
+        torch.testing.assert_close(fvp(v), GN @ v)
+
+
+@pytest.mark.parametrize("scale", [1.0, 50.0, 1000.0])
+def test_trust_region_fit_uses_most_of_epsilon_at_any_return_scale(scale):
+    """One solve from φ_old: D(φ_old, φ_new) of Eq. (33), measured here from the predictions,
+    is ≤ ε and uses most of it whether returns are O(1) or O(1000)."""
+    torch.manual_seed(0)
+    vf = ValueFunction(3, (16,))
+    obs, y = _data()
+    y = scale * y
+    with torch.no_grad():
+        v0 = vf(obs)
+    sigma2 = float((v0 - y).pow(2).mean())
+    eps = 0.05
+    stats = ValueFitter(vf, "trust_region", max_kl=eps, cg_iters=10).fit(obs, y)
+    with torch.no_grad():
+        d = float((vf(obs) - v0).pow(2).mean() / (2 * sigma2))  # Eq. (33), from scratch
+    assert stats.vf_loss_after < stats.vf_loss_before
+    assert d == pytest.approx(stats.vf_divergence, rel=1e-3)
+    assert 0.6 * eps <= d <= eps * (1 + 1e-6)
+
+
+def test_trust_region_fit_is_one_solve_from_phi_old():
+    """vf_iters does not multiply the trust region: the divergence from φ_old stays ≤ ε."""
     torch.manual_seed(0)
     vf = ValueFunction(3, (16,))
     obs, y = _data()
     with torch.no_grad():
         v0 = vf(obs)
     sigma2 = float((v0 - y).pow(2).mean())
-    fitter = ValueFitter(vf, "trust_region", max_kl=0.05, iters=1)
-    stats = fitter.fit(obs, y)
-    assert stats["vf_loss_after"] < stats["vf_loss_before"]
+    ValueFitter(vf, "trust_region", max_kl=0.05, iters=5).fit(obs, y)
     with torch.no_grad():
-        kl = float((vf(obs) - v0).pow(2).mean() / (2 * sigma2))  # Eq. (33)'s constraint
-    assert 0 < kl <= 0.05 + 1e-9
-
-
-def test_gauss_newton_product_is_jtj():
-    """The divergence's Hessian at φ_old equals (1/(Nσ²)) Σ j_n j_nᵀ (Eq. 34)."""
-    torch.manual_seed(1)
-    vf = ValueFunction(3, (4,)).double()
-    obs, y = _data(1, 30)
-    obs, y = obs.double(), y.double()
-    params = {k: p.detach() for k, p in vf.named_parameters()}
-    J = jacrev(lambda p: functional_call(vf, p, (obs,)))(params)
-    J = torch.cat([J[k].reshape(30, -1) for k in params], 1)
-    sigma2 = 0.7
-    GN = J.T @ J / (30 * sigma2)
-    from optexp.networks import flat_grad
-
-    plist = list(vf.parameters())
-    with torch.no_grad():
-        v_old = vf(obs)
-    kl = (vf(obs) - v_old).pow(2).mean() / (2 * sigma2)
-    kg = flat_grad(kl, plist, create_graph=True)
-    v = torch.randn(J.shape[1], dtype=torch.float64)
-    Hv = flat_grad(kg @ v, plist)
-    torch.testing.assert_close(Hv, GN @ v)
+        d = float((vf(obs) - v0).pow(2).mean() / (2 * sigma2))
+    assert d <= 0.05 * (1 + 1e-6)
 
 
 def test_adam_fit_learns():

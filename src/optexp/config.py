@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -32,7 +33,11 @@ class TrainConfig:
     env: str = _doc(
         "environment id: ContinuousCartPole-v0 or any Gymnasium id", default=DEFAULT_ENV
     )
-    algo: str = _doc("policy optimizer", default="trpo")
+    algo: str = _doc("policy optimizer: trpo, npg, vpg, cem or cma", default="trpo")
+    sampling: str = _doc(
+        "trpo/npg/vpg sampling: single_path (sec. 3.5.1) or vine (sec. 3.5.2)",
+        default="single_path",
+    )
     iters: int = _doc("policy iterations", default=50)
     steps_per_iter: int = _doc("environment steps per iteration (batch size N)", default=20000)
     num_envs: int = _doc("parallel environments in the vector env", default=20)
@@ -44,16 +49,53 @@ class TrainConfig:
     cg_iters: int = _doc("conjugate gradient iterations", default=10)
     cg_damping: float = _doc("damping added to the Fisher matrix", default=0.1)
     fvp_subsample: float = _doc("fraction of the batch for Fisher-vector products", default=0.1)
-    fvp: str = _doc("Fisher-vector product: analytic (Eq. 21) or hessian", default="analytic")
+    fisher: str = _doc(
+        "Fisher-vector product: analytic (JᵀMJ, Eq. 21), hessian (of the KL) or empirical "
+        "(covariance of score gradients, sec. 3.6)",
+        default="analytic",
+    )
+    kl: str = _doc(
+        "trust-region divergence: mean (Eq. 14) or max over states (Eq. 13)", default="mean"
+    )
     backtrack_ratio: float = _doc("line-search shrink factor", default=0.8)
     max_backtracks: int = _doc("line-search tries", default=10)
-    normalize_advantages: bool = _doc("standardize advantages per batch", default=True)
+    normalize_advantages: bool = _doc(
+        "standardize advantages per batch (a deviation from Eq. 35: centering changes the "
+        "direction)",
+        default=True,
+    )
+    npg_step_size: float = _doc(
+        "npg: the fixed step size 1/λ of θ + (1/λ) A⁻¹g (sec. 3.7)", default=0.1
+    )
+    pg_optimizer: str = _doc("vpg: adam or sgd (Algorithm 2)", default="adam")
+    pg_lr: float = _doc("vpg: policy step size", default=0.01)
+    pg_steps: int = _doc("vpg: gradient steps per batch", default=1)
+    vine_rollout_len: int = _doc("vine: branch rollout length H (Table 2)", default=50)
+    vine_actions_per_state: int = _doc("vine: actions K per rollout-set state (Table 2)", default=4)
+    vine_q_values: int = _doc("vine: Q-values per batch = states × K (Table 2)", default=500)
+    vine_trunk_len: int = _doc("vine: trunk steps per environment per iteration", default=1000)
+    vine_branch_envs: int = _doc("vine: parallel branch environments", default=32)
+    vine_enumerate_max: int = _doc(
+        "vine: discrete spaces up to this size use every action (exact sum)", default=16
+    )
+    vine_crn: bool = _doc("vine: common random numbers across a state's branches", default=True)
+    population: int = _doc("cem/cma: candidates per iteration, one episode each", default=50)
+    elite_frac: float = _doc("cem: elite fraction p (Algorithm 1)", default=0.2)
+    dfo_init_std: float = _doc("cem/cma: initial search standard deviation", default=1.0)
+    cem_extra_var: float = _doc("cem: initial extra variance Z_0 [SL06]", default=1.0)
+    cem_extra_decay_iters: int = _doc(
+        "cem: iterations over which the extra variance falls to 0 [SL06]", default=50
+    )
     policy_hidden: tuple[int, ...] = _doc("policy hidden sizes; empty = linear", default=())
     log_std_init: float = _doc("initial log std of the Gaussian policy", default=0.0)
     vf_hidden: tuple[int, ...] = _doc("value-function hidden sizes", default=(20,))
     vf_fit: str = _doc("value fitting: trust_region (Eq. 33-34) or adam", default="trust_region")
     vf_max_kl: float = _doc("value trust region ε (Eq. 33)", default=0.1)
-    vf_iters: int = _doc("value trust-region steps, or Adam epochs", default=5)
+    vf_iters: int = _doc("Adam epochs for value fitting (trust_region: one solve)", default=5)
+    vf_cg_iters: int = _doc("value trust region: conjugate gradient iterations", default=10)
+    vf_damping: float = _doc(
+        "value trust region: CG damping relative to the curvature scale 1/σ²", default=1e-3
+    )
     vf_lr: float = _doc("Adam step size for value fitting", default=1e-3)
     vf_batch_size: int = _doc("Adam minibatch size for value fitting", default=64)
     normalize_obs: bool = _doc("running observation normalization", default=True)
@@ -79,6 +121,11 @@ class TrainConfig:
             raise ConfigError(
                 f"unknown algorithm {self.algo!r}: use one of {', '.join(ALGORITHMS)}"
             )
+        for name, allowed in CHOICES.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(
+                    f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
+                )
         for name in (
             "iters",
             "steps_per_iter",
@@ -87,7 +134,16 @@ class TrainConfig:
             "max_backtracks",
             "vf_iters",
             "vf_batch_size",
+            "vf_cg_iters",
             "checkpoint_every",
+            "pg_steps",
+            "vine_rollout_len",
+            "vine_actions_per_state",
+            "vine_q_values",
+            "vine_trunk_len",
+            "vine_branch_envs",
+            "population",
+            "cem_extra_decay_iters",
         ):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
@@ -96,20 +152,34 @@ class TrainConfig:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ConfigError(f"{name} must be in [0, 1], got {v!r}")
-        for name in ("max_kl", "vf_max_kl", "vf_lr", "obs_clip"):
+        for name in (
+            "max_kl",
+            "vf_max_kl",
+            "vf_lr",
+            "obs_clip",
+            "npg_step_size",
+            "pg_lr",
+            "dfo_init_std",
+        ):
             v = getattr(self, name)
-            if not v > 0:
-                raise ConfigError(f"{name} must be > 0, got {v!r}")
+            if not (v > 0 and math.isfinite(v)):
+                raise ConfigError(f"{name} must be > 0 and finite, got {v!r}")
+        for name in ("cem_extra_var", "vf_damping"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ConfigError(f"{name} must be >= 0 and finite, got {v!r}")
+        if not 0.0 < self.elite_frac <= 1.0:
+            raise ConfigError(f"elite_frac must be in (0, 1], got {self.elite_frac!r}")
+        if self.vine_actions_per_state < 2:
+            raise ConfigError(
+                f"vine_actions_per_state must be >= 2, got {self.vine_actions_per_state!r}"
+            )
         if self.cg_damping < 0:
             raise ConfigError(f"cg_damping must be >= 0, got {self.cg_damping!r}")
         if not 0.0 < self.fvp_subsample <= 1.0:
             raise ConfigError(f"fvp_subsample must be in (0, 1], got {self.fvp_subsample!r}")
         if not 0.0 < self.backtrack_ratio < 1.0:
             raise ConfigError(f"backtrack_ratio must be in (0, 1), got {self.backtrack_ratio!r}")
-        if self.fvp not in ("analytic", "hessian"):
-            raise ConfigError(f"fvp must be analytic or hessian, got {self.fvp!r}")
-        if self.vf_fit not in ("trust_region", "adam"):
-            raise ConfigError(f"vf_fit must be trust_region or adam, got {self.vf_fit!r}")
         if any((not isinstance(h, int)) or h < 1 for h in (*self.policy_hidden, *self.vf_hidden)):
             raise ConfigError("hidden sizes must be positive integers")
         if self.torch_threads < 0:
@@ -121,6 +191,16 @@ class TrainConfig:
 
 
 FIELD_NAMES = tuple(f.name for f in fields(TrainConfig))
+# the fields with a fixed set of values (the CLI shows them as choices)
+CHOICES: dict[str, tuple[str, ...]] = {
+    "sampling": ("single_path", "vine"),
+    "fisher": ("analytic", "hessian", "empirical"),
+    "kl": ("mean", "max"),
+    "vf_fit": ("trust_region", "adam"),
+    "pg_optimizer": ("adam", "sgd"),
+}
+# keys that older run folders may hold, and the field that replaced them
+RENAMED = {"fvp": "fisher"}
 
 # Per-environment presets (applied under the config file and flags).
 # Cart-pole: the thesis's linear policy and 20-unit value network (sec. 4.6.2).
@@ -235,12 +315,20 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def _renamed(values: dict[str, Any]) -> dict[str, Any]:
+    for old, new in RENAMED.items():
+        if old in values and new not in values:
+            values[new] = values.pop(old)
+        values.pop(old, None)
+    return values
+
+
 def make_config(
     overrides: dict[str, Any] | None = None, config_file: str | Path | None = None
 ) -> TrainConfig:
     """Build and validate a config: defaults < env preset < ``config_file`` < ``overrides``."""
-    overrides = dict(overrides or {})
-    file_values = load_config_file(config_file) if config_file else {}
+    overrides = _renamed(dict(overrides or {}))
+    file_values = _renamed(load_config_file(config_file) if config_file else {})
     for source in (file_values, overrides):
         unknown = [k for k in source if k not in FIELD_NAMES]
         if unknown:

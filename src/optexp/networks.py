@@ -29,16 +29,25 @@ def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], out_gain: float = 1.0)
     return nn.Sequential(*layers)
 
 
-def flat_params(module: nn.Module) -> torch.Tensor:
-    """All parameters of ``module`` as one flat vector ``[P]`` (a copy)."""
-    return torch.cat([p.detach().reshape(-1) for p in module.parameters()])
+def trainable(module: nn.Module) -> list[torch.Tensor]:
+    """The parameters an optimizer moves: those with ``requires_grad`` (frozen ones stay put)."""
+    return [p for p in module.parameters() if p.requires_grad]
 
 
-def set_flat_params(module: nn.Module, flat: torch.Tensor) -> None:
-    """Write a flat vector ``[P]`` back into ``module``'s parameters, in place."""
+def flat_params(module: nn.Module, params: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
+    """The trainable parameters of ``module`` (or ``params``) as one flat vector ``[P]``."""
+    ps = trainable(module) if params is None else list(params)
+    return torch.cat([p.detach().reshape(-1) for p in ps])
+
+
+def set_flat_params(
+    module: nn.Module, flat: torch.Tensor, params: Sequence[torch.Tensor] | None = None
+) -> None:
+    """Write a flat vector ``[P]`` into ``module``'s trainable parameters (or ``params``)."""
+    ps = trainable(module) if params is None else list(params)
     i = 0
     with torch.no_grad():
-        for p in module.parameters():
+        for p in ps:
             n = p.numel()
             p.copy_(flat[i : i + n].view_as(p))
             i += n

@@ -8,14 +8,15 @@ import numpy as np
 
 
 class RunningNormalizer:
-    """Normalizes ``x [B, D]`` by the running mean and variance of every row seen so far.
+    """Normalizes ``x [B, *shape]`` by the running mean and variance (per entry) of every row
+    seen so far.
 
     Every strong published TRPO result uses this (ANCHORS.md); it is part of the policy, so it is
     saved in checkpoints and applied at evaluation. Statistics are kept as float64 sums (two
     reductions per update, cheap enough to run on every vector step).
     """
 
-    def __init__(self, dim: int, clip: float = 10.0, eps: float = 1e-8) -> None:
+    def __init__(self, dim: int | tuple[int, ...], clip: float = 10.0, eps: float = 1e-8) -> None:
         self.sum = np.zeros(dim)
         self.sumsq = np.zeros(dim)
         self.count = 0.0
@@ -37,7 +38,7 @@ class RunningNormalizer:
     def update(self, x: np.ndarray) -> None:
         """Fold a batch ``[B, D]`` into the running statistics."""
         self.sum += x.sum(0)
-        self.sumsq += np.einsum("bd,bd->d", x, x)
+        self.sumsq += np.einsum("bd,bd->d", x, x) if x.ndim == 2 else (x * x).sum(0)
         self.count += x.shape[0]
         self._cache = None
 

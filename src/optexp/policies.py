@@ -27,8 +27,8 @@ class GaussianPolicy(nn.Module):
         self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std)))
 
     def forward(self, obs: Tensor) -> DiagGaussian:
-        """``obs [B, obs_dim]`` -> a distribution with mean ``[B, act_dim]``."""
-        return DiagGaussian(self.mean_net(obs), self.log_std)
+        """``obs [B, *obs_shape]`` -> a distribution with mean ``[B, act_dim]``."""
+        return DiagGaussian(self.mean_net(obs.reshape(obs.shape[0], -1)), self.log_std)
 
 
 class CategoricalPolicy(nn.Module):
@@ -39,7 +39,7 @@ class CategoricalPolicy(nn.Module):
         self.logits_net = mlp(obs_dim, n, hidden, out_gain=0.01)
 
     def forward(self, obs: Tensor) -> Categorical:
-        return Categorical(self.logits_net(obs))
+        return Categorical(self.logits_net(obs.reshape(obs.shape[0], -1)))
 
 
 class FactoredCategoricalPolicy(nn.Module):
@@ -51,7 +51,7 @@ class FactoredCategoricalPolicy(nn.Module):
         self.logits_net = mlp(obs_dim, sum(self.sizes), hidden, out_gain=0.01)
 
     def forward(self, obs: Tensor) -> FactoredCategorical:
-        return FactoredCategorical(self.logits_net(obs), self.sizes)
+        return FactoredCategorical(self.logits_net(obs.reshape(obs.shape[0], -1)), self.sizes)
 
 
 def make_policy(
@@ -61,9 +61,12 @@ def make_policy(
     log_std: float = 0.0,
 ) -> nn.Module:
     """Pick the policy class that matches a Gymnasium action space."""
-    if not isinstance(observation_space, gym.spaces.Box) or len(observation_space.shape) != 1:
-        raise ValueError(f"observation space {observation_space} is not supported: need a flat Box")
-    obs_dim = int(observation_space.shape[0])
+    if not isinstance(observation_space, gym.spaces.Box) or not observation_space.shape:
+        raise ValueError(
+            f"observation space {observation_space} is not supported: use a Box (of any shape; "
+            "the MLP flattens it)"
+        )
+    obs_dim = int(np.prod(observation_space.shape))
     if isinstance(action_space, gym.spaces.Box):
         return GaussianPolicy(obs_dim, int(np.prod(action_space.shape)), hidden, log_std)
     if isinstance(action_space, gym.spaces.Discrete):

@@ -6,31 +6,77 @@ Two fitting methods on the regression problem of Eq. (32):
   the Gaussians N(V_φold(s), σ²) and N(V_φ(s), σ²) staying below ε, where σ² is the old mean
   squared error. The constraint's Hessian at φ_old is the Gauss-Newton matrix JᵀJ/(Nσ²)
   (j_n = ∇_φ V_φ(s_n)); the step is the CG solution rescaled to the boundary and line-searched,
-  by the same :func:`trust_region_step` as the policy.
+  by the same :func:`trust_region_step` as the policy. As in the thesis, this is *one*
+  constrained solve from φ_old with σ² measured at φ_old, so the divergence from φ_old is at
+  most ε. The CG damping is relative to the curvature's scale 1/σ² (``damping / σ²``), so the
+  fraction of ε a step uses does not depend on the scale of the returns.
 * ``adam`` — plain minibatch regression with Adam.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from optexp.networks import flat_grad, mlp
+from optexp.networks import flat_grad, mlp, trainable
 from optexp.optim.trust_region import trust_region_step
 
 
 class ValueFunction(nn.Module):
-    """V_φ: ``[B, obs_dim] -> [B]``, a tanh MLP with a linear scalar output."""
+    """V_φ: ``[B, *obs_shape] -> [B]``, a tanh MLP with a linear scalar output (observations
+    of more than one dimension are flattened)."""
 
     def __init__(self, obs_dim: int, hidden: Sequence[int] = (64, 64)) -> None:
         super().__init__()
         self.net = mlp(obs_dim, 1, hidden, out_gain=1.0)
 
     def forward(self, obs: Tensor) -> Tensor:
-        return self.net(obs).squeeze(-1)
+        return self.net(obs.reshape(obs.shape[0], -1)).squeeze(-1)
+
+
+@dataclass(frozen=True)
+class ValueFitStats:
+    """One value fit.
+
+    Attributes:
+        vf_explained_variance: of the V *before* the fit (the V the policy step used).
+        vf_loss_before, vf_loss_after: mean squared error to the targets.
+        vf_divergence: the trust region's D(φ_old, φ_new) of Eq. (33) (NaN for Adam).
+    """
+
+    vf_explained_variance: float
+    vf_loss_before: float
+    vf_loss_after: float
+    vf_divergence: float = float("nan")
+
+
+def gauss_newton_fvp(
+    vf: nn.Module, obs: Tensor, sigma2: float, damping: float
+) -> tuple[Callable[[Tensor], Tensor], Tensor]:
+    """The Hessian at φ_old of Eq. (33)'s divergence, ``v -> JᵀJ v / (Nσ²) + (damping/σ²) v``
+    (Eq. 34's Gauss-Newton matrix; j_n = ∇_φ V_φ(s_n)), and V_φold(obs) ``[N]``.
+
+    The damping is scaled by 1/σ² like the matrix itself, so the damped system is
+    (JᵀJ/N + damping·I)/σ²: its solution and the fraction of ε a step uses are independent of
+    the return scale.
+    """
+    params = trainable(vf)
+    with torch.no_grad():
+        v_old = vf(obs)
+    v = vf(obs)
+    divergence = (v - v_old).pow(2).mean() / (2.0 * sigma2)  # Eq. (33)
+    kl_grad = flat_grad(divergence, params, create_graph=True)
+    lam = damping / sigma2
+
+    def fvp(x: Tensor) -> Tensor:
+        # the Hessian of the divergence at φ_old, where the residual V_φ − V_old is zero
+        return flat_grad(kl_grad @ x, params, retain_graph=True) + lam * x
+
+    return fvp, v_old
 
 
 def explained_variance(pred: Tensor, target: Tensor) -> float:
@@ -44,11 +90,12 @@ class ValueFitter:
 
     Args:
         vf: the value function.
-        method: ``trust_region`` (Eq. 33-34) or ``adam``.
+        method: ``trust_region`` (Eq. 33-34: one constrained solve from φ_old) or ``adam``.
         max_kl: ε of Eq. (33) for ``trust_region``.
-        iters: trust-region steps, or Adam epochs over the batch.
+        iters: Adam epochs over the batch (``trust_region`` takes one solve, as the thesis).
         lr, batch_size: Adam's step size and minibatch size.
-        cg_iters, damping: conjugate gradient for Eq. (34).
+        cg_iters: conjugate-gradient iterations for Eq. (34).
+        damping: CG damping relative to the curvature scale 1/σ² (scale-free).
         seed: seeds the minibatch order.
     """
 
@@ -76,8 +123,8 @@ class ValueFitter:
         self.optimizer = torch.optim.Adam(vf.parameters(), lr=lr) if method == "adam" else None
         self.generator = torch.Generator().manual_seed(seed)
 
-    def fit(self, obs: Tensor, targets: Tensor) -> dict[str, float]:
-        """Fit V to ``targets [B]`` on ``obs [B, obs_dim]``; returns fit statistics.
+    def fit(self, obs: Tensor, targets: Tensor) -> ValueFitStats:
+        """Fit V to ``targets [B]`` on ``obs [B, ...]``.
 
         ``vf_explained_variance`` is measured *before* the fit, i.e. for the V that the policy
         step used (the honest out-of-sample figure).
@@ -85,17 +132,19 @@ class ValueFitter:
         with torch.no_grad():
             pred_before = self.vf(obs)
         ev = explained_variance(pred_before, targets)
+        divergence = float("nan")
         if self.method == "adam":
             self._fit_adam(obs, targets)
         else:
-            self._fit_trust_region(obs, targets)
+            divergence = self._trust_region_step(obs, targets)
         with torch.no_grad():
             loss_after = float((self.vf(obs) - targets).pow(2).mean())
-        return {
-            "vf_explained_variance": ev,
-            "vf_loss_before": float((pred_before - targets).pow(2).mean()),
-            "vf_loss_after": loss_after,
-        }
+        return ValueFitStats(
+            vf_explained_variance=ev,
+            vf_loss_before=float((pred_before - targets).pow(2).mean()),
+            vf_loss_after=loss_after,
+            vf_divergence=divergence,
+        )
 
     def _fit_adam(self, obs: Tensor, targets: Tensor) -> None:
         assert self.optimizer is not None
@@ -109,16 +158,12 @@ class ValueFitter:
                 loss.backward()
                 self.optimizer.step()
 
-    def _fit_trust_region(self, obs: Tensor, targets: Tensor) -> None:
-        for _ in range(self.iters):
-            self._trust_region_step(obs, targets)
-
-    def _trust_region_step(self, obs: Tensor, targets: Tensor) -> None:
-        """One solve of Eq. (34) from the current φ, rescaled to ε and line-searched."""
-        params = list(self.vf.parameters())
+    def _trust_region_step(self, obs: Tensor, targets: Tensor) -> float:
+        """One solve of Eq. (34) from φ_old, rescaled to ε and line-searched; returns D."""
+        params = trainable(self.vf)
         with torch.no_grad():
-            v_old = self.vf(obs)
-        sigma2 = float((v_old - targets).pow(2).mean()) + 1e-8  # σ² of Eq. (33)
+            sigma2 = float((self.vf(obs) - targets).pow(2).mean()) + 1e-8  # σ² of Eq. (33)
+        fvp, v_old = gauss_newton_fvp(self.vf, obs, sigma2, self.damping)
 
         def evaluate() -> tuple[Tensor, Tensor]:
             v = self.vf(obs)
@@ -126,16 +171,9 @@ class ValueFitter:
             # N(V_old, σ²) and N(V_φ, σ²)
             return -(v - targets).pow(2).mean(), (v - v_old).pow(2).mean() / (2.0 * sigma2)
 
-        objective, divergence = evaluate()
-        g = flat_grad(objective, params, retain_graph=True)
-        kl_grad = flat_grad(divergence, params, create_graph=True)
-
-        def fvp(v: Tensor) -> Tensor:
-            # Gauss-Newton product H v = JᵀJ v / (Nσ²) (Eq. 34): the Hessian of the
-            # divergence at φ_old, where the residual V_φ − V_old is zero.
-            return flat_grad(kl_grad @ v, params, retain_graph=True) + self.damping * v
-
-        trust_region_step(self.vf, evaluate, g, fvp, self.max_kl, cg_iters=self.cg_iters)
+        g = flat_grad(evaluate()[0], params)
+        res = trust_region_step(self.vf, evaluate, g, fvp, self.max_kl, cg_iters=self.cg_iters)
+        return res.divergence
 
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -1,7 +1,32 @@
-"""Policy optimization algorithms: each exposes ``update(obs, actions, advantages) -> stats``."""
+"""Policy optimization algorithms on one layer, selected by ``--algo`` from :data:`REGISTRY`.
 
-from optexp.algos.trpo import TRPO, surrogate_loss
+Each algorithm is a short file over the shared core (:mod:`optexp.algos.problem`,
+:mod:`optexp.algos.steps`, the samplers): ``trpo`` (single path or vine, mean or max KL, any
+Fisher product), ``npg``, ``vpg``, ``cem``, ``cma``.
+"""
 
-ALGORITHMS = ("trpo",)
+from optexp.algos.base import REGISTRY, Algorithm, IterationStats, get_algorithm, register
+from optexp.algos.cem import CrossEntropyMethod
+from optexp.algos.cma_es import CMAES
+from optexp.algos.npg import NaturalPolicyGradient
+from optexp.algos.problem import PolicyGradientProblem, surrogate_loss
+from optexp.algos.trpo import TRPO
+from optexp.algos.vpg import VanillaPolicyGradient
 
-__all__ = ["ALGORITHMS", "TRPO", "surrogate_loss"]
+ALGORITHMS = tuple(REGISTRY)
+
+__all__ = [
+    "ALGORITHMS",
+    "CMAES",
+    "REGISTRY",
+    "TRPO",
+    "Algorithm",
+    "CrossEntropyMethod",
+    "IterationStats",
+    "NaturalPolicyGradient",
+    "PolicyGradientProblem",
+    "VanillaPolicyGradient",
+    "get_algorithm",
+    "register",
+    "surrogate_loss",
+]

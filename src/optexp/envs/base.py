@@ -56,3 +56,30 @@ class VecEnv(Protocol):
     def set_state(self, state: dict[str, Any]) -> None: ...
 
     def close(self) -> None: ...
+
+
+class RestorableVecEnv(VecEnv, Protocol):
+    """A :class:`VecEnv` whose sub-environments can be saved and restored one at a time (vine
+    sampling, sec. 3.5.2: branch rollouts start from states of the trunk)."""
+
+    def get_env_state(self, i: int) -> dict[str, Any]:
+        """Everything that determines sub-environment ``i``'s future given the actions:
+        simulator state, its RNG and its time-limit counter."""
+        ...
+
+    def set_env_state(self, i: int, state: dict[str, Any]) -> None:
+        """Put sub-environment ``i`` into a state from :meth:`get_env_state` (of any copy of
+        the same environment)."""
+        ...
+
+
+def check_restorable(env: VecEnv, env_id: str) -> RestorableVecEnv:
+    """``env`` if it can save and restore sub-environment states, else :class:`EnvError`."""
+    ok = getattr(env, "supports_state_restore", None)
+    if not (callable(ok) and ok()):
+        raise EnvError(
+            f"environment {env_id!r} cannot save and restore its state, which vine sampling "
+            "needs (supported: ContinuousCartPole-v0, every MuJoCo task, classic-control tasks "
+            "with a state vector); use --sampling single_path"
+        )
+    return env  # type: ignore[return-value]

@@ -107,5 +107,17 @@ class ContinuousCartPole:
         self.rng = np.random.default_rng()
         self.rng.bit_generator.state = state["rng"]
 
+    def supports_state_restore(self) -> bool:
+        return True
+
+    def get_env_state(self, i: int) -> dict[str, Any]:
+        """Sub-environment ``i``'s physics and step counter (the dynamics are deterministic;
+        the shared RNG only draws reset states)."""
+        return {"state": self.state[i].copy(), "elapsed": int(self.elapsed[i])}
+
+    def set_env_state(self, i: int, state: dict[str, Any]) -> None:
+        self.state[i] = np.asarray(state["state"], dtype=np.float64)
+        self.elapsed[i] = int(state["elapsed"])
+
     def close(self) -> None:
         pass

@@ -58,6 +58,16 @@ class GymVecEnv:
         for e, s in zip(self.env.envs, state["envs"], strict=True):
             _set_env_state(e, s)
 
+    def supports_state_restore(self) -> bool:
+        u = self.env.envs[0].unwrapped
+        return (hasattr(u, "model") and hasattr(u, "data")) or hasattr(u, "state")
+
+    def get_env_state(self, i: int) -> dict[str, Any]:
+        return _env_state(self.env.envs[i])
+
+    def set_env_state(self, i: int, state: dict[str, Any]) -> None:
+        _set_env_state(self.env.envs[i], state)
+
     def close(self) -> None:
         self.env.close()
 

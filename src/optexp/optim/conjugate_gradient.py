@@ -11,12 +11,17 @@ from torch import Tensor
 
 @dataclass(frozen=True)
 class CGResult:
-    """Solution ``x [P]``, its quadratic form ``xᵀAx`` and the final residual norm ‖b − Ax‖²."""
+    """Solution ``x [P]``, its quadratic form ``xᵀAx`` and the final residual norm ‖b − Ax‖².
+
+    ``nonpositive_curvature`` is True when a direction with pᵀAp ≤ 0 stopped the iteration (the
+    matrix is not positive definite there); ``x`` is then the last iterate before it.
+    """
 
     x: Tensor
     xAx: float
     residual: float
     iterations: int
+    nonpositive_curvature: bool = False
 
 
 def conjugate_gradient(
@@ -31,7 +36,9 @@ def conjugate_gradient(
         Avp: the matrix-vector product ``v [P] -> A v [P]``.
         b: right-hand side ``[P]``.
         iters: maximum number of iterations ``k`` (the thesis uses 10).
-        residual_tol: stop when ‖r‖² falls below this.
+        residual_tol: stop when ‖r‖² < residual_tol · ‖b‖² (relative, so the stopping rule
+            does not depend on the scale of the gradient: small advantages without
+            normalization must not stop CG before its first iteration).
 
     Returns:
         A :class:`CGResult`; ``xAx`` comes for free from the iterates, so the step length
@@ -43,19 +50,20 @@ def conjugate_gradient(
     r = b.clone()
     p = b.clone()
     rr = float(r @ r)
+    tol = residual_tol * rr
     # xᵀAx = xᵀb − xᵀr for the current iterate (since r = b − Ax).
     it = 0
+    bad = False
     for it in range(1, iters + 1):
-        if rr < residual_tol:
+        if rr <= tol:
             it -= 1
             break
         Ap = Avp(p).detach()
         pAp = float(p @ Ap)
-        if pAp <= 0.0:
-            raise FloatingPointError(
-                f"conjugate gradient met pᵀAp = {pAp:.3g} <= 0: the matrix is not positive "
-                "definite (add damping or check the Fisher-vector product)"
-            )
+        if not pAp > 0.0:  # also catches NaN
+            bad = True
+            it -= 1
+            break
         alpha = rr / pAp
         x = x + alpha * p
         r = r - alpha * Ap
@@ -63,4 +71,4 @@ def conjugate_gradient(
         p = r + (rr_new / rr) * p
         rr = rr_new
     xAx = float(x @ b - x @ r)
-    return CGResult(x=x, xAx=xAx, residual=rr, iterations=it)
+    return CGResult(x=x, xAx=xAx, residual=rr, iterations=it, nonpositive_curvature=bad)

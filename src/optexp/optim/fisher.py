@@ -1,12 +1,18 @@
 """Fisher-vector products v -> A v for the mean KL of a policy (sec. 3.12.1).
 
-Two constructions, both returning ``A v + damping · v`` for a flat vector ``v [P]``:
+Three constructions, each returning ``A v + damping · v`` for a flat vector ``v [P]``:
 
 * :func:`analytic_fvp` — Eq. (21): A = Jᵀ M J with J = ∂μ/∂θ. J v by tangent propagation
   (computed with the double-vjp identity, which was 2× faster here than ``torch.func.jvp``
   for policy-sized networks), M analytic in μ-space, Jᵀ by backpropagation.
 * :func:`kl_hessian_fvp` — the Hessian of the mean KL by double backprop ([WN99] ch. 8): slightly
   more work, since it does not drop Eq. (21)'s second term (zero at θ = θ_old anyway).
+* :func:`empirical_fvp` — the empirical FIM of sec. 3.6, (1/N) Σ ∇log π(a_n|s_n) ∇log π(a_n|s_n)ᵀ,
+  the (uncentered) covariance of the per-sample score gradients, as Gᵀ(G v)/N with G v by the
+  same double-vjp identity: no per-sample gradients are materialized.
+
+All three differentiate only the trainable parameters (``requires_grad``); frozen ones are
+neither in ``v`` nor moved.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
-from optexp.networks import flat_grad
+from optexp.networks import flat_grad, trainable
 
 FVP = Callable[[Tensor], Tensor]
 
@@ -53,7 +59,7 @@ def analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
     mode by the double-vjp identity J v = ∂/∂u [(Jᵀu)·v]; Jᵀ(M J v) is one backpropagation; M is
     analytic in μ-space. No second derivatives of μ enter, unlike :func:`kl_hessian_fvp`.
     """
-    params = [p for p in policy.parameters() if p.requires_grad]
+    params = trainable(policy)
     dist = policy(obs)
     mu = dist.params
     with torch.no_grad():
@@ -77,7 +83,7 @@ def analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
 
 def kl_hessian_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
     """``v -> ∇²_θ mean KL(π_old ‖ π_θ) v + damping·v`` by double backprop (sec. 3.12.1)."""
-    params = [p for p in policy.parameters() if p.requires_grad]
+    params = trainable(policy)
     dist = policy(obs)
     kl = dist.detach().kl(dist).mean()
     g = flat_grad(kl, params, create_graph=True)
@@ -86,3 +92,52 @@ def kl_hessian_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
         return flat_grad(g @ v, params, retain_graph=True) + damping * v
 
     return fvp
+
+
+def empirical_fvp(policy: nn.Module, obs: Tensor, actions: Tensor, damping: float = 0.1) -> FVP:
+    """The empirical FIM (sec. 3.6): ``v -> Gᵀ G v / B + damping·v`` with ``G [B, P]`` the rows
+    ∇_θ log π_θ(a_n|s_n) on ``obs [B, ...]``, ``actions [B, ...]``.
+
+    G v is the tangent of the log-probabilities (double-vjp identity, as in
+    :func:`analytic_fvp`); Gᵀ(·) is one backpropagation. Unlike the analytic estimator it
+    depends on the sampled actions, and it is only positive semi-definite (rank ≤ B).
+    """
+    params = trainable(policy)
+    logp = policy(obs).log_prob(actions)  # [B]
+    u = torch.zeros_like(logp, requires_grad=True)
+    Gt_u = torch.autograd.grad(logp, params, grad_outputs=u, create_graph=True)
+    n = obs.shape[0]
+
+    def fvp(v: Tensor) -> Tensor:
+        vs = _split(v, params)
+        dot = sum((a * b).sum() for a, b in zip(Gt_u, vs, strict=True))
+        (Gv,) = torch.autograd.grad(dot, u, retain_graph=True)  # G v, [B]
+        GtGv = torch.autograd.grad(logp, params, grad_outputs=Gv / n, retain_graph=True)
+        return _flatten(GtGv) + damping * v
+
+    return fvp
+
+
+def per_state_kl_curvature(policy: nn.Module, obs: Tensor) -> Callable[[Tensor], Tensor]:
+    """``v -> [B]``: vᵀ A_n v for each state, A_n = J_nᵀ M_n J_n the Hessian of
+    KL(π_old(·|s_n) ‖ π_θ(·|s_n)) at θ_old (Eq. 21 per state).
+
+    The quadratic model of the maximum KL of Eq. (13) along a step ``β v`` is
+    ½ β² max_n vᵀA_n v; TRPO's max-KL variant scales its step with it.
+    """
+    params = trainable(policy)
+    dist = policy(obs)
+    mu = dist.params
+    with torch.no_grad():
+        dist_old = dist.detach()
+    u = tuple(torch.zeros_like(m, requires_grad=True) for m in mu)
+    Jt_u = torch.autograd.grad(mu, params, grad_outputs=u, create_graph=True)
+
+    def quad(v: Tensor) -> Tensor:
+        vs = _split(v, params)
+        dot = sum((a * b).sum() for a, b in zip(Jt_u, vs, strict=True))
+        Jv = torch.autograd.grad(dot, u, retain_graph=True)  # per-state J_n v
+        MJv = dist_old.fisher_product(Jv)
+        return sum((a * b).reshape(a.shape[0], -1).sum(-1) for a, b in zip(Jv, MJv, strict=True))
+
+    return quad

@@ -1,9 +1,11 @@
-"""``train(config)``: the GAE + TRPO loop of thesis sec. 4.6.1, resumable from any iteration.
+"""``train(config)``: any registered algorithm's loop, logged and resumable from any iteration.
 
-One iteration: sample with π_θi → V_φi(s) → GAE (Eq. 26) → policy step (Eq. 35) with V_φi →
-value fit to φ_i+1 (Eq. 33-34) → one progress row → an atomic checkpoint. Every piece of state
-the next iteration depends on (parameters, optimizer moments, normalizer, environment physics
-and every RNG) lives in the checkpoint, so a resumed run continues bit for bit.
+The trainer knows no algorithm: it builds the environment and ``--algo``'s class
+(:mod:`optexp.algos`), calls its ``iteration()`` (for the policy-gradient family: sample with
+π_θi → V_φi(s) → advantages → policy step with V_φi → value fit to φ_i+1, sec. 4.6.1), writes one
+progress row and an atomic checkpoint. Every piece of state the next iteration depends on
+(parameters, optimizer moments, normalizer, environment physics and every RNG) lives in the
+checkpoint, so a resumed run continues bit for bit.
 """
 
 from __future__ import annotations
@@ -15,130 +17,57 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
-from optexp.advantages import gae
-from optexp.algos.trpo import TRPO
+from optexp.algos.base import get_algorithm
+from optexp.algos.policy_gradient import make_actor  # noqa: F401  (re-exported)
 from optexp.config import ConfigError, TrainConfig, make_config
-from optexp.envs.base import VecEnv
 from optexp.envs.make import make_env
-from optexp.normalization import Identity, Normalizer, RunningNormalizer
-from optexp.policies import make_policy
 from optexp.run.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from optexp.run.logger import RunLogger, read_progress
-from optexp.sampling.single_path import SinglePathSampler
-from optexp.values import ValueFitter, ValueFunction
 
 CHECKPOINT = "checkpoints/latest.pt"
 
 
 @dataclass
 class Components:
-    """The live objects of a run, built from a config by :func:`build`."""
+    """The live objects of a run, built from a config by :func:`build`: the environment and
+    the algorithm (which owns its policy, samplers, value function and optimizer state)."""
 
     config: TrainConfig
     env: Any
-    policy: torch.nn.Module
-    vf: ValueFunction
-    sampler: SinglePathSampler
-    algo: TRPO
-    fitter: ValueFitter
+    algo: Any
+
+    @property
+    def policy(self) -> torch.nn.Module:
+        return self.algo.policy
 
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "policy": self.policy.state_dict(),
-            "vf": self.vf.state_dict(),
-            "sampler": self.sampler.get_state(),
-            "algo": self.algo.state_dict(),
-            "fitter": self.fitter.state_dict(),
-        }
+        return self.algo.state_dict()
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
-        self.policy.load_state_dict(s["policy"])
-        self.vf.load_state_dict(s["vf"])
-        self.sampler.set_state(s["sampler"])
-        self.algo.load_state_dict(s["algo"])
-        self.fitter.load_state_dict(s["fitter"])
-
-
-def make_actor(cfg: TrainConfig, env: VecEnv) -> tuple[torch.nn.Module, Normalizer]:
-    """The policy network and the observation normalizer the config describes for ``env``."""
-    obs_space = env.single_observation_space
-    policy = make_policy(obs_space, env.single_action_space, cfg.policy_hidden, cfg.log_std_init)
-    dim = int(obs_space.shape[0])
-    normalizer: Normalizer = (
-        RunningNormalizer(dim, clip=cfg.obs_clip) if cfg.normalize_obs else Identity()
-    )
-    return policy, normalizer
+        self.algo.load_state_dict(s)
 
 
 def build(cfg: TrainConfig) -> Components:
-    """Construct environment, networks, sampler and optimizers; all seeded from ``cfg.seed``."""
+    """Construct the environment and the ``--algo`` algorithm; all seeded from ``cfg.seed``."""
     torch.manual_seed(cfg.seed)
     env = make_env(cfg.env, cfg.num_envs, seed=cfg.seed)
-    policy, normalizer = make_actor(cfg, env)
-    vf = ValueFunction(int(env.single_observation_space.shape[0]), cfg.vf_hidden)
-    sampler = SinglePathSampler(
-        env,
-        normalizer,
-        seed=cfg.seed,
-        reward_scale_gamma=cfg.gamma if cfg.normalize_rewards else None,
-    )
-    algo = TRPO(
-        policy,
-        cfg.max_kl,
-        cfg.cg_iters,
-        cfg.cg_damping,
-        cfg.fvp_subsample,
-        cfg.fvp,
-        cfg.backtrack_ratio,
-        cfg.max_backtracks,
-        cfg.normalize_advantages,
-        seed=cfg.seed + 1,
-    )
-    fitter = ValueFitter(
-        vf,
-        cfg.vf_fit,
-        cfg.vf_max_kl,
-        cfg.vf_iters,
-        cfg.vf_lr,
-        cfg.vf_batch_size,
-        seed=cfg.seed + 2,
-    )
-    return Components(cfg, env, policy, vf, sampler, algo, fitter)
+    try:
+        algo = get_algorithm(cfg.algo).from_config(cfg, env)
+    except BaseException:
+        env.close()
+        raise
+    return Components(cfg, env, algo)
 
 
 def iteration(c: Components) -> dict[str, float]:
-    """One policy iteration of sec. 4.6.1; returns its statistics (without the counters)."""
-    cfg = c.config
-    t0 = time.perf_counter()
-    batch = c.sampler.collect(c.policy, cfg.steps_per_iter)
-    t1 = time.perf_counter()
-    with torch.no_grad():
-        T, N = batch.rewards.shape
-        values = c.vf(batch.flat(batch.obs)).view(T, N)  # V_φi, used by the policy step
-        next_values = c.vf(batch.flat(batch.next_obs)).view(T, N)
-    adv = gae(
-        batch.rewards, values, next_values, batch.terminated, batch.truncated, cfg.gamma, cfg.lam
-    )  # Eq. (26)
-    targets = (adv + values).reshape(-1)  # TD(λ) targets V̂ = V_φi + Â (sec. 4.5, footnote)
-    stats = c.algo.update(batch.flat(batch.obs), batch.flat(batch.actions), adv.reshape(-1))
-    t2 = time.perf_counter()
-    stats.update(c.fitter.fit(batch.flat(batch.obs), targets))  # φ_i+1 after θ_i+1
-    t3 = time.perf_counter()
-    rets = batch.episode_returns
-    stats.update(
-        return_mean=float(np.mean(rets)) if rets else math.nan,
-        return_std=float(np.std(rets)) if rets else math.nan,
-        episode_length_mean=float(np.mean(batch.episode_lengths)) if rets else math.nan,
-        episodes=float(len(rets)),
-        time_sampling=t1 - t0,
-        time_policy=t2 - t1,
-        time_value=t3 - t2,
-        batch_steps=float(batch.num_steps),
-    )
-    return stats
+    """One iteration of the algorithm; its progress row without the counters, plus
+    ``batch_steps`` (the environment steps it took)."""
+    stats = c.algo.iteration()
+    row = stats.row()
+    row["batch_steps"] = float(stats.env_steps)
+    return row
 
 
 @dataclass

@@ -1,8 +1,14 @@
-"""The one batch type every sampler produces and every algorithm consumes."""
+"""Batches: the time-major rollout a sampler collects, and the flat batch an update reads.
+
+:class:`Batch` is what :class:`~optexp.sampling.single_path.SinglePathSampler` collects
+(``[T, N, ...]``); advantage estimation turns it into an :class:`UpdateBatch`, which is also
+what the vine sampler produces directly, so every policy update reads one type.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 from torch import Tensor
 
@@ -12,8 +18,8 @@ class Batch:
     """A time-major batch of ``T`` steps from ``N`` environments.
 
     Attributes:
-        obs: ``[T, N, obs_dim]`` float32, the (normalized) observations the policy acted on.
-        next_obs: ``[T, N, obs_dim]`` float32, the (normalized) state each step reached, before
+        obs: ``[T, N, *obs_shape]`` float32, the (normalized) observations the policy acted on.
+        next_obs: ``[T, N, *obs_shape]`` float32, the (normalized) state each step reached, before
             any reset: the bootstrap state at a truncation.
         actions: ``[T, N, act_dim]`` float32 (continuous), ``[T, N]`` or ``[T, N, k]`` int64.
         log_probs: ``[T, N]`` log π_old(a_t|s_t) at sampling time.
@@ -44,3 +50,54 @@ class Batch:
     def flat(self, x: Tensor) -> Tensor:
         """``[T, N, ...] -> [T·N, ...]``."""
         return x.reshape(-1, *x.shape[2:])
+
+
+Estimator = Literal["importance", "self_normalized", "exact_sum"]
+ESTIMATORS: tuple[str, ...] = ("importance", "self_normalized", "exact_sum")
+
+
+@dataclass(frozen=True, kw_only=True)
+class UpdateBatch:
+    """The one flat batch a policy update reads, from any sampler (single path or vine).
+
+    Attributes:
+        obs: ``[B, *obs_shape]`` the states s_n the policy acted on (normalized).
+        actions: ``[B, *act_shape]`` the actions a_n.
+        scores: ``[B]`` Â_n (``importance``: single path with GAE, Eq. 35) or Q̂(s_n, a_n)
+            (``self_normalized`` / ``exact_sum``: vine, sec. 3.5.2).
+        weights: ``[B]`` per-sample weights of the importance estimator (None: all 1).
+        behavior_log_prob: ``[B]`` log q(a_n|s_n) of the distribution the actions were drawn
+            from, when it is not π_old (the vine's uniform q on discrete actions; None: q = π_old).
+        group_size: for the vine estimators, the K consecutive samples that share one state
+            of the rollout set (samples are ordered state-major: ``[N_states · K]``).
+        estimator: how L(θ) is formed from the samples:
+            ``importance`` — (1/B) Σ w_n π_θ(a_n|s_n)/π_old(a_n|s_n) Â_n (Eq. 35);
+            ``self_normalized`` — per state Σ_k r_k Q̂_k / Σ_k r_k, r_k = π_θ/π_old (sec. 3.5.2);
+            ``exact_sum`` — per state Σ_k π_θ(a_k|s) Q̂_k over all K actions (sec. 3.5.2).
+    """
+
+    obs: Tensor
+    actions: Tensor
+    scores: Tensor
+    weights: Tensor | None = None
+    behavior_log_prob: Tensor | None = None
+    group_size: int = 1
+    estimator: Estimator = "importance"
+
+    def __post_init__(self) -> None:
+        B = self.obs.shape[0]
+        if self.actions.shape[0] != B or self.scores.shape != (B,):
+            raise ValueError(
+                f"UpdateBatch shapes disagree: obs {tuple(self.obs.shape)}, actions "
+                f"{tuple(self.actions.shape)}, scores {tuple(self.scores.shape)} (need [B])"
+            )
+        if self.weights is not None and self.weights.shape != (B,):
+            raise ValueError(f"weights must be [B] = [{B}], got {tuple(self.weights.shape)}")
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator {self.estimator!r} unknown: use one of {ESTIMATORS}")
+        if self.estimator != "importance" and (self.group_size < 1 or B % self.group_size):
+            raise ValueError(f"group_size {self.group_size} does not divide the batch size {B}")
+
+    @property
+    def size(self) -> int:
+        return int(self.obs.shape[0])

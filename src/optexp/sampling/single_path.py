@@ -66,9 +66,9 @@ class SinglePathSampler:
         env, norm = self.env, self.normalizer
         n = env.num_envs
         T = -(-n_steps // n)
-        obs_dim = self.raw_obs.shape[1]
-        obs = np.empty((T, n, obs_dim), np.float32)
-        next_obs = np.empty((T, n, obs_dim), np.float32)
+        obs_shape = self.raw_obs.shape[1:]
+        obs = np.empty((T, n, *obs_shape), np.float32)
+        next_obs = np.empty((T, n, *obs_shape), np.float32)
         act_dtype = np.float32 if self.continuous else np.int64
         actions = np.empty((T, n, *self.act_shape), act_dtype)
         log_probs = np.empty((T, n), np.float32)
@@ -79,7 +79,8 @@ class SinglePathSampler:
         ep_returns: list[float] = []
         ep_lengths: list[int] = []
         o = norm(self.raw_obs)
-        actor = NumpyActor.from_policy(policy) if self.numpy_inference else None
+        flat = len(obs_shape) == 1
+        actor = NumpyActor.from_policy(policy) if self.numpy_inference and flat else None
         with torch.inference_mode():
             for t in range(T):
                 if actor is not None:

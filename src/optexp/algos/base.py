@@ -1,0 +1,127 @@
+"""The algorithm protocol, the registry that ``--algo`` reads, and typed iteration statistics.
+
+An algorithm is built from a :class:`~optexp.config.TrainConfig` and a vector environment and
+runs one policy iteration per :meth:`Algorithm.iteration` call; the trainer only loops, logs and
+checkpoints. Adding an algorithm is one file in ``algos/`` with an ``@register("name")`` class:
+the trainer does not change.
+
+Checkpoint layout every algorithm's ``state_dict`` keeps (evaluation and ``optexp.load`` read
+it): ``"policy"`` (the policy's ``state_dict``) and ``"sampler"["normalizer"]`` (the observation
+normalizer's state).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import numpy as np
+from torch import nn
+
+if TYPE_CHECKING:
+    from optexp.algos.steps import PolicyStepStats
+    from optexp.config import TrainConfig
+    from optexp.envs.base import VecEnv
+    from optexp.values import ValueFitStats
+
+
+@dataclass(frozen=True)
+class EpisodeStats:
+    """Undiscounted, raw-reward statistics of the episodes that ended in one iteration."""
+
+    return_mean: float = math.nan
+    return_std: float = math.nan
+    episode_length_mean: float = math.nan
+    episodes: float = 0.0
+
+    @classmethod
+    def of(cls, returns: list[float], lengths: list[int]) -> EpisodeStats:
+        if not returns:
+            return cls()
+        return cls(
+            float(np.mean(returns)),
+            float(np.std(returns)),
+            float(np.mean(lengths)),
+            float(len(returns)),
+        )
+
+
+@dataclass(frozen=True)
+class IterationStats:
+    """What one iteration of any algorithm reports; :meth:`row` flattens it for progress.csv.
+
+    Attributes:
+        env_steps: environment steps taken in this iteration (trunk and branches for vine,
+            every candidate's episode for population methods).
+        episodes: the episodes that ended in it.
+        time_sampling, time_policy, time_value: seconds in each stage.
+        policy: the policy step, for policy-gradient methods.
+        value: the value fit, where there is a value function.
+        extra: algorithm-specific figures (e.g. a population's elite return).
+    """
+
+    env_steps: int
+    episodes: EpisodeStats
+    time_sampling: float
+    time_policy: float
+    time_value: float = 0.0
+    policy: PolicyStepStats | None = None
+    value: ValueFitStats | None = None
+    extra: dict[str, float] = field(default_factory=dict)
+
+    def row(self) -> dict[str, float]:
+        out: dict[str, float] = {**asdict(self.episodes)}
+        if self.policy is not None:
+            out.update(asdict(self.policy))
+        if self.value is not None:
+            out.update(asdict(self.value))
+        out.update(self.extra)
+        out.update(
+            time_sampling=self.time_sampling,
+            time_policy=self.time_policy,
+            time_value=self.time_value,
+        )
+        return out
+
+
+class Algorithm(Protocol):
+    """One policy optimizer: built by ``from_config``, advanced by ``iteration``."""
+
+    name: ClassVar[str]
+    policy: nn.Module
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig, env: VecEnv) -> Algorithm: ...
+
+    def iteration(self) -> IterationStats: ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, s: dict[str, Any]) -> None: ...
+
+
+REGISTRY: dict[str, type] = {}
+
+
+def register(name: str) -> Callable[[type], type]:
+    """Class decorator: make an algorithm selectable as ``--algo name``."""
+
+    def deco(cls: type) -> type:
+        if name in REGISTRY:
+            raise ValueError(f"algorithm {name!r} is registered twice")
+        cls.name = name  # type: ignore[attr-defined]
+        REGISTRY[name] = cls
+        return cls
+
+    return deco
+
+
+def get_algorithm(name: str) -> type:
+    """The registered class for ``--algo name``; a ValueError naming the choices otherwise."""
+    import optexp.algos  # noqa: F401  (registers the built-in algorithms)
+
+    if name not in REGISTRY:
+        raise ValueError(f"unknown algorithm {name!r}: use one of {', '.join(REGISTRY)}")
+    return REGISTRY[name]

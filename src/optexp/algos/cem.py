@@ -1,0 +1,88 @@
+"""The cross-entropy method, Algorithm 1 (thesis sec. 2.5), with the decreasing extra noise of
+Szita and Lőrincz [SL06].
+
+Each iteration: draw n candidates θ_i ~ N(μ, diag(σ²)), run one episode with each, keep the top
+p% (the elite set), refit μ and σ² to it, and add the extra variance Z_t = Z_0 · max(1 − t/T, 0)
+so σ does not collapse early ([SL06] used Z_t = max(5 − t/10, 0): Z_0 = 5, T = 50).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from torch import nn
+
+from optexp.algos.base import register
+from optexp.algos.population import PopulationAlgorithm
+from optexp.normalization import Normalizer
+
+if TYPE_CHECKING:
+    from optexp.config import TrainConfig
+    from optexp.envs.base import VecEnv
+
+
+@register("cem")
+class CrossEntropyMethod(PopulationAlgorithm):
+    """Algorithm 1 with [SL06]'s noise schedule; ``policy`` holds μ."""
+
+    def __init__(
+        self,
+        *,
+        elite_frac: float = 0.2,
+        init_std: float = 1.0,
+        extra_var: float = 1.0,
+        extra_decay_iters: int = 50,
+        **kw: Any,
+    ) -> None:
+        super().__init__(**kw)
+        if not 0.0 < elite_frac <= 1.0:
+            raise ValueError(f"elite fraction must be in (0, 1], got {elite_frac}")
+        self.n_elite = max(1, math.ceil(elite_frac * self.population))
+        self.extra_var = extra_var
+        self.extra_decay_iters = extra_decay_iters
+        self.std = np.full(self.evaluator.dim, float(init_std))
+
+    @classmethod
+    def build(
+        cls, cfg: TrainConfig, env: VecEnv, policy: nn.Module, normalizer: Normalizer
+    ) -> CrossEntropyMethod:
+        return cls(
+            env=env,
+            policy=policy,
+            normalizer=normalizer,
+            population=cfg.population,
+            seed=cfg.seed + 1,
+            elite_frac=cfg.elite_frac,
+            init_std=cfg.dfo_init_std,
+            extra_var=cfg.cem_extra_var,
+            extra_decay_iters=cfg.cem_extra_decay_iters,
+        )
+
+    def extra_noise(self) -> float:
+        """Z_t of [SL06], linear decrease to 0 over ``extra_decay_iters`` iterations."""
+        return self.extra_var * max(1.0 - self.iter / self.extra_decay_iters, 0.0)
+
+    def propose(self) -> np.ndarray:
+        mu = self.mean()
+        z = self.rng.standard_normal((self.population, mu.size))
+        return mu + z * self.std  # θ_i ~ N(μ, diag(σ²)), Algorithm 1
+
+    def learn(self, thetas: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+        elite = thetas[np.argsort(-returns, kind="stable")[: self.n_elite]]  # top p%
+        mu = elite.mean(0)
+        var = elite.var(0) + self.extra_noise()  # refit + [SL06] extra variance
+        self.std = np.sqrt(var)
+        self.set_mean(mu)
+        top = np.sort(returns)[::-1][: self.n_elite]
+        return {"elite_return_mean": float(top.mean()), "search_std_mean": float(self.std.mean())}
+
+    def state_dict(self) -> dict[str, Any]:
+        s = super().state_dict()
+        s["algo"]["std"] = self.std.copy()
+        return s
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        super().load_state_dict(s)
+        self.std = np.array(s["algo"]["std"], dtype=np.float64)

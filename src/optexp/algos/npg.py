@@ -1,0 +1,28 @@
+"""Natural policy gradient [Kak02] (thesis sec. 3.7-3.8.1): θ + (1/λ) A⁻¹ g, fixed step size.
+
+It differs from TRPO only in the step rule: a fixed penalty coefficient λ (``--npg-step-size``
+is 1/λ) instead of the KL constraint and line search. The thesis swept the step size in factors
+of three (``optexp reproduce figure4`` does the same).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from torch import nn
+
+from optexp.algos.base import register
+from optexp.algos.policy_gradient import PolicyGradientAlgorithm
+from optexp.algos.steps import NaturalGradientRule, StepRule
+
+if TYPE_CHECKING:
+    from optexp.config import TrainConfig
+
+
+@register("npg")
+class NaturalPolicyGradient(PolicyGradientAlgorithm):
+    """θ_new = θ_old + step_size · A⁻¹ g (sec. 3.7), A⁻¹ g by conjugate gradient."""
+
+    @classmethod
+    def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:
+        return NaturalGradientRule(step_size=cfg.npg_step_size, cg_iters=cfg.cg_iters)

@@ -1,0 +1,195 @@
+"""Derivative-free policy search over the flat policy parameters (thesis sec. 2.5).
+
+No value function, no gradient: a population of parameter vectors θ_i is evaluated by one
+episode each (Algorithm 1's "perform one episode with each θ_i") and the search distribution is
+updated from the returns. :class:`PopulationEvaluator` runs a population on the vector
+environment, one candidate per sub-environment, acting with each candidate's own parameters
+through ``torch.func`` (one batched forward pass per vector step). :class:`PopulationAlgorithm`
+is the shared loop; CEM (:mod:`optexp.algos.cem`) and CMA-ES (:mod:`optexp.algos.cma_es`) only
+say how to propose candidates and how to learn from their returns.
+
+Candidates act with the policy's *mean* action (``dist.mode()``), so the search space is every
+trainable parameter except the Gaussian's ``log_std``, which a deterministic policy ignores.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+from torch.func import functional_call, vmap
+
+from optexp.algos.base import EpisodeStats, IterationStats
+from optexp.algos.policy_gradient import make_actor
+from optexp.networks import flat_params, set_flat_params
+from optexp.normalization import Normalizer
+
+if TYPE_CHECKING:
+    from optexp.config import TrainConfig
+    from optexp.envs.base import VecEnv
+
+
+def search_parameters(policy: nn.Module) -> list[tuple[str, nn.Parameter]]:
+    """The (name, parameter) pairs a derivative-free search moves: trainable, not ``log_std``."""
+    return [(n, p) for n, p in policy.named_parameters() if p.requires_grad and n != "log_std"]
+
+
+class PopulationEvaluator:
+    """Runs one episode per candidate θ_i ``[C, P]`` and returns their undiscounted returns.
+
+    Candidates are run ``N`` at a time (one per sub-environment); each group starts from a
+    fresh reset seeded by ``rng``, so a population's evaluation is reproducible.
+    """
+
+    def __init__(self, *, env: VecEnv, policy: nn.Module, normalizer: Normalizer) -> None:
+        self.env = env
+        self.policy = policy
+        self.normalizer = normalizer
+        named = search_parameters(policy)
+        self.names = [n for n, _ in named]
+        self.shapes = [p.shape for _, p in named]
+        self.sizes = [p.numel() for _, p in named]
+        self.fixed = {
+            n: p.detach() for n, p in policy.named_parameters() if n not in set(self.names)
+        }
+
+        def act(theta: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+            params = dict(self.fixed)
+            for name, part, shape in zip(
+                self.names, torch.split(theta, self.sizes), self.shapes, strict=True
+            ):
+                params[name] = part.view(shape)
+            return functional_call(self.policy, params, (obs.unsqueeze(0),)).mode()[0]
+
+        self._act = vmap(act)
+
+    @property
+    def dim(self) -> int:
+        return sum(self.sizes)
+
+    def evaluate(
+        self, thetas: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Returns (returns ``[C]``, episode lengths ``[C]``, environment steps taken)."""
+        env, n = self.env, self.env.num_envs
+        C = thetas.shape[0]
+        returns = np.zeros(C)
+        lengths = np.zeros(C, dtype=np.int64)
+        steps = 0
+        seen: list[np.ndarray] = []
+        for start in range(0, C, n):
+            idx = np.arange(start, min(start + n, C))
+            rows = np.concatenate([idx, np.full(n - len(idx), idx[-1])])  # pad the last group
+            theta = torch.as_tensor(thetas[rows], dtype=torch.float32)
+            obs = env.reset(seed=int(rng.integers(2**31 - 1)))
+            active = np.zeros(n, dtype=bool)
+            active[: len(idx)] = True
+            ret = np.zeros(n)
+            length = np.zeros(n, dtype=np.int64)
+            with torch.inference_mode():
+                while active.any():
+                    o = self.normalizer(obs)
+                    a = self._act(theta, torch.from_numpy(o)).numpy()
+                    res = env.step(a)
+                    seen.append(obs[active])
+                    steps += int(active.sum())
+                    ret += res.rewards * active
+                    length += active
+                    active &= ~(res.terminated | res.truncated)
+                    obs = res.obs
+            returns[idx] = ret[: len(idx)]
+            lengths[idx] = length[: len(idx)]
+        for o in seen:  # the normalizer is frozen while a population is evaluated
+            if len(o):
+                self.normalizer.update(o)
+        return returns, lengths, steps
+
+
+class PopulationAlgorithm:
+    """The shared loop of derivative-free methods: propose → evaluate → update (sec. 2.5).
+
+    Subclasses implement :meth:`propose`, :meth:`learn` and the state of their search
+    distribution; ``self.policy`` always holds the distribution's mean (Algorithm 1 returns μ).
+    """
+
+    name: ClassVar[str] = "population"
+
+    def __init__(
+        self,
+        *,
+        env: VecEnv,
+        policy: nn.Module,
+        normalizer: Normalizer,
+        population: int,
+        seed: int,
+    ) -> None:
+        if population < 2:
+            raise ValueError(f"population must be >= 2, got {population}")
+        self.env = env
+        self.policy = policy
+        self.normalizer = normalizer
+        self.population = population
+        self.evaluator = PopulationEvaluator(env=env, policy=policy, normalizer=normalizer)
+        self.params = [p for _, p in search_parameters(policy)]
+        self.rng = np.random.default_rng(seed)
+        self.iter = 0
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig, env: VecEnv) -> PopulationAlgorithm:
+        policy, normalizer = make_actor(cfg, env)
+        return cls.build(cfg, env, policy, normalizer)
+
+    @classmethod
+    def build(
+        cls, cfg: TrainConfig, env: VecEnv, policy: nn.Module, normalizer: Normalizer
+    ) -> PopulationAlgorithm:
+        raise NotImplementedError
+
+    def mean(self) -> np.ndarray:
+        """The current flat parameter vector of the policy, ``[P]`` float64."""
+        return flat_params(self.policy, self.params).double().numpy()
+
+    def propose(self) -> np.ndarray:
+        """Candidates ``[C, P]``."""
+        raise NotImplementedError
+
+    def learn(self, thetas: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+        """Update the search distribution (and the policy's mean); returns extra statistics."""
+        raise NotImplementedError
+
+    def iteration(self) -> IterationStats:
+        t0 = time.perf_counter()
+        thetas = self.propose()
+        returns, lengths, steps = self.evaluator.evaluate(thetas, self.rng)
+        t1 = time.perf_counter()
+        extra = self.learn(thetas, returns)
+        self.iter += 1
+        t2 = time.perf_counter()
+        extra.update(population_best=float(returns.max()))
+        return IterationStats(
+            env_steps=steps,
+            episodes=EpisodeStats.of(returns.tolist(), lengths.tolist()),
+            time_sampling=t1 - t0,
+            time_policy=t2 - t1,
+            extra=extra,
+        )
+
+    def set_mean(self, theta: np.ndarray) -> None:
+        set_flat_params(self.policy, torch.as_tensor(theta, dtype=torch.float32), self.params)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "policy": self.policy.state_dict(),
+            "sampler": {"normalizer": self.normalizer.state_dict(), "env": self.env.get_state()},
+            "algo": {"rng": self.rng.bit_generator.state, "iter": self.iter},
+        }
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        self.policy.load_state_dict(s["policy"])
+        self.normalizer.load_state_dict(s["sampler"]["normalizer"])
+        self.env.set_state(s["sampler"]["env"])
+        self.rng.bit_generator.state = s["algo"]["rng"]
+        self.iter = int(s["algo"]["iter"])

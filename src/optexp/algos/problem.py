@@ -1,0 +1,154 @@
+"""The policy-gradient *problem* on one batch, apart from any step rule (sec. 3.4-3.7).
+
+A problem is the surrogate L(θ) (Eq. 16/35, or the vine estimators of sec. 3.5.2), the
+divergence D(θ_old, θ) (mean KL, Eq. 14, or max KL, Eq. 13), the gradient g = ∇L(θ_old) and a
+Fisher-vector product (analytic JᵀMJ, Hessian of the KL, or the empirical FIM). The step rules
+in :mod:`optexp.algos.steps` consume it: TRPO and natural gradient differ only there, and the
+empirical-FIM variant only in ``fisher``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from optexp.distributions import Distribution
+from optexp.networks import flat_grad, trainable
+from optexp.optim.fisher import (
+    FVP,
+    analytic_fvp,
+    empirical_fvp,
+    kl_hessian_fvp,
+    per_state_kl_curvature,
+    subsample_indices,
+)
+from optexp.sampling.batch import UpdateBatch
+
+FisherKind = Literal["analytic", "hessian", "empirical"]
+KLKind = Literal["mean", "max"]
+FISHER_KINDS: tuple[str, ...] = ("analytic", "hessian", "empirical")
+KL_KINDS: tuple[str, ...] = ("mean", "max")
+
+
+def surrogate_loss(
+    dist: Distribution, old_log_prob: Tensor, actions: Tensor, adv: Tensor
+) -> Tensor:
+    """L_θold(θ) = (1/N) Σ π_θ(a_n|s_n) / π_θold(a_n|s_n) · Â_n (Eq. 35), a scalar to maximize."""
+    return (torch.exp(dist.log_prob(actions) - old_log_prob) * adv).mean()
+
+
+def standardize(x: Tensor) -> Tensor:
+    """(x − mean) / std over the batch.
+
+    A deviation from Eq. (35), on by default (``normalize_advantages``) as in every published
+    TRPO implementation: the scaling is undone by the trust region, but the *centering* changes
+    the step direction (it subtracts a constant baseline from Â; unbiased in expectation since
+    E[∇log π] = 0, but a different finite-sample direction).
+    """
+    return (x - x.mean()) / (x.std() + 1e-8) if x.numel() > 1 else x
+
+
+class PolicyGradientProblem:
+    """L, D, g and A·v for one :class:`UpdateBatch`, at the policy's current θ = θ_old.
+
+    Args:
+        policy: maps ``obs [B, ...]`` to a distribution.
+        batch: the samples.
+        kl: ``mean`` (Eq. 14) or ``max`` (Eq. 13, the maximum over the batch's states).
+        fisher: ``analytic`` (JᵀMJ, Eq. 21), ``hessian`` (double backprop of the mean KL) or
+            ``empirical`` (covariance of the score gradients, sec. 3.6).
+        damping: added to the Fisher matrix, A + damping·I.
+        fvp_subsample: fraction of the batch for Fisher-vector products (sec. 3.12.1).
+        normalize_scores: standardize Â (or Q̂) over the batch (see :func:`standardize`).
+        generator: draws the Fisher subsample.
+    """
+
+    def __init__(
+        self,
+        *,
+        policy: nn.Module,
+        batch: UpdateBatch,
+        kl: KLKind = "mean",
+        fisher: FisherKind = "analytic",
+        damping: float = 0.1,
+        fvp_subsample: float = 1.0,
+        normalize_scores: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if kl not in KL_KINDS:
+            raise ValueError(f"kl {kl!r} unknown: use mean or max")
+        if fisher not in FISHER_KINDS:
+            raise ValueError(f"fisher {fisher!r} unknown: use analytic, hessian or empirical")
+        if fisher == "empirical" and batch.estimator == "exact_sum":
+            raise ValueError(
+                "the empirical FIM needs actions sampled from π; the vine's exact sum "
+                "enumerates them: use --fisher analytic or hessian with discrete vine sampling"
+            )
+        self.policy = policy
+        self.batch = batch
+        self.kl_kind = kl
+        self.fisher_kind = fisher
+        self.damping = damping
+        self.fvp_subsample = fvp_subsample
+        self.generator = generator
+        self.params = trainable(policy)
+        self.scores = standardize(batch.scores) if normalize_scores else batch.scores
+        with torch.no_grad():
+            self.dist_old = policy(batch.obs)
+            self.logp_old = self.dist_old.log_prob(batch.actions)
+
+    def surrogate(self, dist: Distribution) -> Tensor:
+        """L_θold(θ) for the batch's estimator, a scalar to maximize."""
+        b = self.batch
+        if b.estimator == "importance":
+            if b.weights is None:
+                return surrogate_loss(dist, self.logp_old, b.actions, self.scores)  # Eq. (35)
+            ratio = torch.exp(dist.log_prob(b.actions) - self.logp_old)
+            return (b.weights * ratio * self.scores).sum() / b.weights.sum()
+        K = b.group_size
+        q = self.scores.view(-1, K)
+        if b.estimator == "self_normalized":
+            # sec. 3.5.2: L_n = Σ_k r_k Q̂_k / Σ_k r_k with r_k = π_θ(a_k|s_n) / q(a_k|s_n)
+            log_q = self.logp_old if b.behavior_log_prob is None else b.behavior_log_prob
+            r = torch.exp(dist.log_prob(b.actions) - log_q).view(-1, K)
+            return ((r * q).sum(1) / r.sum(1)).mean()
+        # exact_sum, sec. 3.5.2: L_n = Σ_k π_θ(a_k|s_n) Q̂(s_n, a_k) over the whole action set
+        p = torch.exp(dist.log_prob(b.actions)).view(-1, K)
+        return (p * q).sum(1).mean()
+
+    def divergence(self, dist: Distribution) -> Tensor:
+        """D̄_KL (Eq. 14) or D_KL^max over the batch's states (Eq. 13)."""
+        kl = self.dist_old.kl(dist)
+        return kl.mean() if self.kl_kind == "mean" else kl.max()
+
+    def evaluate(self) -> tuple[Tensor, Tensor]:
+        """(L(θ), D(θ_old, θ)) at the policy's current parameters, from one forward pass."""
+        dist = self.policy(self.batch.obs)
+        return self.surrogate(dist), self.divergence(dist)
+
+    def gradient(self) -> Tensor:
+        """g = ∇_θ L(θ) at θ_old, flat ``[P]``."""
+        return flat_grad(self.surrogate(self.policy(self.batch.obs)), self.params)
+
+    def fisher_product(self) -> FVP:
+        """v -> A v + damping·v on a random ``fvp_subsample`` of the batch (sec. 3.12.1)."""
+        b = self.batch
+        idx = subsample_indices(b.size, self.fvp_subsample, self.generator)
+        obs = b.obs if idx is None else b.obs[idx]
+        if self.fisher_kind == "analytic":
+            return analytic_fvp(self.policy, obs, self.damping)
+        if self.fisher_kind == "hessian":
+            return kl_hessian_fvp(self.policy, obs, self.damping)
+        actions = b.actions if idx is None else b.actions[idx]
+        return empirical_fvp(self.policy, obs, actions, self.damping)
+
+    def step_scale(self) -> Callable[[Tensor], float] | None:
+        """For ``kl="max"``: s -> max_n sᵀA_n s, the quadratic model of Eq. (13)'s max KL, so
+        that the maximal step β s reaches max KL ≈ δ rather than mean KL ≈ δ. None for mean."""
+        if self.kl_kind == "mean":
+            return None
+        quad = per_state_kl_curvature(self.policy, self.batch.obs)
+        return lambda s: float(quad(s).max())

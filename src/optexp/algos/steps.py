@@ -1,0 +1,214 @@
+"""Step rules: how a :class:`~optexp.algos.problem.PolicyGradientProblem` becomes a new θ.
+
+* :class:`TrustRegionRule` — CG direction, β = sqrt(2δ/sᵀAs), KL-checked line search (TRPO,
+  sec. 3.6 and 3.12).
+* :class:`NaturalGradientRule` — θ + (1/λ) A⁻¹ g with a fixed step size (sec. 3.7; the "natural
+  gradient" of sec. 3.8.1).
+* :class:`FirstOrderRule` — Adam or SGD on −L (Algorithm 2's "vanilla" policy gradient).
+
+Each returns the same typed :class:`PolicyStepStats`, so every algorithm logs the same columns.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol
+
+import torch
+
+from optexp.algos.problem import PolicyGradientProblem
+from optexp.optim.trust_region import TrustRegionResult, natural_step, trust_region_step
+
+
+@dataclass(frozen=True)
+class PolicyStepStats:
+    """One policy update.
+
+    Attributes:
+        kl: mean KL(π_old ‖ π_new) over the batch's states after the step.
+        kl_max: the maximum over states of the same KL.
+        entropy: mean entropy of π_new.
+        surrogate_gain: L(θ_new) − L(θ_old).
+        expected_gain: the linear model's gᵀΔθ.
+        line_search_steps: candidate steps evaluated (1 for fixed steps).
+        step_accepted: 1 if θ moved.
+        step_fraction: accepted fraction of the maximal step.
+        cg_residual: final ‖g − As‖² of conjugate gradient (NaN for first-order rules).
+        cg_iterations: CG iterations run.
+        cg_nonpositive_curvature: 1 if CG met pᵀAp ≤ 0 and stopped there.
+        time_fvp_setup: seconds building the Fisher-vector product.
+    """
+
+    kl: float
+    kl_max: float
+    entropy: float
+    surrogate_gain: float
+    expected_gain: float
+    line_search_steps: float
+    step_accepted: float
+    step_fraction: float
+    cg_residual: float = math.nan
+    cg_iterations: float = math.nan
+    cg_nonpositive_curvature: float = 0.0
+    time_fvp_setup: float = 0.0
+
+
+class StepRule(Protocol):
+    """Moves the problem's policy in place and reports what it did."""
+
+    def step(self, problem: PolicyGradientProblem) -> PolicyStepStats: ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, s: dict[str, Any]) -> None: ...
+
+
+def _after(problem: PolicyGradientProblem) -> tuple[float, float, float]:
+    with torch.no_grad():
+        dist_new = problem.policy(problem.batch.obs)
+        kl = problem.dist_old.kl(dist_new)
+        return float(kl.mean()), float(kl.max()), float(dist_new.entropy().mean())
+
+
+def _from_result(
+    problem: PolicyGradientProblem, res: TrustRegionResult, t_setup: float
+) -> PolicyStepStats:
+    kl, kl_max, ent = _after(problem)
+    return PolicyStepStats(
+        kl=kl,
+        kl_max=kl_max,
+        entropy=ent,
+        surrogate_gain=res.improvement,
+        expected_gain=res.expected_improvement,
+        line_search_steps=float(res.line_search_steps),
+        step_accepted=float(res.accepted),
+        step_fraction=res.step_fraction,
+        cg_residual=res.cg_residual,
+        cg_iterations=float(res.cg_iterations),
+        cg_nonpositive_curvature=float(res.nonpositive_curvature),
+        time_fvp_setup=t_setup,
+    )
+
+
+class _Stateless:
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        pass
+
+
+class TrustRegionRule(_Stateless):
+    """TRPO's step: maximize L subject to D ≤ δ (Eq. 14, or Eq. 13 with ``kl="max"``)."""
+
+    def __init__(
+        self,
+        *,
+        max_kl: float = 0.01,
+        cg_iters: int = 10,
+        backtrack_ratio: float = 0.8,
+        max_backtracks: int = 10,
+    ) -> None:
+        self.max_kl = max_kl
+        self.cg_iters = cg_iters
+        self.backtrack_ratio = backtrack_ratio
+        self.max_backtracks = max_backtracks
+
+    def step(self, problem: PolicyGradientProblem) -> PolicyStepStats:
+        g = problem.gradient()
+        t0 = time.perf_counter()
+        fvp = problem.fisher_product()
+        scale = problem.step_scale()
+        t_setup = time.perf_counter() - t0
+        res = trust_region_step(
+            problem.policy,
+            problem.evaluate,
+            g,
+            fvp,
+            self.max_kl,
+            self.cg_iters,
+            self.backtrack_ratio,
+            self.max_backtracks,
+            params=problem.params,
+            step_scale=scale,
+        )
+        return _from_result(problem, res, t_setup)
+
+
+class NaturalGradientRule(_Stateless):
+    """The natural policy gradient [Kak02]: θ + (1/λ) A⁻¹ g, ``step_size`` = 1/λ (sec. 3.7)."""
+
+    def __init__(self, *, step_size: float = 0.1, cg_iters: int = 10) -> None:
+        self.step_size = step_size
+        self.cg_iters = cg_iters
+
+    def step(self, problem: PolicyGradientProblem) -> PolicyStepStats:
+        g = problem.gradient()
+        t0 = time.perf_counter()
+        fvp = problem.fisher_product()
+        t_setup = time.perf_counter() - t0
+        res = natural_step(
+            problem.policy,
+            problem.evaluate,
+            g,
+            fvp,
+            self.step_size,
+            self.cg_iters,
+            params=problem.params,
+        )
+        return _from_result(problem, res, t_setup)
+
+
+class FirstOrderRule:
+    """Algorithm 2's update: ``steps`` gradient steps of Adam or SGD on −L (the surrogate's
+    gradient at θ_old is the policy gradient ĝ = Σ ∇log π(a_t|s_t) Â_t / N)."""
+
+    def __init__(
+        self,
+        *,
+        params: list[torch.nn.Parameter],
+        optimizer: Literal["adam", "sgd"] = "adam",
+        lr: float = 1e-2,
+        steps: int = 1,
+    ) -> None:
+        if optimizer not in ("adam", "sgd"):
+            raise ValueError(f"optimizer {optimizer!r} unknown: use adam or sgd")
+        self.steps = steps
+        self.optimizer: torch.optim.Optimizer = (
+            torch.optim.Adam(params, lr=lr) if optimizer == "adam" else torch.optim.SGD(params, lr)
+        )
+
+    def step(self, problem: PolicyGradientProblem) -> PolicyStepStats:
+        with torch.no_grad():
+            l_old = float(problem.evaluate()[0])
+        g_norm = 0.0
+        for _ in range(self.steps):
+            loss = -problem.surrogate(problem.policy(problem.batch.obs))
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grads = [p.grad for p in problem.params if p.grad is not None]
+            if not all(bool(torch.isfinite(gr).all()) for gr in grads):
+                raise FloatingPointError("the policy gradient has non-finite entries")
+            g_norm = math.sqrt(sum(float(gr.pow(2).sum()) for gr in grads))
+            self.optimizer.step()
+        with torch.no_grad():
+            l_new = float(problem.evaluate()[0])
+        kl, kl_max, ent = _after(problem)
+        return PolicyStepStats(
+            kl=kl,
+            kl_max=kl_max,
+            entropy=ent,
+            surrogate_gain=l_new - l_old,
+            expected_gain=g_norm,
+            line_search_steps=float(self.steps),
+            step_accepted=1.0,
+            step_fraction=1.0,
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(s["optimizer"])

@@ -1,0 +1,35 @@
+"""The "vanilla" policy gradient, Algorithm 2 (thesis sec. 2.6).
+
+Returns and advantages come from the same sampler as TRPO (``--lam 1`` gives Algorithm 2's
+Â_t = R_t − b(s_t) exactly; the default λ gives GAE advantages, Eq. 26); the baseline is the
+value function, refit after the policy step; the policy takes ``--pg-steps`` steps of Adam (or
+SGD) on −L, whose gradient at θ_old is ĝ = (1/N) Σ ∇log π(a_t|s_t) Â_t.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from torch import nn
+
+from optexp.algos.base import register
+from optexp.algos.policy_gradient import PolicyGradientAlgorithm
+from optexp.algos.steps import FirstOrderRule, StepRule
+from optexp.networks import trainable
+
+if TYPE_CHECKING:
+    from optexp.config import TrainConfig
+
+
+@register("vpg")
+class VanillaPolicyGradient(PolicyGradientAlgorithm):
+    """Algorithm 2: θ ← θ + ε ĝ by Adam (default) or SGD."""
+
+    @classmethod
+    def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:
+        return FirstOrderRule(
+            params=trainable(policy),  # type: ignore[arg-type]
+            optimizer=cfg.pg_optimizer,  # type: ignore[arg-type]
+            lr=cfg.pg_lr,
+            steps=cfg.pg_steps,
+        )
