@@ -16,11 +16,21 @@ def test_classic_control_trains(tmp_path, env):
 
 
 def test_pendulum_truncation_gives_final_obs():
+    """At the time limit, ``final_obs`` is the state the 200th step reached (replayed here on a
+    plain Gymnasium env with the same seed) and ``obs`` the next episode's reset."""
+    import gymnasium as gym
+
     env = make_env("Pendulum-v1", 2, seed=0)
-    for _ in range(200):
+    for t in range(200):
         res = env.step(np.zeros((2, 1)))
-    assert res.truncated.all() and not res.terminated.any()
-    assert not np.array_equal(res.obs, res.final_obs)
+        assert res.truncated.all() == (t == 199) and not res.terminated.any()
+    ref = gym.make("Pendulum-v1")
+    ref.reset(seed=1)  # copy i of the vector env is seeded with seed + i
+    for _ in range(200):
+        last, *_ = ref.step(np.zeros(1))
+    np.testing.assert_array_equal(res.final_obs[1], last)
+    assert not np.allclose(res.obs[1], last)  # already the reset observation
+    assert abs(float(np.hypot(res.obs[1, 0], res.obs[1, 1])) - 1.0) < 1e-5  # (cos θ, sin θ)
 
 
 def test_hopper_resume_bit_for_bit(tmp_path):

@@ -65,10 +65,10 @@ class TrainConfig:
         default=True,
     )
     npg_step_size: float = _doc(
-        "npg: the fixed step size 1/λ of θ + (1/λ) A⁻¹g (sec. 3.7)", default=0.1
+        "npg: the fixed step size 1/λ of θ + (1/λ) A⁻¹g (sec. 3.7)", default=3.0
     )
     pg_optimizer: str = _doc("vpg: adam or sgd (Algorithm 2)", default="adam")
-    pg_lr: float = _doc("vpg: policy step size", default=0.01)
+    pg_lr: float = _doc("vpg: policy step size", default=0.1)
     pg_steps: int = _doc("vpg: gradient steps per batch", default=1)
     vine_rollout_len: int = _doc("vine: branch rollout length H (Table 2)", default=50)
     vine_actions_per_state: int = _doc("vine: actions K per rollout-set state (Table 2)", default=4)
@@ -110,7 +110,7 @@ class TrainConfig:
 
     def validate(self) -> TrainConfig:
         """Raise :class:`ConfigError` naming the first bad value and what is allowed."""
-        from optexp.algos import ALGORITHMS
+        from optexp.algos import REGISTRY as ALGORITHMS
         from optexp.envs.make import check_env_id
 
         try:
@@ -221,6 +221,8 @@ _MUJOCO = {
     "vf_iters": 10,
     "vf_batch_size": 256,
     "vf_lr": 1e-3,
+    "pg_lr": 3e-4,
+    "npg_step_size": 0.3,
 }
 PRESETS: dict[str, dict[str, Any]] = {
     "ContinuousCartPole-v0": {},
@@ -254,6 +256,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 # Any other Gymnasium id: 64-64 networks (the cart-pole's linear policy is no general default).
 GENERIC_PRESET: dict[str, Any] = {
+    "pg_lr": 3e-4,
     "policy_hidden": (64, 64),
     "vf_hidden": (64, 64),
     "steps_per_iter": 4000,

@@ -167,6 +167,9 @@ class PolicyGradientAlgorithm:
         self.fvp_subsample = fvp_subsample
         self.normalize_advantages = normalize_advantages
         self.generator = torch.Generator().manual_seed(seed)
+        # run totals for progress.csv: rejected steps and CG stops at pᵀAp ≤ 0
+        self.rejected_total = 0
+        self.nonpositive_total = 0
 
     @classmethod
     def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:
@@ -236,6 +239,8 @@ class PolicyGradientAlgorithm:
             generator=self.generator,
         )
         pstats = self.rule.step(problem)
+        self.rejected_total += int(pstats.step_accepted == 0.0)
+        self.nonpositive_total += int(pstats.cg_nonpositive_curvature > 0)
         t2 = time.perf_counter()
         vstats = None
         if self.fitter is not None and sample.value_obs is not None:
@@ -250,6 +255,10 @@ class PolicyGradientAlgorithm:
             time_value=t3 - t2,
             policy=pstats,
             value=vstats,
+            extra={
+                "rejected_steps_total": float(self.rejected_total),
+                "cg_nonpositive_total": float(self.nonpositive_total),
+            },
         )
 
     @property
@@ -260,7 +269,12 @@ class PolicyGradientAlgorithm:
         out: dict[str, Any] = {
             "policy": self.policy.state_dict(),
             "sampler": self.source.get_state(),
-            "algo": {"generator": self.generator.get_state(), "rule": self.rule.state_dict()},
+            "algo": {
+                "generator": self.generator.get_state(),
+                "rule": self.rule.state_dict(),
+                "rejected_total": self.rejected_total,
+                "nonpositive_total": self.nonpositive_total,
+            },
         }
         if self.vf is not None and self.fitter is not None:
             out["vf"] = self.vf.state_dict()
@@ -272,6 +286,8 @@ class PolicyGradientAlgorithm:
         self.source.set_state(s["sampler"])
         self.generator.set_state(s["algo"]["generator"])
         self.rule.load_state_dict(s["algo"].get("rule", {}))
+        self.rejected_total = int(s["algo"].get("rejected_total", 0))
+        self.nonpositive_total = int(s["algo"].get("nonpositive_total", 0))
         if self.vf is not None and self.fitter is not None:
             self.vf.load_state_dict(s["vf"])
             self.fitter.load_state_dict(s["fitter"])

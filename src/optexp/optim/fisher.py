@@ -61,24 +61,47 @@ def analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
     """
     params = trainable(policy)
     dist = policy(obs)
-    mu = dist.params
     with torch.no_grad():
         dist_old = dist.detach()
-    u = tuple(torch.zeros_like(m, requires_grad=True) for m in mu)
-    Jt_u = torch.autograd.grad(mu, params, grad_outputs=u, create_graph=True)
+    jv, jtv = _jacobian_products(dist.params, params)
     n = obs.shape[0]
 
     def fvp(v: Tensor) -> Tensor:
-        vs = _split(v, params)
-        dot = sum((a * b).sum() for a, b in zip(Jt_u, vs, strict=True))
-        Jv = torch.autograd.grad(dot, u, retain_graph=True)  # J v
+        Jv = jv(v)  # J v
         MJv = dist_old.fisher_product(Jv)  # M in μ-space, analytic (sec. 3.12.1)
-        JtMJv = torch.autograd.grad(
-            mu, params, grad_outputs=tuple(t / n for t in MJv), retain_graph=True
-        )  # Jᵀ (M J v)
-        return _flatten(JtMJv) + damping * v
+        return _flatten(jtv(tuple(t / n for t in MJv))) + damping * v  # Jᵀ (M J v)
 
     return fvp
+
+
+def _jacobian_products(
+    mu: tuple[Tensor, ...], params: list[Tensor]
+) -> tuple[Callable[[Tensor], tuple[Tensor, ...]], Callable[[tuple[Tensor, ...]], tuple]]:
+    """(v -> J v, w -> Jᵀ w) for the distribution parameters ``mu`` as functions of ``params``.
+
+    Components of μ that no trainable parameter reaches (e.g. a frozen log σ) have J v = 0 and
+    take no part in Jᵀ w.
+    """
+    live = [i for i, m in enumerate(mu) if m.requires_grad]
+    mu_live = tuple(mu[i] for i in live)
+    u = tuple(torch.zeros_like(m, requires_grad=True) for m in mu_live)
+    Jt_u = torch.autograd.grad(mu_live, params, grad_outputs=u, create_graph=True)
+
+    def jv(v: Tensor) -> tuple[Tensor, ...]:
+        vs = _split(v, params)
+        dot = sum((a * b).sum() for a, b in zip(Jt_u, vs, strict=True))
+        parts = torch.autograd.grad(dot, u, retain_graph=True)  # double-vjp identity
+        out = [torch.zeros_like(m) for m in mu]
+        for i, part in zip(live, parts, strict=True):
+            out[i] = part
+        return tuple(out)
+
+    def jtv(w: tuple[Tensor, ...]) -> tuple:
+        return torch.autograd.grad(
+            mu_live, params, grad_outputs=tuple(w[i] for i in live), retain_graph=True
+        )
+
+    return jv, jtv
 
 
 def kl_hessian_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
@@ -127,16 +150,12 @@ def per_state_kl_curvature(policy: nn.Module, obs: Tensor) -> Callable[[Tensor],
     """
     params = trainable(policy)
     dist = policy(obs)
-    mu = dist.params
     with torch.no_grad():
         dist_old = dist.detach()
-    u = tuple(torch.zeros_like(m, requires_grad=True) for m in mu)
-    Jt_u = torch.autograd.grad(mu, params, grad_outputs=u, create_graph=True)
+    jv, _ = _jacobian_products(dist.params, params)
 
     def quad(v: Tensor) -> Tensor:
-        vs = _split(v, params)
-        dot = sum((a * b).sum() for a, b in zip(Jt_u, vs, strict=True))
-        Jv = torch.autograd.grad(dot, u, retain_graph=True)  # per-state J_n v
+        Jv = jv(v)  # per-state J_n v
         MJv = dist_old.fisher_product(Jv)
         return sum((a * b).reshape(a.shape[0], -1).sum(-1) for a, b in zip(Jv, MJv, strict=True))
 

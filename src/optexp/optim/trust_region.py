@@ -20,6 +20,8 @@ from torch import Tensor, nn
 from optexp.networks import flat_params, set_flat_params
 from optexp.optim.conjugate_gradient import conjugate_gradient
 
+BOUNDARY = 1.0 + 1e-9  # relative slack on D ≤ δ for floating-point rounding only
+
 
 @dataclass(frozen=True)
 class TrustRegionResult:
@@ -114,7 +116,8 @@ def trust_region_step(
             l_t, d_t = evaluate()
         l_new, d_new = float(l_t), float(d_t)
         improvement = l_new - l_old
-        ok = math.isfinite(l_new) and math.isfinite(d_new) and d_new <= max_divergence
+        # D ≤ δ up to rounding: a full step on an exactly quadratic D lands on δ(1 ± 1e-15)
+        ok = math.isfinite(l_new) and math.isfinite(d_new) and d_new <= max_divergence * BOUNDARY
         if ok and improvement > 0:
             return TrustRegionResult(
                 True, frac, k + 1, frac * expected_full, improvement, d_new, cg.residual, sAs,
