@@ -1,0 +1,164 @@
+"""SinglePathSampler on a scripted environment, and sec. 4.6.1's order of updates."""
+
+import copy
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from optexp.advantages import gae
+from optexp.config import make_config
+from optexp.envs.base import StepResult
+from optexp.envs.make import make_env
+from optexp.run.trainer import build
+from optexp.sampling.single_path import SinglePathSampler
+
+
+class Scripted:
+    """Two sub-environments with scripted episode ends. Observation = (global step, episode
+    count); sub-env 0 terminates every 3 steps, sub-env 1 is truncated every 4 steps; the
+    reward is 10·env + step-in-episode; the state reached before a reset has observation
+    (−1, −1) so it can be told from the reset observation."""
+
+    num_envs = 2
+    single_observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+    single_action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self) -> None:
+        self.t = 0
+        self.k = np.zeros(2, dtype=np.int64)
+        self.eps = np.zeros(2)
+
+    def _obs(self) -> np.ndarray:
+        return np.stack([np.full(2, float(self.t)), self.eps], 1)
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        return self._obs()
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        self.t += 1
+        self.k += 1
+        rewards = np.array([0.0, 10.0]) + self.k
+        term = np.array([self.k[0] == 3, False])
+        trunc = np.array([False, self.k[1] == 4])
+        done = term | trunc
+        final = self._obs()
+        final[done] = -1.0
+        self.k[done] = 0
+        self.eps[done] += 1
+        obs = self._obs()
+        return StepResult(obs, rewards, term, trunc, np.where(done[:, None], final, obs))
+
+    def get_state(self) -> dict[str, Any]:
+        return {}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def test_single_path_sampler_on_scripted_episodes():
+    env = Scripted()
+    sampler = SinglePathSampler(env, None, seed=0)
+    from optexp.policies import GaussianPolicy
+
+    b = sampler.collect(GaussianPolicy(2, 1, ()), 14)  # T = 7 steps of 2 envs
+    assert b.obs.shape == (7, 2, 2)
+    term, trunc = b.terminated.numpy(), b.truncated.numpy()
+    # env 0 terminates at its 3rd and 6th step, env 1 is cut at its 4th
+    np.testing.assert_array_equal(np.flatnonzero(term[:, 0]), [2, 5])
+    np.testing.assert_array_equal(np.flatnonzero(trunc[:, 1]), [3])
+    assert not term[:, 1].any() and not trunc[:, 0].any()
+    # at an episode end next_obs is the state reached (−1, −1), not the reset observation
+    for t, i in [(2, 0), (5, 0), (3, 1)]:
+        np.testing.assert_array_equal(b.next_obs[t, i].numpy(), [-1.0, -1.0])
+        np.testing.assert_array_equal(b.obs[t + 1, i].numpy(), [t + 1, b.obs[t + 1, i, 1]])
+    # elsewhere next_obs is the next step's observation
+    np.testing.assert_array_equal(b.next_obs[0, 0].numpy(), b.obs[1, 0].numpy())
+    # within-episode timesteps restart after each end
+    np.testing.assert_array_equal(b.timesteps[:, 0].numpy(), [0, 1, 2, 0, 1, 2, 0])
+    np.testing.assert_array_equal(b.timesteps[:, 1].numpy(), [0, 1, 2, 3, 0, 1, 2])
+    # raw rewards, and the returns of the episodes that ended, in order of ending
+    np.testing.assert_array_equal(b.rewards[:, 1].numpy(), [11, 12, 13, 14, 11, 12, 13])
+    assert b.episode_returns == [6.0, 50.0, 6.0] and b.episode_lengths == [3, 4, 3]
+    # the next batch continues the open episodes
+    b2 = sampler.collect(GaussianPolicy(2, 1, ()), 2)
+    assert int(b2.timesteps[0, 0]) == 1 and int(b2.timesteps[0, 1]) == 3
+
+
+def test_policy_step_sees_the_value_function_before_its_refit():
+    """Sec. 4.6.1: the advantages the policy step uses are GAE with V_φi; V_φi+1 is fitted
+    after, and would have given different advantages."""
+    cfg = make_config({"steps_per_iter": 2000, "num_envs": 4, "progress": False})
+    c = build(cfg)
+    algo = c.algo
+    seen: dict[str, Any] = {}
+    collect, step = algo.source.sampler.collect, algo.rule.step
+
+    def spy_collect(policy, n):
+        seen["batch"] = collect(policy, n)
+        return seen["batch"]
+
+    def spy_step(problem):
+        seen["vf_at_step"] = copy.deepcopy(algo.vf)
+        seen["scores"] = problem.batch.scores.clone()
+        return step(problem)
+
+    algo.source.sampler.collect = spy_collect
+    algo.rule.step = spy_step
+    vf_before = copy.deepcopy(algo.vf)
+    c.algo.iteration()
+    b = seen["batch"]
+
+    def advantages(vf):
+        with torch.no_grad():
+            T, N = b.rewards.shape
+            v = vf(b.flat(b.obs)).view(T, N)
+            nv = vf(b.flat(b.next_obs)).view(T, N)
+        return gae(b.rewards, v, nv, b.terminated, b.truncated, cfg.gamma, cfg.lam).reshape(-1)
+
+    torch.testing.assert_close(seen["scores"], advantages(vf_before), rtol=0, atol=0)
+    for p, q in zip(seen["vf_at_step"].parameters(), vf_before.parameters(), strict=True):
+        assert torch.equal(p, q)
+    after = advantages(algo.vf)
+    assert not torch.allclose(after, seen["scores"])  # φ_i+1 differs and is not what was used
+    c.env.close()
+
+
+def test_state_restore_replays_identically_cartpole_and_mujoco():
+    """save → steps → restore → the same actions give identical observations and rewards."""
+    import importlib.util
+
+    ids = ["ContinuousCartPole-v0", "Pendulum-v1", "CartPole-v1"]
+    if importlib.util.find_spec("mujoco") is not None:
+        ids += ["Hopper-v5", "Swimmer-v5"]
+    for env_id in ids:
+        env = make_env(env_id, 2, seed=3)
+        space = env.single_action_space
+        for _ in range(5):
+            env.step(np.stack([space.sample() for _ in range(2)]))
+        saved = env.get_env_state(1)
+        acts = [np.stack([space.sample() for _ in range(2)]) for _ in range(8)]
+        first = [env.step(a) for a in acts]
+        other = make_env(env_id, 2, seed=99)  # a different copy, put into the saved state
+        other.set_env_state(0, saved)
+        again = [other.step(np.stack([a[1], a[1]])) for a in acts]
+        for r1, r2 in zip(first, again, strict=True):
+            np.testing.assert_array_equal(r1.obs[1], r2.obs[0], err_msg=env_id)
+            assert r1.rewards[1] == r2.rewards[0], env_id
+            assert r1.terminated[1] == r2.terminated[0], env_id
+        env.close()
+        other.close()
+
+
+def test_vine_refuses_an_environment_that_cannot_restore():
+    import pytest
+
+    from optexp.envs.base import EnvError, check_restorable
+
+    env = Scripted()
+    with pytest.raises(EnvError, match="cannot save and restore its state"):
+        check_restorable(env, "Scripted-v0")

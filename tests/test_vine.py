@@ -1,0 +1,117 @@
+"""Vine sampling (sec. 3.5.2): its gradient agrees with single path's, CRN shrinks Q̂ noise."""
+
+import math
+
+import numpy as np
+import torch
+
+from optexp.advantages import discounted_returns
+from optexp.algos.problem import PolicyGradientProblem
+from optexp.envs.make import make_env
+from optexp.networks import flat_grad, trainable
+from optexp.normalization import Identity
+from optexp.policies import GaussianPolicy
+from optexp.sampling.single_path import SinglePathSampler
+from optexp.sampling.vine import VineSampler
+
+GAMMA = 0.9
+H = 150  # γ^H ≈ 1e-7: the branch rollouts see (almost) the whole discounted future
+
+
+def _policy():
+    torch.manual_seed(0)
+    pol = GaussianPolicy(4, 1, (), log_std=0.5)  # balances for ≈ 100-step episodes
+    with torch.no_grad():
+        pol.mean_net[0].weight.copy_(torch.tensor([[0.5, 1.0, 3.0, 1.0]]))
+    return pol
+
+
+def _vine(seed, n_states=150, K=2, crn=True, trunk_len=300, envs=10):
+    return VineSampler(
+        env=make_env("cartpole", envs, seed=seed),
+        branch_env=make_env("cartpole", 32, seed=seed + 1),
+        normalizer=Identity(),
+        n_states=n_states,
+        actions_per_state=K,
+        rollout_len=H,
+        trunk_len=trunk_len,
+        gamma=GAMMA,
+        crn=crn,
+        seed=seed,
+    )
+
+
+def _single_path_gradient(pol, seed, envs=10, T=400, drop=100, baseline=8.0):
+    """(1/N) Σ ∇log π(a_t|s_t) (R_t − b) with R_t the discounted return and a constant b
+    (unbiased; it only lowers the variance), leaving out the last ``drop`` steps of each
+    environment, whose returns the batch cuts short. The states kept are those of the first
+    T − drop steps, the vine's trunk length, so both see the same state distribution."""
+    s = SinglePathSampler(make_env("cartpole", envs, seed=seed), Identity(), seed=seed)
+    b = s.collect(pol, envs * T)
+    R = discounted_returns(b.rewards, torch.zeros_like(b.rewards), b.terminated, b.truncated, GAMMA)
+    keep = slice(0, T - drop)
+    logp = pol(b.flat(b.obs[keep])).log_prob(b.flat(b.actions[keep]))
+    return flat_grad((logp * (R[keep].reshape(-1) - baseline)).mean(), trainable(pol))
+
+
+def _vine_gradient(pol, seed, K=2):
+    batch = _vine(seed, K=K).collect(pol).batch
+    prob = PolicyGradientProblem(policy=pol, batch=batch, normalize_scores=False)
+    return prob.gradient() * K / (K - 1)  # the self-normalized estimator's (K−1)/K
+
+
+def test_vine_gradient_agrees_in_expectation_with_single_path():
+    """Both estimate E_s E_a[∇log π(a|s) Q^γ(s, a)] over the same state distribution (states
+    along π's trajectories); per component the means over 20 independent batches agree within
+    4 combined standard errors. The comparison has power: without the K/(K−1) correction (a
+    factor 2 at K = 2) some component is more than 4 standard errors off."""
+    pol = _policy()
+    n = 20
+    sp = torch.stack([_single_path_gradient(pol, 100 + i) for i in range(n)])
+    vn = torch.stack([_vine_gradient(pol, 200 + i) for i in range(n)])
+    m_sp, m_vn = sp.mean(0), vn.mean(0)
+    se = torch.sqrt(sp.var(0) / n + vn.var(0) / n)
+    z = (m_sp - m_vn) / se
+    assert (z.abs() < 4).all(), (m_sp, m_vn, se)
+    z_uncorrected = (m_sp - m_vn / 2) / torch.sqrt(sp.var(0) / n + vn.var(0) / (4 * n))
+    assert (z_uncorrected.abs() > 4).any(), (m_sp, m_vn, se)
+
+
+def test_common_random_numbers_shrink_the_variance_of_q_differences():
+    """Var[Q̂(s, a_1) − Q̂(s, a_2)] over branch pairs from the same trunk states is smaller with
+    common random numbers (same action noise for both branches) than with independent noise."""
+    pol = _policy()
+
+    def diff_var(crn):
+        d = []
+        for i in range(3):
+            b = _vine(300 + i, n_states=300, K=2, crn=crn).collect(pol).batch
+            q = b.scores.view(-1, 2)
+            d.append((q[:, 0] - q[:, 1]).numpy())
+        return float(np.var(np.concatenate(d)))
+
+    with_crn, without = diff_var(True), diff_var(False)
+    ratio = with_crn / without
+    print(f"CRN variance ratio of Q̂ differences: {ratio:.3f}")
+    assert ratio < 0.8, ratio
+
+
+def test_vine_on_discrete_actions_enumerates_every_action():
+    """CartPole-v1 has 2 actions: every rollout state gets both, and the exact sum is used."""
+    env = make_env("CartPole-v1", 4, seed=0)
+    branch = make_env("CartPole-v1", 8, seed=1)
+    from optexp.policies import CategoricalPolicy
+
+    torch.manual_seed(0)
+    pol = CategoricalPolicy(4, 2, ())
+    v = VineSampler(
+        env=env, branch_env=branch, normalizer=Identity(), n_states=10, actions_per_state=4,
+        rollout_len=20, trunk_len=50, gamma=0.99, seed=0,
+    )  # fmt: skip
+    s = v.collect(pol)
+    assert s.batch.estimator == "exact_sum" and s.batch.group_size == 2
+    np.testing.assert_array_equal(s.batch.actions.numpy(), np.tile([0, 1], 10))
+    assert s.env_steps > 4 * 50
+    q = s.batch.scores.view(-1, 2)
+    assert (q > 0).all() and (q <= (1 - 0.99**20) / 0.01 + 1e-4).all()
+    assert math.isfinite(float(q.sum()))
