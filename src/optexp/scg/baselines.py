@@ -26,20 +26,52 @@ __all__ = ["Baseline", "BatchAverage", "LearnedBaseline", "RunningAverage", "mak
 
 
 class Baseline:
-    """Interface: ``predict`` gives ``b`` (shape ``[n]``); ``update`` sees the batch's ``Q̂_v``."""
+    """Interface of a Theorem-2 baseline ``b_v``, a function of ``NONINFLUENCED(v)``.
+
+    The library calls, for one sample of the graph: :meth:`state` when ``v`` is sampled; later,
+    once per sample (the first ``surrogate()``), :meth:`predict` for every site, then
+    :meth:`update` for every site — so no site's ``b`` can see the current sample's ``Q̂``, even
+    when one baseline object serves several sites or ``surrogate()`` is called twice.
+    """
 
     inputs: tuple[str, ...] = ()
 
-    def predict(self, inputs: tuple[Tensor, ...], q_hat: Tensor) -> Tensor:
-        """Baseline per sample, shape ``[n]``. ``q_hat`` may only be used leave-one-out."""
+    def state(self) -> Any:
+        """A snapshot of whatever ``predict`` reads from earlier batches (taken at sampling)."""
+        return None
+
+    def predict(
+        self,
+        inputs: tuple[Tensor, ...],
+        q_hat: Tensor,
+        *,
+        state: Any = None,
+        weights: Tensor | None = None,
+    ) -> Tensor:
+        """Baseline per sample, shape ``[n]``.
+
+        Args:
+            inputs: the baseline's input values (copied at sampling time), each ``[n, ...]``.
+            q_hat: ``Q̂_v`` of the batch, ``[n]``; may only be used leave-one-out.
+            state: what :meth:`state` returned when the node was sampled.
+            weights: enumeration weights ``[n]`` (``None`` for Monte-Carlo samples).
+        """
         raise NotImplementedError
 
-    def update(self, q_hat: Tensor) -> None:
-        """Called once per surrogate evaluation, after ``predict``, with ``Q̂_v`` (shape ``[n]``)."""
+    def update(self, q_hat: Tensor, *, weights: Tensor | None = None) -> None:
+        """Called once per sample and site, after every ``predict``, with ``Q̂_v`` (``[n]``)."""
+
+    def fit_prediction(self, inputs: tuple[Tensor, ...], b: Tensor) -> Tensor | None:
+        """``b`` with a gradient into the learned parameters (``None`` if nothing is learned)."""
+        return None
 
     def fit_loss(self, prediction: Tensor, q_hat: Tensor) -> Tensor | None:
         """Per-sample regression loss that fits the baseline (``None`` if nothing is learned)."""
         return None
+
+
+def _mean(q_hat: Tensor, weights: Tensor | None) -> float:
+    return float(q_hat.mean() if weights is None else (weights * q_hat).sum())
 
 
 class RunningAverage(Baseline):
@@ -57,18 +89,42 @@ class RunningAverage(Baseline):
         self.decay = decay
         self.value: float | None = None
 
-    def predict(self, inputs: tuple[Tensor, ...], q_hat: Tensor) -> Tensor:
-        return torch.full_like(q_hat, 0.0 if self.value is None else self.value)
+    def state(self) -> float | None:
+        return self.value
 
-    def update(self, q_hat: Tensor) -> None:
-        m = float(q_hat.mean())
+    def predict(
+        self,
+        inputs: tuple[Tensor, ...],
+        q_hat: Tensor,
+        *,
+        state: Any = None,
+        weights: Tensor | None = None,
+    ) -> Tensor:
+        return torch.full_like(q_hat, 0.0 if state is None else float(state))
+
+    def update(self, q_hat: Tensor, *, weights: Tensor | None = None) -> None:
+        m = _mean(q_hat, weights)
         self.value = m if self.value is None else self.decay * self.value + (1 - self.decay) * m
 
 
 class BatchAverage(Baseline):
-    """Leave-one-out batch mean ``b_i = (Σ_j Q̂_j − Q̂_i)/(n − 1)`` (needs ``n ≥ 2``)."""
+    """Leave-one-out batch mean ``b_i = (Σ_j Q̂_j − Q̂_i)/(n − 1)`` (needs ``n ≥ 2``).
 
-    def predict(self, inputs: tuple[Tensor, ...], q_hat: Tensor) -> Tensor:
+    ``b_i`` is a function of the other samples only, which are independent of sample ``i``
+    (Theorem 2). On an exact enumeration (``weights`` given) the other samples' expectation is
+    ``E[Q̂_v] = Σ_j w_j Q̂_j``, a constant, which is used instead.
+    """
+
+    def predict(
+        self,
+        inputs: tuple[Tensor, ...],
+        q_hat: Tensor,
+        *,
+        state: Any = None,
+        weights: Tensor | None = None,
+    ) -> Tensor:
+        if weights is not None:
+            return torch.full_like(q_hat, _mean(q_hat, weights))
         n = q_hat.shape[0] if q_hat.dim() else 1
         if n < 2:
             raise BaselineError(f"BatchAverage needs at least 2 samples, got n={n}")
@@ -95,25 +151,38 @@ class LearnedBaseline(Baseline):
         self.inputs = tuple(i if isinstance(i, str) else i.name for i in inputs)
         self.center = RunningAverage(decay) if center else None
 
-    def _raw(self, inputs: tuple[Tensor, ...], q_hat: Tensor) -> Tensor:
+    def _raw(self, inputs: tuple[Tensor, ...], n: int) -> Tensor:
         out = self.module(*[x.detach() for x in inputs])
         if out.dim() == 2 and out.shape[1] == 1:
             out = out[:, 0]
-        if out.shape != q_hat.shape:
+        if list(out.shape) != [n]:
             raise BaselineError(
-                f"LearnedBaseline module returned shape {list(out.shape)}; expected"
-                f" {list(q_hat.shape)} (one number per sample)"
+                f"LearnedBaseline module returned shape {list(out.shape)}; expected [{n}] (one"
+                " number per sample)"
             )
         return out
 
-    def predict(self, inputs: tuple[Tensor, ...], q_hat: Tensor) -> Tensor:
-        raw = self._raw(inputs, q_hat)
-        offset = self.center.predict(inputs, q_hat) if self.center is not None else 0.0
-        return raw + offset
+    def state(self) -> float | None:
+        return self.center.value if self.center is not None else None
 
-    def update(self, q_hat: Tensor) -> None:
+    def predict(
+        self,
+        inputs: tuple[Tensor, ...],
+        q_hat: Tensor,
+        *,
+        state: Any = None,
+        weights: Tensor | None = None,
+    ) -> Tensor:
+        raw = self._raw(inputs, q_hat.shape[0])
+        return raw + (0.0 if state is None else float(state))
+
+    def update(self, q_hat: Tensor, *, weights: Tensor | None = None) -> None:
         if self.center is not None:
-            self.center.update(q_hat)
+            self.center.update(q_hat, weights=weights)
+
+    def fit_prediction(self, inputs: tuple[Tensor, ...], b: Tensor) -> Tensor:
+        raw = self._raw(inputs, b.shape[0])
+        return raw + (b - raw.detach())  # value b, gradient into the module
 
     def fit_loss(self, prediction: Tensor, q_hat: Tensor) -> Tensor:
         # Regression onto Q̂_v (sec. 5.4): squared error, gradient flows only into the module.

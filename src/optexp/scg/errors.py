@@ -11,6 +11,7 @@ __all__ = [
     "Condition1Error",
     "CycleError",
     "DuplicateNodeError",
+    "InvalidValueError",
     "MMBoundError",
     "NodeSpecError",
     "NonScalarCostError",
@@ -63,3 +64,7 @@ class NodeSpecError(SCGError):
 
 class TraceError(SCGError):
     """Misuse of the tracing front end (``scg.trace`` / ``scg.sample`` / ``scg.cost``)."""
+
+
+class InvalidValueError(SCGError):
+    """A NaN or infinite cost, or a distribution whose arguments are invalid (NaN, out of range)."""

@@ -37,6 +37,10 @@ def _reduce_log_prob(lp: Tensor, n: int, name: str) -> Tensor:
     return lp.reshape(n, -1).sum(1)
 
 
+def _frozen(x: Any) -> Any:
+    return x.detach().clone() if isinstance(x, Tensor) else x
+
+
 def _tile(x: Any, m: int) -> Any:
     return x.repeat_interleave(m, dim=0) if isinstance(x, Tensor) else x
 
@@ -251,7 +255,9 @@ def _forward(
             reparam=node.reparam,
             influenced_costs=tuple(graph.q_hat_costs(name)),
             baseline=base,
-            baseline_inputs=tuple(vals[i] for i in base.inputs) if base is not None else (),
+            # Copied now: b may depend only on what is known when the node is sampled.
+            baseline_inputs=tuple(_frozen(vals[i]) for i in base.inputs) if base else (),
+            baseline_state=base.state() if base is not None else None,
         )
     if enumerate_:
         total = torch.zeros(n, dtype=ref.dtype)

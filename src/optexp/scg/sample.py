@@ -32,7 +32,10 @@ class StochasticRecord:
         reparam: pathwise node (no score-function term).
         influenced_costs: names of the costs ``c`` with ``v ≺ c`` (they make up ``Q̂_v``).
         baseline: Theorem-2 baseline or ``None``.
-        baseline_inputs: values the baseline is a function of (all non-influenced by ``v``).
+        baseline_inputs: values the baseline is a function of (all non-influenced by ``v``),
+            copied when ``v`` was sampled.
+        baseline_state: the baseline's state when ``v`` was sampled (:meth:`Baseline.state`).
+        shared: one draw shared by all ``n`` samples (a traced log-prob of shape ``[]``).
     """
 
     name: str
@@ -42,6 +45,8 @@ class StochasticRecord:
     influenced_costs: tuple[str, ...]
     baseline: Baseline | None = None
     baseline_inputs: tuple[Tensor, ...] = ()
+    baseline_state: Any = None
+    shared: bool = False
 
     @property
     def is_score(self) -> bool:
@@ -63,6 +68,8 @@ class Sample:
         values: every node's value (explicit graphs only).
         batched: which node values carry the leading sample dimension.
         rng_states: torch RNG state before each pathwise node's ``rsample`` (for replays).
+        baseline_values: each baseline's ``b`` ``[n]``, fixed by the first ``surrogate()``.
+        baselines_done: whether ``baseline_values`` are computed (and the baselines updated).
     """
 
     n: int
@@ -74,6 +81,7 @@ class Sample:
     batched: dict[str, bool] = field(default_factory=dict)
     rng_states: dict[str, Tensor] = field(default_factory=dict)
     baseline_values: dict[str, Tensor] = field(default_factory=dict)
+    baselines_done: bool = False
 
     @property
     def costs(self) -> Tensor:

@@ -19,7 +19,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .errors import MMBoundError, NodeSpecError
+from .baselines import BatchAverage
+from .errors import BaselineError, MMBoundError, NodeSpecError
 from .graph import NodeKind
 from .sample import Sample
 
@@ -44,24 +45,52 @@ def _reduce(sample: Sample, per: Tensor, reduction: str) -> Tensor:
 
 
 def baseline_values(sample: Sample, *, fit: bool = True) -> tuple[dict[str, Tensor], Tensor | None]:
-    """Evaluate every Theorem-2 baseline once: ``({node: b [n] detached}, fit loss [n] or None)``.
+    """Every Theorem-2 baseline of ``sample``: ``({node: b [n] detached}, fit loss [n] or None)``.
 
-    Each baseline sees ``Q̂_v`` only after its prediction, so running averages use earlier batches.
+    ``b`` is computed once per sample (the first call) from the baselines' states and inputs
+    recorded at sampling time: all sites predict before any site updates, so ``b`` never sees the
+    current sample's ``Q̂`` — not through a baseline shared by two sites, not through a second
+    ``surrogate()`` call. Later calls reuse ``b`` (and rebuild the fit loss's gradient path).
     """
-    out: dict[str, Tensor] = {}
+    sites = [
+        (name, rec)
+        for name, rec in sample.stochastic.items()
+        if rec.baseline is not None and rec.is_score
+    ]
+    fresh: dict[str, Tensor] = {}
+    if not sample.baselines_done:
+        for name, rec in sites:
+            assert rec.baseline is not None
+            if rec.shared and isinstance(rec.baseline, BatchAverage):
+                raise BaselineError(
+                    f"node {name!r}: the leave-one-out baseline needs an independent draw per"
+                    " sample, but this is one draw shared by all samples (its other samples"
+                    " depend on it); use 'running' or a LearnedBaseline"
+                )
+            fresh[name] = rec.baseline.predict(
+                rec.baseline_inputs,
+                sample.q_hat(name),
+                state=rec.baseline_state,
+                weights=sample.weights,
+            )
+        for name, rec in sites:  # updates only after every prediction
+            assert rec.baseline is not None
+            rec.baseline.update(sample.q_hat(name), weights=sample.weights)
+        sample.baseline_values = {k: v.detach() for k, v in fresh.items()}
+        sample.baselines_done = True
+    out = sample.baseline_values
     fit_total: Tensor | None = None
-    for name, rec in sample.stochastic.items():
-        if rec.baseline is None or not rec.is_score:
-            continue
-        q = sample.q_hat(name)
-        pred = rec.baseline.predict(rec.baseline_inputs, q)
-        if fit:
-            loss = rec.baseline.fit_loss(pred, q)
+    if fit:
+        for name, rec in sites:
+            assert rec.baseline is not None
+            pred = fresh.get(name)
+            if pred is None or not pred.requires_grad:
+                pred = rec.baseline.fit_prediction(rec.baseline_inputs, out[name])
+            if pred is None:
+                continue
+            loss = rec.baseline.fit_loss(pred, sample.q_hat(name))
             if loss is not None:
                 fit_total = loss if fit_total is None else fit_total + loss
-        rec.baseline.update(q)
-        out[name] = pred.detach()
-    sample.baseline_values = out
     return out, fit_total
 
 

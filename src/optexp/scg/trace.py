@@ -11,20 +11,39 @@ Dependencies are found automatically (``dependencies="auto"``): every value retu
 :func:`sample` carries a *provenance* — the set of stochastic nodes it was computed from — which
 every torch operation propagates (a ``torch.Tensor`` subclass with ``__torch_function__``). A cost's
 provenance is exactly the set of stochastic nodes that influence it (``v ≺ c``), so each score term
-sees only its downstream costs ``Q̂_v``, as in the explicit :class:`~optexp.scg.graph.Graph`.
+sees only its downstream costs ``Q̂_v``, as in the explicit :class:`~optexp.scg.graph.Graph`. A cost
+with no provenance (a constant, a function of data or parameters only) is influenced by no node.
 
-Values that leave torch (``.item()``, numpy) lose their provenance. Use ``dependencies="time"`` for
-such programs (e.g. a numpy simulator): a cost then counts as influenced by every node sampled
-before it — a superset of the true ancestors, still unbiased (the extra terms are Theorem-2
-baselines with zero mean) — which for a trajectory gives the reward-to-go of Eq. (44)-(45).
-A cost with no provenance that does not require grad is treated the same way in ``"auto"`` mode.
+Provenance is never dropped silently. In ``"auto"`` mode a :class:`TraceError` is raised where a
+value computed from a sample would leave torch's tracking:
+
+* in-place writes of such a value into an untracked tensor (``r[mask] = x``, ``r.copy_(x)``,
+  ``r.add_(x)``, ``r += x``, ``out=r``, ``inplace=True``); writes into a tracked tensor add the
+  provenance to it and to every view of its storage;
+* conversions to Python or numpy (``.item()``, ``float()``, ``bool()`` — i.e. ``if x > 0:`` —,
+  ``.tolist()``, ``.numpy()``, ``np.asarray``) and ``torch.tensor(t)`` copies of tensors;
+* ``torch.func.vmap`` over traced values.
+
+Calls made by torch's own Python code (e.g. a distribution validating its arguments) are allowed.
+Programs that must leave torch (a numpy simulator) use ``dependencies="time"``: a cost then counts
+as influenced by every node sampled before it — a superset of the true ancestors, still unbiased
+(the extra terms are Theorem-2 baselines with zero mean) — which for a trajectory gives the
+reward-to-go of Eq. (44)-(45).
 
 Batch dimensions act as independent samples: the sample dimension is the (single) dimension of
-the per-sample costs; a log-prob of shape ``[n, ...]`` is summed over its trailing dimensions.
+the per-sample costs; a log-prob of shape ``[n, ...]`` is summed over its trailing dimensions, and
+a log-prob of shape ``[]`` is one draw shared by all samples.
+
+``trace(replay=old_sample)`` re-runs a program at new parameters with the samples of ``old``:
+each ``scg.sample`` returns the old value and records its log-probability under the new
+distribution (for :func:`~optexp.scg.surrogate.mm_bound` and
+:func:`~optexp.scg.surrogate.importance_surrogate`).
 """
 
 from __future__ import annotations
 
+import sys
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
@@ -35,13 +54,27 @@ from torch import Tensor
 from torch.distributions import Distribution
 
 from .baselines import Baseline
-from .errors import NodeSpecError, NonScalarCostError, ReparamError, TraceError
+from .errors import InvalidValueError, NodeSpecError, NonScalarCostError, ReparamError, TraceError
 from .sample import Sample, StochasticRecord
 
 __all__ = ["Tracer", "cost", "provenance", "sample", "trace"]
 
 _CURRENT: ContextVar[Tracer | None] = ContextVar("optexp_scg_tracer", default=None)
 _EMPTY: frozenset[str] = frozenset()
+# Provenance written in place into the storage of tracked tensors (storage pointer → names), so
+# that views taken before the write see it too. Owned by the innermost active "auto" tracer.
+_WRITES: dict[int, frozenset[str]] = {}
+
+# Torch functions whose result leaves torch (Python numbers, lists, numpy arrays).
+_ESCAPES = frozenset(
+    {"item", "tolist", "numpy", "__array__", "__float__", "__int__", "__bool__", "__index__",
+     "__complex__"}
+)  # fmt: skip
+# Methods ending in "_" that do not write tensor data.
+_NOT_WRITES = frozenset({"requires_grad_", "share_memory_", "retain_grad", "record_stream"})
+# Frames of torch's dispatch wrappers between a user's call and __torch_function__.
+_WRAPPER_MODULES = frozenset({"torch.overrides", "torch._tensor", "torch.utils._device"})
+_COPY_WARNING = "To copy construct from a tensor"
 
 
 class _Tracked(Tensor):
@@ -51,20 +84,40 @@ class _Tracked(Tensor):
 
     @classmethod
     def __torch_function__(cls, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
-        kwargs = kwargs or {}
-        prov = _collect(args) | _collect(kwargs)
+        prov = _collect(args)
+        if kwargs:
+            prov = prov | _collect(kwargs)
+        else:
+            kwargs = {}
+        if prov and _CURRENT.get() is not None:
+            _check_call(func, args, kwargs, prov)
         with torch._C.DisableTorchFunctionSubclass():
             out = func(*args, **kwargs)
+        if prov:
+            target = _write_target(func, args, kwargs)
+            if target is not None:
+                _record_write(target, prov)
         return _wrap(out, prov) if prov else out
+
+
+def _storage_key(t: Tensor) -> int:
+    with torch._C.DisableTorchFunctionSubclass():
+        return t.untyped_storage().data_ptr()
 
 
 def _collect(obj: Any) -> frozenset[str]:
     if isinstance(obj, _Tracked):
-        return getattr(obj, "_scg_prov", _EMPTY)
+        prov = getattr(obj, "_scg_prov", _EMPTY)
+        if _WRITES:
+            extra = _WRITES.get(_storage_key(obj))
+            if extra is not None:
+                prov = prov | extra
+        return prov
     if isinstance(obj, list | tuple):
         out: frozenset[str] = _EMPTY
         for o in obj:
-            out = out | _collect(o)
+            if isinstance(o, Tensor | list | tuple | dict):
+                out = out | _collect(o)
         return out
     if isinstance(obj, dict):
         return _collect(list(obj.values()))
@@ -76,8 +129,14 @@ def _wrap(obj: Any, prov: frozenset[str]) -> Any:
         t = obj if isinstance(obj, _Tracked) else obj.as_subclass(_Tracked)
         t._scg_prov = getattr(t, "_scg_prov", _EMPTY) | prov
         return t
-    if isinstance(obj, tuple) and not hasattr(obj, "_fields"):
-        return tuple(_wrap(o, prov) for o in obj)
+    if isinstance(obj, tuple):
+        items = [_wrap(o, prov) for o in obj]
+        tp = type(obj)
+        if tp is tuple:
+            return tuple(items)
+        if hasattr(obj, "_fields"):  # a namedtuple
+            return tp(*items)
+        return tp(items)  # torch.return_types (max, sort, topk, ...): keep .values / .indices
     if isinstance(obj, list):
         return [_wrap(o, prov) for o in obj]
     return obj
@@ -85,6 +144,97 @@ def _wrap(obj: Any, prov: frozenset[str]) -> Any:
 
 def _plain(x: Tensor) -> Tensor:
     return x.as_subclass(Tensor) if isinstance(x, _Tracked) else x
+
+
+def _fname(func: Any) -> str:
+    return getattr(func, "__name__", "") or ""
+
+
+def _write_target(func: Any, args: tuple, kwargs: dict) -> Any:
+    """The tensor(s) an in-place function or an ``out=`` argument writes into (else ``None``)."""
+    out = kwargs.get("out")
+    if out is not None:
+        return out
+    name = _fname(func)
+    if (
+        (name.endswith("_") and not name.endswith("__") and name not in _NOT_WRITES)
+        or name == "__setitem__"
+        or kwargs.get("inplace") is True
+    ) and args:
+        return args[0]
+    return None
+
+
+def _record_write(target: Any, prov: frozenset[str]) -> None:
+    for t in target if isinstance(target, list | tuple) else (target,):
+        if isinstance(t, _Tracked):
+            t._scg_prov = getattr(t, "_scg_prov", _EMPTY) | prov
+            tracer = _CURRENT.get()
+            if tracer is not None and tracer.dependencies == "auto" and t.numel() > 0:
+                key = _storage_key(t)
+                _WRITES[key] = _WRITES.get(key, _EMPTY) | prov
+
+
+def _called_from_torch() -> bool:
+    """Whether the torch function being dispatched was called by torch's own Python code."""
+    f = sys._getframe(3)  # 0 this, 1 _check_call, 2 __torch_function__, 3 the caller
+    while f is not None and f.f_globals.get("__name__") in _WRAPPER_MODULES:
+        f = f.f_back
+    if f is None:
+        return False
+    mod = f.f_globals.get("__name__", "")
+    return mod == "torch" or mod.startswith("torch.")
+
+
+def _in_functorch() -> bool:
+    f = sys._getframe(3)
+    for _ in range(4):
+        if f is None:
+            return False
+        if "_functorch" in f.f_code.co_filename:
+            return True
+        f = f.f_back
+    return False
+
+
+def _check_call(func: Any, args: tuple, kwargs: dict, prov: frozenset[str]) -> None:
+    """Refuse, in an "auto" trace, a call that would drop the provenance ``prov``."""
+    tracer = _CURRENT.get()
+    if tracer is None or tracer.dependencies != "auto":
+        return
+    name = _fname(func)
+    nodes = sorted(prov)
+    if name in _ESCAPES:
+        if _called_from_torch():
+            return
+        raise TraceError(
+            f"Tensor.{name}() on a value computed from samples {nodes} leaves torch and loses"
+            " its provenance (a cost built from the result would miss those score terms); keep"
+            " the computation in torch ops (torch.where instead of `if`), or use"
+            " scg.trace('time')"
+        )
+    if name in ("dim", "size") and _in_functorch():
+        raise TraceError(
+            f"torch.func transforms (vmap) unwrap traced tensors: the result would lose the"
+            f" provenance of samples {nodes}; apply the function without vmap (torch ops"
+            " broadcast over the sample dimension) or use scg.trace('time')"
+        )
+    target = _write_target(func, args, kwargs)
+    if target is None:
+        return
+    plain = [
+        t
+        for t in (target if isinstance(target, list | tuple) else (target,))
+        if isinstance(t, Tensor) and not isinstance(t, _Tracked)
+    ]
+    if plain and not _called_from_torch():
+        how = "out=" if "out" in kwargs else f"Tensor.{name}"
+        raise TraceError(
+            f"in-place write ({how}) of a value computed from samples {nodes} into an untracked"
+            " tensor would lose its provenance; compute the result out of place"
+            " (torch.where(mask, x, r), r + x, torch.cat) or write into a tensor derived from"
+            " a sample"
+        )
 
 
 def provenance(value: Any) -> frozenset[str]:
@@ -115,12 +265,16 @@ class Tracer:
     Attributes:
         dependencies: ``"auto"`` (provenance tracking) or ``"time"`` (every earlier node).
         ancestors: per node (stochastic or cost), the stochastic nodes that influence it.
+        replay: a sample whose values every ``sample`` statement returns (``None``: draw).
     """
 
-    def __init__(self, dependencies: str = "auto") -> None:
+    def __init__(self, dependencies: str = "auto", *, replay: Sample | None = None) -> None:
         if dependencies not in ("auto", "time"):
             raise TraceError(f"dependencies={dependencies!r} is not allowed; use 'auto' or 'time'")
+        if replay is not None and not isinstance(replay, Sample):
+            raise TraceError(f"replay={replay!r} is not allowed; pass the Sample of a trace")
         self.dependencies = dependencies
+        self.replay = replay
         self._records: dict[str, StochasticRecord] = {}
         self._costs: dict[str, Tensor] = {}
         self.ancestors: dict[str, frozenset[str]] = {}
@@ -142,7 +296,11 @@ class Tracer:
         baseline: Baseline | None = None,
         baseline_inputs: tuple[Tensor, ...] = (),
     ) -> Tensor:
-        """Draw from ``dist`` and record a stochastic node (score function unless ``reparam``)."""
+        """Draw from ``dist`` and record a stochastic node (score function unless ``reparam``).
+
+        ``baseline_inputs`` are copied now, so later in-place writes cannot reach the baseline
+        (Theorem 2 needs ``b`` fixed by what is known when ``name`` is sampled).
+        """
         self._check_name(name)
         if not isinstance(dist, Distribution):
             raise TraceError(
@@ -160,16 +318,33 @@ class Tracer:
             )
         timed = self.dependencies == "time"
         anc = frozenset(self._records) if timed else _dist_provenance(dist)
-        if reparam:
-            if not dist.has_rsample:
-                raise ReparamError(
-                    f"sample({name!r}): reparam=True but {type(dist).__name__} has no rsample; use"
-                    " reparam=False or a reparameterizable distribution"
+        if reparam and not dist.has_rsample:
+            raise ReparamError(
+                f"sample({name!r}): reparam=True but {type(dist).__name__} has no rsample; use"
+                " reparam=False or a reparameterizable distribution"
+            )
+        if self.replay is not None:
+            old = self.replay.stochastic.get(name)
+            if old is None:
+                raise TraceError(
+                    f"sample({name!r}): the replayed sample has no site {name!r}; it has"
+                    f" {sorted(self.replay.stochastic)}"
                 )
+            if reparam or old.reparam:
+                raise TraceError(
+                    f"sample({name!r}): replay does not support pathwise (reparam=True) sites"
+                )
+            value = old.value
+        elif reparam:
             value = _plain(dist.rsample())
         else:
             value = _plain(dist.sample())
         lp = _plain(dist.log_prob(value))
+        if not bool(torch.isfinite(lp.detach()).all()):
+            raise InvalidValueError(
+                f"sample({name!r}): log-probability of the draw is not finite (NaN or invalid"
+                " distribution arguments); check the parameters of its distribution"
+            )
         self.ancestors[name] = anc
         self._records[name] = StochasticRecord(
             name=name,
@@ -178,10 +353,11 @@ class Tracer:
             reparam=reparam,
             influenced_costs=(),
             baseline=baseline,
-            baseline_inputs=tuple(_plain(b).detach() for b in baseline_inputs),
+            baseline_inputs=tuple(_plain(b).detach().clone() for b in baseline_inputs),
+            baseline_state=baseline.state() if baseline is not None else None,
         )
         self._sample = None
-        if self.dependencies == "time":
+        if timed:
             return value
         return _wrap(value, anc | {name})
 
@@ -202,8 +378,12 @@ class Tracer:
                 f"cost {name!r} has shape {list(value.shape)} and dtype {value.dtype}; a cost must"
                 " be a float of shape [n] (one per sample) or [] (sum the other dimensions)"
             )
-        if self.dependencies == "time" or (not prov and not value.requires_grad):
-            prov = frozenset(self._records)  # conservative: every earlier node
+        if not bool(torch.isfinite(_plain(value).detach()).all()):
+            raise InvalidValueError(
+                f"cost {name!r} has a NaN or infinite value; costs must be finite"
+            )
+        if self.dependencies == "time":
+            prov = frozenset(self._records)  # every earlier node (Eq. 44-45 reward-to-go)
         self.ancestors[name] = prov
         self._costs[name] = _plain(value)
         self._sample = None
@@ -226,12 +406,16 @@ class Tracer:
                 " have the same shape [n]"
             )
         n = sizes.pop() if sizes else 1
+        if n < 1:
+            bad = next(c for c, v in self._costs.items() if v.dim() == 1)
+            raise TraceError(f"cost {bad!r} has shape [0]; a trace needs at least one sample")
         costs = {c: (v if v.dim() == 1 else v.expand(n)) for c, v in self._costs.items()}
         records = {}
         for name, rec in self._records.items():
             lp = rec.log_prob
             assert lp is not None
-            if lp.dim() > 0:
+            shared = lp.dim() == 0
+            if not shared:
                 if n > 1 and lp.shape[0] != n:
                     raise NodeSpecError(
                         f"sample {name!r}: log_prob has shape {list(lp.shape)}; with costs of"
@@ -241,7 +425,15 @@ class Tracer:
                 lp = lp.reshape(n, -1).sum(1) if n > 1 else lp.sum().reshape(1)
             infl = tuple(c for c in self._costs if name in self.ancestors[c])
             records[name] = StochasticRecord(
-                name, rec.value, lp, rec.reparam, infl, rec.baseline, rec.baseline_inputs
+                name,
+                rec.value,
+                lp,
+                rec.reparam,
+                infl,
+                rec.baseline,
+                rec.baseline_inputs,
+                baseline_state=rec.baseline_state,
+                shared=shared,
             )
         self._sample = Sample(n=n, stochastic=records, cost_values=costs)
         return self._sample
@@ -257,13 +449,34 @@ class Tracer:
 
 
 @contextmanager
-def trace(dependencies: str = "auto") -> Iterator[Tracer]:
-    """Record the ``scg.sample`` / ``scg.cost`` statements of the enclosed code in a Tracer."""
-    tracer = Tracer(dependencies)
+def trace(dependencies: str = "auto", *, replay: Sample | None = None) -> Iterator[Tracer]:
+    """Record the ``scg.sample`` / ``scg.cost`` statements of the enclosed code in a Tracer.
+
+    Args:
+        dependencies: ``"auto"`` (provenance tracking; leaving torch raises) or ``"time"``.
+        replay: re-run with the values of this sample (see the module docstring).
+    """
+    global _WRITES
+    tracer = Tracer(dependencies, replay=replay)
     token = _CURRENT.set(tracer)
+    saved_writes, _WRITES = _WRITES, {}
     try:
-        yield tracer
+        with warnings.catch_warnings():
+            if dependencies == "auto":
+                # torch.tensor(t) copies t's data without calling back into Python: the only
+                # signal is torch's own warning, which we turn into an error here.
+                warnings.filterwarnings("error", message=_COPY_WARNING, category=UserWarning)
+            try:
+                yield tracer
+            except UserWarning as e:
+                if _COPY_WARNING not in str(e):
+                    raise
+                raise TraceError(
+                    "torch.tensor(t) inside scg.trace() copies t without its provenance; use"
+                    " t.clone().detach() or torch.as_tensor(t), which keep it"
+                ) from None
     finally:
+        _WRITES = saved_writes
         _CURRENT.reset(token)
 
 
