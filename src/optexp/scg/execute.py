@@ -16,7 +16,15 @@ from torch import Tensor
 from torch.distributions import Distribution
 
 from .baselines import check_baseline_inputs
-from .errors import Condition1Error, NodeSpecError, NonScalarCostError, ReparamError
+from .errors import (
+    Condition1Error,
+    InvalidValueError,
+    NodeSpecError,
+    NonScalarCostError,
+    ReparamError,
+    SCGError,
+)
+from .gradcheck import DropRecorder, check_drops, check_output, check_parents
 from .graph import Graph, Node, NodeKind
 from .sample import Sample, StochasticRecord
 
@@ -97,7 +105,7 @@ def run_graph(
                 f" {sorted(sizes)}; pass n"
             )
         n = sizes.pop()
-    if not isinstance(n, int) or n < 1:
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise NodeSpecError(f"n={n!r} is not allowed; use a positive int")
     fixed = fixed or {}
     rng_states = rng_states or {}
@@ -122,6 +130,27 @@ def _forward(
     log_probs: dict[str, Tensor | None] = {}
     states: dict[str, Tensor] = {}
     grad_on = torch.is_grad_enabled()
+    # Checks 2 and 3 of gradcheck run on the first sample of each version of the graph.
+    thorough = grad_on and not graph._cache.get("grad_checked", False)
+    stop_fns: list[Any] = []  # grad_fns of earlier node values: reachability stops there
+    input_names = {id(nd.value): k for k, nd in nodes.items() if nd.kind is NodeKind.INPUT}
+
+    def call(node: Node, args: list[Any]) -> tuple[Any, list[tuple[str, list[Tensor]]]]:
+        if not thorough:
+            return node.fn(*args), []  # type: ignore[misc]
+        rec = DropRecorder()
+        with rec:
+            out = node.fn(*args)  # type: ignore[misc]
+        return out, rec.drops
+
+    def thorough_checks(node: Node, args: list[Any], out: Any, drops: list[Any]) -> None:
+        if not thorough or not isinstance(out, Tensor):
+            return
+        check_parents(node.name, node.parents, args, out, {id(f) for f in stop_fns})
+        check_drops(node.name, drops, out, input_names)
+        if out.grad_fn is not None:
+            stop_fns.append(out.grad_fn)
+
     for name in order:
         node = nodes[name]
         args = [vals[p] for p in node.parents]
@@ -137,23 +166,21 @@ def _forward(
             continue
         if node.kind in (NodeKind.DETERMINISTIC, NodeKind.COST):
             of = node.extra.get("log_prob_of")
-            out = log_probs[of] if of is not None else node.fn(*args)  # type: ignore[misc]
-            if grad_on and node.kind is NodeKind.DETERMINISTIC:
-                grad_parents = [
-                    p for p, a in zip(node.parents, args, strict=True) if _needs_grad(a)
-                ]
-                if grad_parents and not node.differentiable:
-                    raise Condition1Error(
-                        f"Condition 1 fails: non-differentiable node {name!r} receives gradients"
-                        f" from {grad_parents}; block the path with a stochastic node"
-                    )
-                if grad_parents and not _needs_grad(out):
-                    raise Condition1Error(
-                        f"Condition 1 fails: node {name!r} drops the gradient of its parents"
-                        f" {grad_parents} (a non-differentiable step such as round/argmax/detach"
-                        " on an unblocked path); block the path with a stochastic node (a parent"
-                        " the function ignores should not be listed)"
-                    )
+            out, drops = (log_probs[of], []) if of is not None else call(node, args)
+            if grad_on and of is None:
+                if not node.differentiable:
+                    grad_parents = [
+                        p for p, a in zip(node.parents, args, strict=True) if _needs_grad(a)
+                    ]
+                    if grad_parents:
+                        raise Condition1Error(
+                            f"Condition 1 fails: non-differentiable node {name!r} receives"
+                            f" gradients from {grad_parents}; block the path with a stochastic"
+                            " node"
+                        )
+                else:
+                    check_output(name, node.parents, args, out)  # Condition 1, check 1
+                    thorough_checks(node, args, out, drops)
             if node.kind is NodeKind.COST:
                 out = _check_cost(name, out, is_b, n)
                 is_b = True
@@ -192,12 +219,7 @@ def _forward(
                 )
             vals[name], batched[name], log_probs[name] = out, True, None
             continue
-        dist = node.fn(*args)  # type: ignore[misc]
-        if not isinstance(dist, Distribution):
-            raise NodeSpecError(
-                f"node {name!r}: function returned {type(dist).__name__}; a stochastic node must"
-                " return a torch.distributions.Distribution (or use likelihood=False)"
-            )
+        dist, drops = _make_dist(node, args, call)
         shape = torch.Size() if is_b else torch.Size([n])
         if enumerate_:
             if node.reparam:
@@ -214,7 +236,7 @@ def _forward(
                 log_probs[k] = _tile(lp, m)
             value = grid.repeat(k_old, *([1] * (grid.dim() - 1)))
             args = [vals[p] for p in node.parents]
-            dist = node.fn(*args)  # type: ignore[misc]
+            dist, drops = _make_dist(node, args, call)
             is_b = True
         elif node.reparam:
             if not dist.has_rsample:
@@ -231,15 +253,20 @@ def _forward(
         else:
             value = dist.sample(shape)
         lp = _reduce_log_prob(dist.log_prob(value), n, name)
-        if grad_on and not node.reparam:
-            grad_parents = [p for p, a in zip(node.parents, args, strict=True) if _needs_grad(a)]
-            if grad_parents and not lp.requires_grad:
-                raise Condition1Error(
-                    f"Condition 1 fails: log p({name} | parents) is not differentiable w.r.t."
-                    f" {grad_parents}; build the distribution from its parents with torch ops (a"
-                    " parent the function ignores should not be listed)"
-                )
+        if not bool(torch.isfinite(lp.detach()).all()):
+            raise InvalidValueError(
+                f"node {name!r}: the log-probability of its samples is not finite (NaN or"
+                " invalid distribution arguments, e.g. NaN parameters)"
+            )
+        if grad_on:
+            # Condition 1: a score node needs d/dθ log p; a pathwise node a differentiable draw.
+            out = value if node.reparam else lp
+            what = "sample (pathwise)" if node.reparam else "log-probability"
+            check_output(name, node.parents, args, out, what)
+            thorough_checks(node, args, out, drops)
         vals[name], batched[name], log_probs[name] = value, True, lp
+    if grad_on:
+        graph._cache["grad_checked"] = True
     cost_values = {c: vals[c] for c in graph.names(NodeKind.COST)}
     ref = next(iter(cost_values.values()))
     records: dict[str, StochasticRecord] = {}
@@ -277,6 +304,23 @@ def _forward(
     )
 
 
+def _make_dist(node: Node, args: list[Any], call: Any) -> tuple[Distribution, list[Any]]:
+    """Build a stochastic node's distribution; torch's argument errors name the node."""
+    try:
+        dist, drops = call(node, args)
+    except SCGError:
+        raise
+    except ValueError as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise InvalidValueError(f"node {node.name!r}: invalid distribution arguments: {msg}") from e
+    if not isinstance(dist, Distribution):
+        raise NodeSpecError(
+            f"node {node.name!r}: function returned {type(dist).__name__}; a stochastic node must"
+            " return a torch.distributions.Distribution (or use likelihood=False)"
+        )
+    return dist, drops
+
+
 def _check_cost(name: str, out: Any, is_b: bool, n: int) -> Tensor:
     """A cost is one scalar per sample: shape ``[n]`` (batched) or ``[]`` (shared)."""
     if not isinstance(out, Tensor):
@@ -291,6 +335,8 @@ def _check_cost(name: str, out: Any, is_b: bool, n: int) -> Tensor:
         raise NonScalarCostError(
             f"cost {name!r} has dtype {out.dtype}; costs must be floating point"
         )
+    if not bool(torch.isfinite(out.detach()).all()):
+        raise InvalidValueError(f"cost {name!r} has a NaN or infinite value; costs must be finite")
     expected = [n] if is_b else []
     if list(out.shape) != expected:
         raise NonScalarCostError(

@@ -21,6 +21,7 @@ sec. 5.10.1: it is a deterministic function of its parents and of an exogenous n
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -124,6 +125,21 @@ class Node:
 ParentLike = NodeRef | str
 
 
+def _check_arity(node: Node) -> None:
+    """A node function must accept its parents' values as positional arguments."""
+    try:
+        sig = inspect.signature(node.fn)  # type: ignore[arg-type]
+    except (TypeError, ValueError):  # builtins without a signature: checked when called
+        return
+    try:
+        sig.bind(*node.parents)
+    except TypeError:
+        raise NodeSpecError(
+            f"node {node.name!r}: function{sig} cannot take its {len(node.parents)} parent"
+            f" value(s) {list(node.parents)}; give it one positional argument per parent"
+        ) from None
+
+
 class Graph:
     """A stochastic computation graph (Definition 3), built node by node.
 
@@ -155,6 +171,8 @@ class Graph:
                 f"node {node.name!r}: function {node.fn!r} is not callable; pass a function of the"
                 " parents"
             )
+        if node.fn is not None and "log_prob_of" not in node.extra:
+            _check_arity(node)
         self._nodes[node.name] = node
         self._cache.clear()
         return NodeRef(node.name, id(self), self)
