@@ -18,30 +18,47 @@ def exact_grad(case: Case) -> torch.Tensor:
     return g
 
 
-@pytest.mark.parametrize("form", ["logprob", "ratio", "dice"])
-def test_figure11_mean_within_4_stderr(continuous_case: Case, form: str) -> None:
+def _within(stats: scg.EstimatorStats, target: torch.Tensor) -> bool:
+    return bool(torch.all((stats.mean - target).abs() < 4 * stats.stderr))
+
+
+def test_figure11_mean_within_4_stderr(continuous_case: Case) -> None:
     # Corollary 1: E[∂L/∂θ] = ∂/∂θ E[Σ c]; per-sample gradients give the standard error.
     s = continuous_case.graph.sample(n=N, seed=1)
-    per = s.surrogate(form, reduction="none")
+    per = s.surrogate(reduction="none")
     grads = scg.per_sample_gradients(per, continuous_case.theta)
     stats = scg.estimator_stats(grads)
     target = exact_grad(continuous_case)
     assert stats.stderr > 0
-    assert abs(stats.mean - target) < 4 * stats.stderr, (stats.mean, target, stats.stderr)
+    assert _within(stats, target), (stats.mean, target, stats.stderr)
     # The mean-reduced surrogate's gradient is the mean of the per-sample gradients.
-    (g_mean,) = torch.autograd.grad(s.replay().surrogate(form), continuous_case.theta)
+    (g_mean,) = torch.autograd.grad(s.replay().surrogate(), continuous_case.theta)
     torch.testing.assert_close(g_mean, stats.mean, rtol=1e-9, atol=1e-12)
 
 
-def test_dropping_the_score_term_is_detected(continuous_case: Case) -> None:
-    # The test above can fail: a pathwise-only estimator (no score terms) is biased here.
+def test_the_4_stderr_check_rejects_a_wrong_estimator(continuous_case: Case) -> None:
+    # The same check on the same samples rejects the estimator with half its score terms
+    # (every Figure-11 graph has a score term with a nonzero mean, blocked paths included).
     s = continuous_case.graph.sample(n=N, seed=1)
-    if s.costs.requires_grad:
-        grads = scg.per_sample_gradients(s.costs, continuous_case.theta)
-        stats = scg.estimator_stats(grads)
-        assert abs(stats.mean - exact_grad(continuous_case)) > 4 * stats.stderr
-    else:  # every path is blocked: without score terms the estimate is exactly 0
-        assert abs(exact_grad(continuous_case)) > 0.1
+    per = s.costs.clone()
+    for name, rec in s.stochastic.items():
+        if rec.is_score:
+            per = per + 0.5 * rec.log_prob * s.q_hat(name)
+    stats = scg.estimator_stats(scg.per_sample_gradients(per, continuous_case.theta))
+    assert not _within(stats, exact_grad(continuous_case)), (stats.mean, stats.stderr)
+
+
+@pytest.mark.parametrize("form", ["ratio", "dice"])
+def test_other_forms_have_the_log_prob_forms_first_order_gradients(
+    continuous_case: Case, form: str
+) -> None:
+    # Not independent evidence of unbiasedness: at the sampling point the ratio and DiCE forms
+    # have, sample by sample, the same first derivative as the log-prob form (DiCE differs
+    # from second order on: test_scg_higher_order.py).
+    s = continuous_case.graph.sample(n=256, seed=2)
+    ref = scg.per_sample_gradients(s.surrogate(reduction="none"), continuous_case.theta)
+    got = scg.per_sample_gradients(s.surrogate(form, reduction="none"), continuous_case.theta)
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("form", ["logprob", "ratio", "dice"])
@@ -126,15 +143,31 @@ def test_bernoulli_batched_data_input() -> None:
     torch.testing.assert_close(grad, expected)
 
 
-def test_importance_surrogate_matches_ratio_form_and_is_exact_off_policy() -> None:
+def test_importance_surrogate_matches_ratio_form_at_theta_old() -> None:
     case = fig11_5_discrete()
     enum = scg.enumerate_graph(case.graph)
     (g_ratio,) = torch.autograd.grad(enum.surrogate("ratio"), case.theta)
     (g_imp,) = torch.autograd.grad(scg.importance_surrogate(enum), case.theta)
     torch.testing.assert_close(g_imp, g_ratio)
-    # At θ_old every ratio is 1: the value is E[Σ c] + Σ_w E[Q̂_w].
-    value = scg.importance_surrogate(enum)
-    expected = scg.expectation(case.graph) + sum(
-        (enum.weights * enum.q_hat(w)).sum() for w in ("x1", "x2")
-    )
-    torch.testing.assert_close(value, expected)
+
+
+def test_importance_surrogate_is_exact_off_policy_for_one_node() -> None:
+    # One categorical node, cost not depending on θ directly: with the configurations and Q̂
+    # of θ_old, L(θ) = E_old[c] + Σ_x p_old(x) p_θ(x)/p_old(x) c(x) = E_old[c] + E_θ[c], so at
+    # every θ ≠ θ_old its gradient is exactly ∇E_θ[c] (Eq. 35's importance sampling).
+    th = torch.tensor([0.2, -0.4, 0.9], dtype=D, requires_grad=True)
+    vals = torch.tensor([1.0, -2.0, 3.0], dtype=D)
+    g = scg.Graph()
+    t = g.input("theta", th)
+    x = g.stochastic("x", lambda t: Categorical(logits=t), t)
+    g.cost("f", lambda x: vals[x], x)
+    old = scg.enumerate_graph(g)
+    (g_old,) = torch.autograd.grad(scg.expectation(g), th)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        with torch.no_grad():
+            th.copy_(torch.randn(3, generator=gen, dtype=D))
+        (got,) = torch.autograd.grad(scg.importance_surrogate(old), th)
+        (ref,) = torch.autograd.grad(scg.expectation(g), th)
+        torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-12)
+        assert (ref - g_old).abs().max() > 0.05  # θ really moved away from θ_old

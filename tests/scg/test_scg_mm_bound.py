@@ -62,12 +62,59 @@ def test_mm_iterations_decrease_the_objective() -> None:
     assert values[-1] < values[0] - 0.1
 
 
-def test_monte_carlo_bound_from_samples() -> None:
-    g, _ = negative_cost_graph()
+def test_monte_carlo_bound_away_from_theta_old() -> None:
+    # Samples at θ_old, bound evaluated at θ_new (the log-ratio terms of Eq. 41 are nonzero):
+    # the Monte-Carlo bound is within 4 SE of the exact one, which lies above E_new; dropping
+    # the log-ratio terms fails the same check.
+    g, th = negative_cost_graph()
     s = g.sample(n=20_000, seed=0)
-    per = s.costs.detach()
-    u = scg.mm_bound(s)
-    torch.testing.assert_close(u, per.mean())  # at θ_old the log-ratio terms vanish
+    exact_old = scg.enumerate_graph(g)
+    with torch.no_grad():
+        th.copy_(torch.tensor([1.0, -1.5], dtype=D))
+    per = scg.mm_bound(s, reduction="none").detach()
+    st = scg.estimator_stats(per)
+    u_exact = scg.mm_bound(exact_old).detach()
+    assert abs(st.mean - u_exact) < 4 * st.stderr, (st.mean, u_exact, st.stderr)
+    assert float(u_exact - scg.expectation(g).detach()) > 1e-3  # above E_new, not tight
+    assert abs(s.costs.detach().mean() - u_exact) > 4 * st.stderr  # without the log ratios
+
+
+def test_mm_bound_of_a_traced_program_equals_the_explicit_graph() -> None:
+    g, th = negative_cost_graph()
+
+    def program() -> None:
+        x1 = scg.sample("x1", Bernoulli(logits=th[0].expand(512)))
+        x2 = scg.sample("x2", Bernoulli(logits=th[1] + 2 * x1))
+        scg.cost("f1", -(1.0 + x1))
+        scg.cost("f2", -(0.5 + 2 * x2 + x1 * x2))
+
+    s = g.sample(n=512, seed=3)
+    torch.manual_seed(3)
+    with scg.trace() as t_old:
+        program()
+    old = t_old.to_sample()
+    torch.testing.assert_close(old.costs, s.costs.detach())
+    with torch.no_grad():
+        th.copy_(torch.tensor([0.9, -1.1], dtype=D))
+    with scg.trace(replay=old) as t_new:
+        program()
+    u_trace = scg.mm_bound(old, t_new.to_sample())
+    u_graph = scg.mm_bound(s)
+    torch.testing.assert_close(u_trace, u_graph)
+    (g_trace,) = torch.autograd.grad(u_trace, th)
+    (g_graph,) = torch.autograd.grad(u_graph, th)
+    torch.testing.assert_close(g_trace, g_graph)
+    with pytest.raises(scg.MMBoundError, match="pass new="):
+        scg.mm_bound(old)
+
+
+def test_mm_bound_of_a_trace_refuses_parameter_dependent_costs() -> None:
+    th = torch.tensor(0.3, dtype=D, requires_grad=True)
+    with scg.trace() as t:
+        x = scg.sample("x", Bernoulli(logits=th.expand(8)))
+        scg.cost("f", -(x + th**2))
+    with pytest.raises(scg.MMBoundError, match=r"costs \['f'\] depend differentiably"):
+        scg.mm_bound(t.to_sample(), t.to_sample())
 
 
 def test_refuses_positive_costs() -> None:

@@ -147,7 +147,7 @@ def surrogate(
     return _reduce(sample, per, reduction)
 
 
-def mm_bound(old: Sample, new: Sample | None = None) -> Tensor:
+def mm_bound(old: Sample, new: Sample | None = None, *, reduction: str = "mean") -> Tensor:
     """Eq. (41): an upper bound on ``E_{θ_new}[Σ c]`` from samples drawn at ``θ_old``.
 
     ``U(θ_new) = mean[Σ_c ĉ + Σ_v log(p(v | ·, θ_new) / p(v | ·, θ_old)) Q̂_v]``
@@ -155,9 +155,12 @@ def mm_bound(old: Sample, new: Sample | None = None) -> Tensor:
     majorization-minimization step (sec. 5.9).
 
     Args:
-        old: samples drawn at ``θ_old`` (an explicit graph's sample).
+        old: samples drawn at ``θ_old`` (an explicit graph's sample or a trace's
+            ``to_sample()``).
         new: the same samples re-evaluated at ``θ_new``; default ``old.replay()`` at the current
-            parameter values.
+            parameter values. For a traced program, re-run it inside
+            ``scg.trace(replay=old)`` and pass that trace's ``to_sample()``.
+        reduction: ``"mean"`` (the bound) or ``"none"`` (its per-sample terms, ``[n]``).
 
     Raises:
         MMBoundError: a sampled cost is positive (condition 1) or a cost is deterministically
@@ -179,6 +182,19 @@ def mm_bound(old: Sample, new: Sample | None = None) -> Tensor:
                     f" input {theta!r}; it needs costs that parameters reach only through"
                     " stochastic nodes"
                 )
+    else:  # a traced program: parameters reach a cost deterministically iff it needs grad
+        bad = [c for c, v in old.cost_values.items() if v.requires_grad]
+        bad += [f"(pathwise node {k!r})" for k, r in old.stochastic.items() if r.reparam]
+        if bad:
+            raise MMBoundError(
+                f"MM bound (Eq. 41) refused: costs {bad} depend differentiably on parameters; it"
+                " needs costs that parameters reach only through stochastic nodes"
+            )
+        if new is None:
+            raise MMBoundError(
+                "MM bound of a traced program: pass new=, the program re-run inside"
+                " scg.trace(replay=old) at the new parameters"
+            )
     if new is None:
         new = old.replay()
     for c, v in new.cost_values.items():
@@ -195,6 +211,10 @@ def mm_bound(old: Sample, new: Sample | None = None) -> Tensor:
         old_lp = old.stochastic[name].log_prob
         assert old_lp is not None
         per = per + (rec.log_prob - old_lp.detach()) * old.q_hat(name)  # Eq. (41)
+    if reduction == "none":
+        return per
+    if reduction != "mean":
+        raise NodeSpecError(f"reduction={reduction!r} is not allowed; use 'mean' or 'none'")
     return (old.sample_weights() * per).sum()
 
 
@@ -204,8 +224,14 @@ def importance_surrogate(old: Sample, new: Sample | None = None) -> Tensor:
     ``L(θ) = mean[Σ_w p_θ(ŵ | DEPS_w) / p̂_w · (Q̂_w − b_w) + Σ_c c_θ(DEPS_c)]`` with the samples,
     ``Q̂_w`` and the baselines ``b_w`` of ``old`` held fixed; ``new`` is ``old`` re-evaluated at
     θ (default ``old.replay()``). At θ = θ_old it has the value and gradient of
-    ``old.surrogate("ratio")``, so a line search or trust-region step can use it.
+    ``old.surrogate("ratio")``, so a line search or trust-region step can use it. For a traced
+    program pass ``new`` (the program re-run inside ``scg.trace(replay=old)``).
     """
+    if new is None and old.graph is None:
+        raise NodeSpecError(
+            "importance_surrogate of a traced program: pass new=, the program re-run inside"
+            " scg.trace(replay=old)"
+        )
     if new is None:
         new = old.replay()
     per = new.costs.clone()
