@@ -51,7 +51,9 @@ def test_reinforce_mdp_gradient_equals_rl_policy_gradient() -> None:
         torch.testing.assert_close(a, -T * b, rtol=1e-4, atol=1e-6)
 
 
-def test_gru_pomdp_one_iteration() -> None:
+def test_gru_pomdp_gradient_is_reward_to_go_reinforce() -> None:
+    # Eq. (45) with dependencies="time": the traced surrogate's gradient equals a hand-written
+    # REINFORCE with reward-to-go and the learned baseline b_t, on the same rollout.
     pytest.importorskip("gymnasium")
     from gru_pomdp import RecurrentPolicy, TimeValue, rollout
 
@@ -63,10 +65,19 @@ def test_gru_pomdp_one_iteration() -> None:
     env = ContinuousCartPole(num_envs=8, max_steps=20, hide_velocities=True)
     env.reset(seed=0)
     tr, mean_len = rollout(pol, base, env, horizon=20)
-    tr.surrogate().backward()
     assert 1 <= mean_len <= 20
-    assert pol.cell.weight_ih.grad is not None  # type: ignore[union-attr]
-    # Eq. (45) with dependencies="time": a_k's Q̂ is the reward-to-go from step k.
     smp = tr.to_sample()
-    assert smp.stochastic["a3"].influenced_costs[0] == "c3"
-    assert "c2" not in smp.stochastic["a3"].influenced_costs
+    params = list(pol.parameters())
+    got = torch.autograd.grad(tr.surrogate(fit_baselines=False), params, retain_graph=True)
+    k_max = len(smp.stochastic)
+    costs = torch.stack([smp.cost_values[f"c{k}"] for k in range(k_max)])  # [K, n]
+    to_go = costs.flip(0).cumsum(0).flip(0)  # Σ_{j ≥ k} c_j
+    hand = sum(
+        smp.stochastic[f"a{k}"].log_prob * (to_go[k] - smp.baseline_values[f"a{k}"])
+        for k in range(k_max)
+    )
+    ref = torch.autograd.grad(hand.mean(), params)  # type: ignore[union-attr]
+    for a, b in zip(got, ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    assert max(float(r.abs().max()) for r in ref) > 1e-3
+    assert float(smp.baseline_values["a3"].abs().max()) > 0  # the baseline is subtracted

@@ -68,17 +68,33 @@ def test_provenance_through_modules_and_discrete_ops() -> None:
     assert t.influenced("h") == {"c1"} and t.influenced("u") == {"c2"}
 
 
-def test_trace_baselines_and_reparam() -> None:
-    rb = scg.RunningAverage()
-    th = torch.tensor(0.3, dtype=D, requires_grad=True)
-    for _ in range(3):
-        with scg.trace() as t:
-            x = scg.sample("x", Normal(th.expand(64), 1.0), baseline=rb)
-            z = scg.sample("z", Normal(x, 1.0), reparam=True)
-            scg.cost("f", (z - 2.0) ** 2)
-        t.surrogate().backward()
-    assert rb.value is not None
-    assert t.to_sample().stochastic["z"].reparam
+def test_trace_baselines_and_reparam_equal_the_explicit_graph() -> None:
+    # x ~ N(θ, 1) with a running-average baseline, z ~ N(x, 1) pathwise, f = (z − 2)²: three
+    # iterations, same draws; gradients and baseline states must agree exactly.
+    th_t = torch.tensor(0.3, dtype=D, requires_grad=True)
+    th_g = torch.tensor(0.3, dtype=D, requires_grad=True)
+    rb_t, rb_g = scg.RunningAverage(0.5), scg.RunningAverage(0.5)
+    g = scg.Graph()
+    t = g.input("theta", th_g)
+    x = g.stochastic("x", lambda t: Normal(t, 1.0), t, baseline=rb_g)
+    z = g.stochastic("z", lambda x: Normal(x, 1.0), x, reparam=True)
+    g.cost("f", lambda z: (z - 2.0) ** 2, z)
+    for it in range(3):
+        s = g.sample(n=64, seed=it)
+        torch.manual_seed(it)
+        with scg.trace() as tr:
+            xt = scg.sample("x", Normal(th_t.expand(64), 1.0), baseline=rb_t)
+            zt = scg.sample("z", Normal(xt, 1.0), reparam=True)
+            scg.cost("f", (zt - 2.0) ** 2)
+        (gt,) = torch.autograd.grad(tr.surrogate(), th_t)
+        (gg,) = torch.autograd.grad(s.surrogate(), th_g)
+        torch.testing.assert_close(gt, gg, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(
+            tr.to_sample().baseline_values["x"], s.baseline_values["x"], rtol=0, atol=0
+        )
+        assert rb_t.value == rb_g.value
+    assert float(s.baseline_values["x"][0]) != 0.0  # the baseline was really subtracted
+    assert tr.to_sample().stochastic["z"].reparam and tr.influenced("x") == {"z", "f"}
 
 
 def test_trace_errors() -> None:
