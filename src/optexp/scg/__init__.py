@@ -33,6 +33,7 @@ from .errors import (
 )
 from .exact import enumerate_graph, expectation
 from .graph import Graph, Node, NodeKind, NodeRef
+from .loaded_dice import loaded_dice, reward_to_go
 from .sample import Sample, StochasticRecord
 from .surrogate import importance_surrogate, magic_box, mm_bound, surrogate
 from .trace import Tracer, cost, provenance, sample, trace
@@ -69,10 +70,12 @@ __all__ = [
     "estimator_stats",
     "expectation",
     "importance_surrogate",
+    "loaded_dice",
     "magic_box",
     "mm_bound",
     "per_sample_gradients",
     "provenance",
+    "reward_to_go",
     "sample",
     "surrogate",
     "trace",
