@@ -28,10 +28,11 @@ def test_nan_parameter_names_the_node() -> None:
     nan = torch.tensor(float("nan"), dtype=D, requires_grad=True)
     with pytest.raises(scg.InvalidValueError, match=r"^node 'x': invalid distribution arguments"):
         _graph(nan, validate=True).sample(n=4)
+    s = _graph(nan, validate=False).sample(n=4)
     with pytest.raises(
         scg.InvalidValueError, match=r"^node 'x': the log-probability .* not finite"
     ):
-        _graph(nan, validate=False).sample(n=4)
+        s.surrogate()
 
 
 def test_invalid_distribution_arguments_name_the_node() -> None:
@@ -64,8 +65,10 @@ def test_non_finite_costs_name_the_cost(bad: float) -> None:
     t = g.input("t", torch.tensor(0.0, dtype=D))
     x = g.stochastic("x", lambda t: Normal(t, 1.0), t)
     g.cost("f", lambda x: x * bad, x)
-    with pytest.raises(scg.InvalidValueError, match=r"^cost 'f' has a NaN or infinite value"):
-        g.sample(n=4)
+    s = g.sample(n=4)
+    for form in ("logprob", "ratio", "dice"):
+        with pytest.raises(scg.InvalidValueError, match=r"^cost 'f' has a NaN or infinite value"):
+            s.surrogate(form)
 
 
 def test_errors_are_one_line() -> None:

@@ -183,14 +183,20 @@ def test_constant_and_data_only_costs_are_influenced_by_nothing() -> None:
 
 def test_non_finite_costs_and_log_probs_raise() -> None:
     _, dist = _normal()
-    with pytest.raises(scg.InvalidValueError, match="cost 'f' has a NaN"), scg.trace():
+    with scg.trace() as t:
         x = scg.sample("x", dist)
         scg.cost("f", x * float("nan"))
-    with pytest.raises(scg.InvalidValueError, match="cost 'f' has a NaN or infinite"), scg.trace():
+    with pytest.raises(scg.InvalidValueError, match="cost 'f' has a NaN"):
+        t.surrogate()
+    with scg.trace() as t:
         scg.cost("f", torch.tensor([1.0, float("inf")]))
+    with pytest.raises(scg.InvalidValueError, match="cost 'f' has a NaN or infinite"):
+        t.surrogate()
     bad = Normal(torch.tensor([0.0, float("nan")]), 1.0, validate_args=False)
-    with pytest.raises(scg.InvalidValueError, match=r"sample\('x'\): log-probability"), scg.trace():
-        scg.sample("x", bad)
+    with scg.trace() as t:
+        scg.cost("g", scg.sample("x", bad) * 0.0 + 1.0)
+    with pytest.raises(scg.InvalidValueError, match=r"node 'x': the log-probability"):
+        t.surrogate()
 
 
 def test_empty_trace_raises() -> None:

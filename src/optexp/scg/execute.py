@@ -253,11 +253,6 @@ def _forward(
         else:
             value = dist.sample(shape)
         lp = _reduce_log_prob(dist.log_prob(value), n, name)
-        if not bool(torch.isfinite(lp.detach()).all()):
-            raise InvalidValueError(
-                f"node {name!r}: the log-probability of its samples is not finite (NaN or"
-                " invalid distribution arguments, e.g. NaN parameters)"
-            )
         if grad_on:
             # Condition 1: a score node needs d/dθ log p; a pathwise node a differentiable draw.
             out = value if node.reparam else lp
@@ -335,8 +330,6 @@ def _check_cost(name: str, out: Any, is_b: bool, n: int) -> Tensor:
         raise NonScalarCostError(
             f"cost {name!r} has dtype {out.dtype}; costs must be floating point"
         )
-    if not bool(torch.isfinite(out.detach()).all()):
-        raise InvalidValueError(f"cost {name!r} has a NaN or infinite value; costs must be finite")
     expected = [n] if is_b else []
     if list(out.shape) != expected:
         raise NonScalarCostError(

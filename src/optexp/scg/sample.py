@@ -101,6 +101,38 @@ class Sample:
             q = q + self.cost_values[c].detach()
         return q
 
+    def check_finite(self, value: Tensor, *also: Sample) -> Tensor:
+        """Return ``value`` (a surrogate); if it is not finite, name the cost or node at fault.
+
+        One check of the reduced value replaces a check per node: NaN and ±inf in any cost or
+        log-probability propagate into it. ``also``: further samples the value was built from.
+        """
+        if bool(torch.isfinite(value.detach().sum())):
+            return value
+        from .errors import InvalidValueError
+
+        for smp in (self, *also):
+            smp._raise_nonfinite()
+        raise InvalidValueError(
+            "the surrogate is not finite although every cost and log-probability is (a baseline"
+            " or an overflow); check the baselines' values"
+        )
+
+    def _raise_nonfinite(self) -> None:
+        from .errors import InvalidValueError
+
+        for k, rec in self.stochastic.items():
+            if rec.log_prob is not None and not bool(torch.isfinite(rec.log_prob.detach()).all()):
+                raise InvalidValueError(
+                    f"node {k!r}: the log-probability of its samples is not finite (NaN or"
+                    " invalid distribution arguments, e.g. NaN parameters)"
+                )
+        for c, v in self.cost_values.items():
+            if not bool(torch.isfinite(v.detach()).all()):
+                raise InvalidValueError(
+                    f"cost {c!r} has a NaN or infinite value; costs must be finite"
+                )
+
     def sample_weights(self) -> Tensor:
         """Weight of each sample in the mean: ``1/n`` or the exact enumeration weights."""
         if self.weights is not None:

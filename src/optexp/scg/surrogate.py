@@ -144,7 +144,7 @@ def surrogate(
                 per = per + torch.exp(rec.log_prob - rec.log_prob.detach()) * adv  # ratio form
     if fit is not None:
         per = per + fit
-    return _reduce(sample, per, reduction)
+    return sample.check_finite(_reduce(sample, per, reduction))
 
 
 def mm_bound(old: Sample, new: Sample | None = None, *, reduction: str = "mean") -> Tensor:
@@ -212,10 +212,10 @@ def mm_bound(old: Sample, new: Sample | None = None, *, reduction: str = "mean")
         assert old_lp is not None
         per = per + (rec.log_prob - old_lp.detach()) * old.q_hat(name)  # Eq. (41)
     if reduction == "none":
-        return per
+        return old.check_finite(per, new)
     if reduction != "mean":
         raise NodeSpecError(f"reduction={reduction!r} is not allowed; use 'mean' or 'none'")
-    return (old.sample_weights() * per).sum()
+    return old.check_finite((old.sample_weights() * per).sum(), new)
 
 
 def importance_surrogate(old: Sample, new: Sample | None = None) -> Tensor:
@@ -244,4 +244,4 @@ def importance_surrogate(old: Sample, new: Sample | None = None) -> Tensor:
         if name in old.baseline_values:
             adv = adv - old.baseline_values[name]
         per = per + torch.exp(rec.log_prob - old_lp.detach()) * adv  # ratio form, Corollary 1
-    return (old.sample_weights() * per).sum()
+    return old.check_finite((old.sample_weights() * per).sum(), new)

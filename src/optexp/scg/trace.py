@@ -54,7 +54,7 @@ from torch import Tensor
 from torch.distributions import Distribution
 
 from .baselines import Baseline
-from .errors import InvalidValueError, NodeSpecError, NonScalarCostError, ReparamError, TraceError
+from .errors import NodeSpecError, NonScalarCostError, ReparamError, TraceError
 from .sample import Sample, StochasticRecord
 
 __all__ = ["Tracer", "cost", "provenance", "sample", "trace"]
@@ -340,11 +340,6 @@ class Tracer:
         else:
             value = _plain(dist.sample())
         lp = _plain(dist.log_prob(value))
-        if not bool(torch.isfinite(lp.detach()).all()):
-            raise InvalidValueError(
-                f"sample({name!r}): log-probability of the draw is not finite (NaN or invalid"
-                " distribution arguments); check the parameters of its distribution"
-            )
         self.ancestors[name] = anc
         self._records[name] = StochasticRecord(
             name=name,
@@ -377,10 +372,6 @@ class Tracer:
             raise NonScalarCostError(
                 f"cost {name!r} has shape {list(value.shape)} and dtype {value.dtype}; a cost must"
                 " be a float of shape [n] (one per sample) or [] (sum the other dimensions)"
-            )
-        if not bool(torch.isfinite(_plain(value).detach()).all()):
-            raise InvalidValueError(
-                f"cost {name!r} has a NaN or infinite value; costs must be finite"
             )
         if self.dependencies == "time":
             prov = frozenset(self._records)  # every earlier node (Eq. 44-45 reward-to-go)

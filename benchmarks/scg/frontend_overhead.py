@@ -1,0 +1,93 @@
+"""Cost of the two front ends against a hand-written REINFORCE surrogate, n = 1024.
+
+One gradient step of a contextual bandit: contexts ``u [n, 8]``, a policy MLP 8-32-4 (tanh),
+``a ~ Categorical(logits = net(u))``, cost ``c = table[a] · (1 + u_0)``. Three ways of writing the
+step, each ``zero_grad → sample → surrogate → backward``:
+
+* hand-written: ``(log π(a|u) · c).mean() + c.mean()`` (Eq. 44 with one step);
+* explicit :class:`optexp.scg.Graph` (built once, sampled every step);
+* ``scg.trace()`` ("auto": provenance tracking).
+
+The three are timed in interleaved rounds in one process (1 torch thread); we report the median
+per variant and its ratio to the hand-written step. The three gradients are checked to agree on
+the same draws first. Run: ``PYTHONPATH=src python benchmarks/scg/frontend_overhead.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from torch import nn
+from torch.distributions import Categorical
+
+from optexp import scg
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--n", type=int, default=1024)
+    ap.add_argument("--rounds", type=int, default=30)
+    ap.add_argument("--steps", type=int, default=20, help="steps per variant per round")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    n = args.n
+    net = nn.Sequential(nn.Linear(8, 32), nn.Tanh(), nn.Linear(32, 4))
+    params = list(net.parameters())
+    table = torch.tensor([1.0, -0.5, 2.0, 0.3])
+    u = torch.randn(n, 8)
+
+    def hand() -> None:
+        for p in params:
+            p.grad = None
+        dist = Categorical(logits=net(u))
+        a = dist.sample()
+        c = table[a] * (1.0 + u[:, 0])
+        ((dist.log_prob(a) * c).mean() + c.mean()).backward()  # Eq. (44), one step
+
+    g = scg.Graph()
+    ui = g.input("u", u, batched=True)
+    a_node = g.stochastic("a", lambda u: Categorical(logits=net(u)), ui)
+    g.cost("c", lambda a, u: table[a] * (1.0 + u[:, 0]), a_node, ui)
+
+    def graph() -> None:
+        for p in params:
+            p.grad = None
+        g.sample(n=n).surrogate().backward()
+
+    def traced() -> None:
+        for p in params:
+            p.grad = None
+        with scg.trace() as t:
+            a = scg.sample("a", Categorical(logits=net(u)))
+            scg.cost("c", table[a] * (1.0 + u[:, 0]))
+        t.surrogate().backward()
+
+    variants = {"hand-written": hand, "scg.Graph": graph, "scg.trace": traced}
+    grads = {}
+    for name, step in variants.items():  # same draws: the three gradients must agree
+        torch.manual_seed(123)
+        step()
+        grads[name] = torch.cat([p.grad.reshape(-1) for p in params])  # type: ignore[union-attr]
+    for gr in grads.values():
+        torch.testing.assert_close(gr, grads["hand-written"], rtol=1e-5, atol=1e-6)
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    for r in range(args.rounds + 1):
+        for name, step in variants.items():
+            for _ in range(args.steps):
+                t0 = time.perf_counter()
+                step()
+                if r:  # round 0 warms up
+                    times[name].append(time.perf_counter() - t0)
+    ref = statistics.median(times["hand-written"])
+    for name, ts in times.items():
+        med = statistics.median(ts)
+        print(f"{name:13s} {1e3 * med:.3f} ms per step (median of {len(ts)}), {med / ref:.2f}×")
+
+
+if __name__ == "__main__":
+    main()
