@@ -32,7 +32,10 @@ class StochasticRecord:
         reparam: pathwise node (no score-function term).
         influenced_costs: names of the costs ``c`` with ``v ≺ c`` (they make up ``Q̂_v``).
         baseline: Theorem-2 baseline or ``None``.
-        baseline_inputs: values the baseline is a function of (all non-influenced by ``v``).
+        baseline_inputs: values the baseline is a function of (all non-influenced by ``v``),
+            copied when ``v`` was sampled.
+        baseline_state: the baseline's state when ``v`` was sampled (:meth:`Baseline.state`).
+        shared: one draw shared by all ``n`` samples (a traced log-prob of shape ``[]``).
     """
 
     name: str
@@ -42,6 +45,8 @@ class StochasticRecord:
     influenced_costs: tuple[str, ...]
     baseline: Baseline | None = None
     baseline_inputs: tuple[Tensor, ...] = ()
+    baseline_state: Any = None
+    shared: bool = False
 
     @property
     def is_score(self) -> bool:
@@ -63,6 +68,8 @@ class Sample:
         values: every node's value (explicit graphs only).
         batched: which node values carry the leading sample dimension.
         rng_states: torch RNG state before each pathwise node's ``rsample`` (for replays).
+        baseline_values: each baseline's ``b`` ``[n]``, fixed by the first ``surrogate()``.
+        baselines_done: whether ``baseline_values`` are computed (and the baselines updated).
     """
 
     n: int
@@ -74,6 +81,7 @@ class Sample:
     batched: dict[str, bool] = field(default_factory=dict)
     rng_states: dict[str, Tensor] = field(default_factory=dict)
     baseline_values: dict[str, Tensor] = field(default_factory=dict)
+    baselines_done: bool = False
 
     @property
     def costs(self) -> Tensor:
@@ -92,6 +100,38 @@ class Sample:
         for c in rec.influenced_costs:
             q = q + self.cost_values[c].detach()
         return q
+
+    def check_finite(self, value: Tensor, *also: Sample) -> Tensor:
+        """Return ``value`` (a surrogate); if it is not finite, name the cost or node at fault.
+
+        One check of the reduced value replaces a check per node: NaN and ±inf in any cost or
+        log-probability propagate into it. ``also``: further samples the value was built from.
+        """
+        if bool(torch.isfinite(value.detach().sum())):
+            return value
+        from .errors import InvalidValueError
+
+        for smp in (self, *also):
+            smp._raise_nonfinite()
+        raise InvalidValueError(
+            "the surrogate is not finite although every cost and log-probability is (a baseline"
+            " or an overflow); check the baselines' values"
+        )
+
+    def _raise_nonfinite(self) -> None:
+        from .errors import InvalidValueError
+
+        for k, rec in self.stochastic.items():
+            if rec.log_prob is not None and not bool(torch.isfinite(rec.log_prob.detach()).all()):
+                raise InvalidValueError(
+                    f"node {k!r}: the log-probability of its samples is not finite (NaN or"
+                    " invalid distribution arguments, e.g. NaN parameters)"
+                )
+        for c, v in self.cost_values.items():
+            if not bool(torch.isfinite(v.detach()).all()):
+                raise InvalidValueError(
+                    f"cost {c!r} has a NaN or infinite value; costs must be finite"
+                )
 
     def sample_weights(self) -> Tensor:
         """Weight of each sample in the mean: ``1/n`` or the exact enumeration weights."""

@@ -19,7 +19,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .errors import MMBoundError, NodeSpecError
+from .baselines import BatchAverage
+from .errors import BaselineError, MMBoundError, NodeSpecError
 from .graph import NodeKind
 from .sample import Sample
 
@@ -44,24 +45,52 @@ def _reduce(sample: Sample, per: Tensor, reduction: str) -> Tensor:
 
 
 def baseline_values(sample: Sample, *, fit: bool = True) -> tuple[dict[str, Tensor], Tensor | None]:
-    """Evaluate every Theorem-2 baseline once: ``({node: b [n] detached}, fit loss [n] or None)``.
+    """Every Theorem-2 baseline of ``sample``: ``({node: b [n] detached}, fit loss [n] or None)``.
 
-    Each baseline sees ``Q̂_v`` only after its prediction, so running averages use earlier batches.
+    ``b`` is computed once per sample (the first call) from the baselines' states and inputs
+    recorded at sampling time: all sites predict before any site updates, so ``b`` never sees the
+    current sample's ``Q̂`` — not through a baseline shared by two sites, not through a second
+    ``surrogate()`` call. Later calls reuse ``b`` (and rebuild the fit loss's gradient path).
     """
-    out: dict[str, Tensor] = {}
+    sites = [
+        (name, rec)
+        for name, rec in sample.stochastic.items()
+        if rec.baseline is not None and rec.is_score
+    ]
+    fresh: dict[str, Tensor] = {}
+    if not sample.baselines_done:
+        for name, rec in sites:
+            assert rec.baseline is not None
+            if rec.shared and isinstance(rec.baseline, BatchAverage):
+                raise BaselineError(
+                    f"node {name!r}: the leave-one-out baseline needs an independent draw per"
+                    " sample, but this is one draw shared by all samples (its other samples"
+                    " depend on it); use 'running' or a LearnedBaseline"
+                )
+            fresh[name] = rec.baseline.predict(
+                rec.baseline_inputs,
+                sample.q_hat(name),
+                state=rec.baseline_state,
+                weights=sample.weights,
+            )
+        for name, rec in sites:  # updates only after every prediction
+            assert rec.baseline is not None
+            rec.baseline.update(sample.q_hat(name), weights=sample.weights)
+        sample.baseline_values = {k: v.detach() for k, v in fresh.items()}
+        sample.baselines_done = True
+    out = sample.baseline_values
     fit_total: Tensor | None = None
-    for name, rec in sample.stochastic.items():
-        if rec.baseline is None or not rec.is_score:
-            continue
-        q = sample.q_hat(name)
-        pred = rec.baseline.predict(rec.baseline_inputs, q)
-        if fit:
-            loss = rec.baseline.fit_loss(pred, q)
+    if fit:
+        for name, rec in sites:
+            assert rec.baseline is not None
+            pred = fresh.get(name)
+            if pred is None or not pred.requires_grad:
+                pred = rec.baseline.fit_prediction(rec.baseline_inputs, out[name])
+            if pred is None:
+                continue
+            loss = rec.baseline.fit_loss(pred, sample.q_hat(name))
             if loss is not None:
                 fit_total = loss if fit_total is None else fit_total + loss
-        rec.baseline.update(q)
-        out[name] = pred.detach()
-    sample.baseline_values = out
     return out, fit_total
 
 
@@ -115,10 +144,10 @@ def surrogate(
                 per = per + torch.exp(rec.log_prob - rec.log_prob.detach()) * adv  # ratio form
     if fit is not None:
         per = per + fit
-    return _reduce(sample, per, reduction)
+    return sample.check_finite(_reduce(sample, per, reduction))
 
 
-def mm_bound(old: Sample, new: Sample | None = None) -> Tensor:
+def mm_bound(old: Sample, new: Sample | None = None, *, reduction: str = "mean") -> Tensor:
     """Eq. (41): an upper bound on ``E_{θ_new}[Σ c]`` from samples drawn at ``θ_old``.
 
     ``U(θ_new) = mean[Σ_c ĉ + Σ_v log(p(v | ·, θ_new) / p(v | ·, θ_old)) Q̂_v]``
@@ -126,9 +155,12 @@ def mm_bound(old: Sample, new: Sample | None = None) -> Tensor:
     majorization-minimization step (sec. 5.9).
 
     Args:
-        old: samples drawn at ``θ_old`` (an explicit graph's sample).
+        old: samples drawn at ``θ_old`` (an explicit graph's sample or a trace's
+            ``to_sample()``).
         new: the same samples re-evaluated at ``θ_new``; default ``old.replay()`` at the current
-            parameter values.
+            parameter values. For a traced program, re-run it inside
+            ``scg.trace(replay=old)`` and pass that trace's ``to_sample()``.
+        reduction: ``"mean"`` (the bound) or ``"none"`` (its per-sample terms, ``[n]``).
 
     Raises:
         MMBoundError: a sampled cost is positive (condition 1) or a cost is deterministically
@@ -150,6 +182,19 @@ def mm_bound(old: Sample, new: Sample | None = None) -> Tensor:
                     f" input {theta!r}; it needs costs that parameters reach only through"
                     " stochastic nodes"
                 )
+    else:  # a traced program: parameters reach a cost deterministically iff it needs grad
+        bad = [c for c, v in old.cost_values.items() if v.requires_grad]
+        bad += [f"(pathwise node {k!r})" for k, r in old.stochastic.items() if r.reparam]
+        if bad:
+            raise MMBoundError(
+                f"MM bound (Eq. 41) refused: costs {bad} depend differentiably on parameters; it"
+                " needs costs that parameters reach only through stochastic nodes"
+            )
+        if new is None:
+            raise MMBoundError(
+                "MM bound of a traced program: pass new=, the program re-run inside"
+                " scg.trace(replay=old) at the new parameters"
+            )
     if new is None:
         new = old.replay()
     for c, v in new.cost_values.items():
@@ -166,7 +211,11 @@ def mm_bound(old: Sample, new: Sample | None = None) -> Tensor:
         old_lp = old.stochastic[name].log_prob
         assert old_lp is not None
         per = per + (rec.log_prob - old_lp.detach()) * old.q_hat(name)  # Eq. (41)
-    return (old.sample_weights() * per).sum()
+    if reduction == "none":
+        return old.check_finite(per, new)
+    if reduction != "mean":
+        raise NodeSpecError(f"reduction={reduction!r} is not allowed; use 'mean' or 'none'")
+    return old.check_finite((old.sample_weights() * per).sum(), new)
 
 
 def importance_surrogate(old: Sample, new: Sample | None = None) -> Tensor:
@@ -175,8 +224,14 @@ def importance_surrogate(old: Sample, new: Sample | None = None) -> Tensor:
     ``L(θ) = mean[Σ_w p_θ(ŵ | DEPS_w) / p̂_w · (Q̂_w − b_w) + Σ_c c_θ(DEPS_c)]`` with the samples,
     ``Q̂_w`` and the baselines ``b_w`` of ``old`` held fixed; ``new`` is ``old`` re-evaluated at
     θ (default ``old.replay()``). At θ = θ_old it has the value and gradient of
-    ``old.surrogate("ratio")``, so a line search or trust-region step can use it.
+    ``old.surrogate("ratio")``, so a line search or trust-region step can use it. For a traced
+    program pass ``new`` (the program re-run inside ``scg.trace(replay=old)``).
     """
+    if new is None and old.graph is None:
+        raise NodeSpecError(
+            "importance_surrogate of a traced program: pass new=, the program re-run inside"
+            " scg.trace(replay=old)"
+        )
     if new is None:
         new = old.replay()
     per = new.costs.clone()
@@ -189,4 +244,4 @@ def importance_surrogate(old: Sample, new: Sample | None = None) -> Tensor:
         if name in old.baseline_values:
             adv = adv - old.baseline_values[name]
         per = per + torch.exp(rec.log_prob - old_lp.detach()) * adv  # ratio form, Corollary 1
-    return (old.sample_weights() * per).sum()
+    return old.check_finite((old.sample_weights() * per).sum(), new)
