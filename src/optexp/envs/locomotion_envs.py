@@ -14,8 +14,10 @@ Quantities (the same in every class):
 * f_impact: the ground's contact forces on the robot, from MuJoCo's contact data
   (``mj_contactForce`` per contact, rotated to the world frame and summed per body);
   ‖f_impact‖² = Σ_bodies ‖F_b‖². Contacts of the robot with itself are not impacts and are left out.
-* the centre of mass and the head height come from ``data.xipos``/``data.geom_xpos``, which MuJoCo
-  leaves one physics substep behind ``qpos`` after ``mj_step`` (as Gymnasium v5's own rewards do).
+* the centre of mass and the head height: from ``data.xipos``/``data.geom_xpos`` recomputed
+  (``mj_kinematics``) at the state reached, so they are exact functions of ``qpos`` (Gymnasium v5
+  reads them one physics substep stale). The contact forces are those MuJoCo solved in the last
+  physics substep of the step.
 """
 
 from __future__ import annotations
@@ -102,6 +104,10 @@ class _ThesisStep:
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         x_before = self._forward_position()
         self.do_simulation(action, self.frame_skip)  # type: ignore[attr-defined]
+        # mj_step leaves xpos/xipos one substep behind qpos; recompute them from the new qpos so
+        # that every reward term is a function of the state reached (and of the integration state
+        # alone, which is what a save/restore with mjSTATE_INTEGRATION + mj_forward reproduces).
+        mujoco.mj_kinematics(self.model, self.data)
         v_fwd = (self._forward_position() - x_before) / self.dt
         terminated = self._terminated()
         terms = self._reward_terms(v_fwd, terminated)
