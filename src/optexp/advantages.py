@@ -8,13 +8,46 @@ kinds of episode end differently:
   ``next_values[t]`` = V(s_{t+1}), the value of the real last observation.
 
 ``next_values[t]`` is V of the state reached by step t (before any reset). The last step of the
-batch, if not an episode end, bootstraps from ``next_values[T-1]``.
+batch, if not an episode end, bootstraps from ``next_values[T-1]``: the batch's end cuts an
+episode like a time limit does (it continues in the next batch).
+
+Every function checks its ``[T, N]`` inputs on entry and raises ``ValueError`` naming the bad one.
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
 from torch import Tensor
+
+ValueTarget = Literal["mc", "td_lambda"]
+VALUE_TARGETS: tuple[str, ...] = ("mc", "td_lambda")
+
+
+def _check(floats: dict[str, Tensor], flags: dict[str, Tensor], **coefs: float) -> None:
+    """Raise ``ValueError`` unless every tensor is ``[T, N]`` of one shape, flags are bool, floats
+    are floating point and each coefficient lies in [0, 1]."""
+    shape = None
+    for name, x in {**floats, **flags}.items():
+        if not isinstance(x, Tensor) or x.dim() != 2:
+            got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ValueError(f"{name} must be a [T, N] tensor, got {got}")
+        if shape is None:
+            shape = x.shape
+        elif x.shape != shape:
+            raise ValueError(f"{name} has shape {tuple(x.shape)}, expected {tuple(shape)}")
+    for name, x in flags.items():
+        if x.dtype != torch.bool:
+            raise ValueError(f"{name} must be a bool tensor, got {x.dtype}")
+    for name, x in floats.items():
+        if not x.is_floating_point():
+            raise ValueError(f"{name} must be a floating-point tensor, got {x.dtype}")
+    for name, c in coefs.items():
+        if not 0.0 <= c <= 1.0:
+            raise ValueError(f"{name} must lie in [0, 1], got {c}")
+    if shape is not None and shape[0] == 0:
+        raise ValueError("the batch has T = 0 steps")
 
 
 def td_residuals(
@@ -43,6 +76,12 @@ def gae(
     Returns:
         Advantages ``[T, N]``.
     """
+    _check(
+        {"rewards": rewards, "values": values, "next_values": next_values},
+        {"terminated": terminated, "truncated": truncated},
+        gamma=gamma,
+        lam=lam,
+    )
     delta = td_residuals(rewards, values, next_values, terminated, gamma)
     cont = (~(terminated | truncated)).to(rewards.dtype)
     adv = torch.empty_like(delta)
@@ -66,6 +105,11 @@ def discounted_returns(
     Returns:
         ``[T, N]`` discounted returns.
     """
+    _check(
+        {"rewards": rewards, "next_values": next_values},
+        {"terminated": terminated, "truncated": truncated},
+        gamma=gamma,
+    )
     not_term = (~terminated).to(rewards.dtype)
     cont = (~(terminated | truncated)).to(rewards.dtype)
     out = torch.empty_like(rewards)
@@ -79,6 +123,84 @@ def discounted_returns(
     return out
 
 
+def td_lambda_returns(
+    rewards: Tensor,
+    values: Tensor,
+    next_values: Tensor,
+    terminated: Tensor,
+    truncated: Tensor,
+    gamma: float,
+    lam: float,
+) -> Tensor:
+    """TD(λ) value targets V̂^λ_t = V_φold(s_t) + Σ_l (γλ)^l δ_{t+l} (sec. 4.5, footnote 2).
+
+    ``values`` are V_φold(s_t) ``[T, N]``; the sum stops at the episode's end as in :func:`gae`.
+    λ = 1 gives :func:`discounted_returns` (Eq. 32), λ = 0 the one-step target r_t + γV(s_{t+1}).
+
+    Returns:
+        ``[T, N]`` targets.
+    """
+    return values + gae(rewards, values, next_values, terminated, truncated, gamma, lam)
+
+
+def value_targets(
+    kind: str,
+    rewards: Tensor,
+    values: Tensor,
+    next_values: Tensor,
+    terminated: Tensor,
+    truncated: Tensor,
+    gamma: float,
+    lam: float,
+) -> Tensor:
+    """The value fit's regression targets V̂ ``[T, N]`` by name.
+
+    ``mc``: the discounted return (Eq. 32), bootstrapped from ``next_values`` only where the
+    episode was cut (time limit or batch end), never at a true termination. ``td_lambda``: the
+    TD(λ) targets of sec. 4.5's footnote (:func:`td_lambda_returns`).
+    """
+    if kind == "mc":
+        return discounted_returns(rewards, next_values, terminated, truncated, gamma)  # Eq. (32)
+    if kind == "td_lambda":
+        return td_lambda_returns(rewards, values, next_values, terminated, truncated, gamma, lam)
+    raise ValueError(f"value target {kind!r} unknown: use one of {', '.join(VALUE_TARGETS)}")
+
+
+def episode_timesteps(terminated: Tensor, truncated: Tensor, start: Tensor | None = None) -> Tensor:
+    """k_t, the index of each step within its episode, from the episode-end flags.
+
+    Args:
+        terminated, truncated: ``[T, N]`` bool.
+        start: ``[N]`` int, the steps already taken at t = 0 by the episode then running (it began
+            in an earlier batch); zeros if omitted.
+
+    Returns:
+        ``[T, N]`` int64.
+    """
+    _check({}, {"terminated": terminated, "truncated": truncated})
+    T, N = terminated.shape
+    k = torch.zeros(N, dtype=torch.int64) if start is None else start.to(torch.int64).clone()
+    if k.shape != (N,) or bool((k < 0).any()):
+        raise ValueError(f"start must be [N] = [{N}] non-negative integers, got {start}")
+    out = torch.empty(T, N, dtype=torch.int64)
+    done = terminated | truncated
+    for t in range(T):
+        out[t] = k
+        k = torch.where(done[t], 0, k + 1)
+    return out
+
+
+def _check_timesteps(timesteps: Tensor, shape: torch.Size) -> None:
+    bad_type = timesteps.is_floating_point() or timesteps.dtype == torch.bool
+    if bad_type or timesteps.shape != shape:
+        raise ValueError(
+            f"timesteps must be an integer tensor of shape {tuple(shape)}, "
+            f"got {timesteps.dtype} {tuple(timesteps.shape)}"
+        )
+    if bool((timesteps < 0).any()):
+        raise ValueError(f"timesteps must be >= 0, got minimum {int(timesteps.min())}")
+
+
 def time_baseline(returns: Tensor, timesteps: Tensor) -> Tensor:
     """The "No VF" baseline of sec. 4.6.3: the batch's mean return at each within-episode timestep.
 
@@ -87,10 +209,56 @@ def time_baseline(returns: Tensor, timesteps: Tensor) -> Tensor:
         timesteps: ``[T, N]`` int, the within-episode time index of each sample.
 
     Returns:
-        ``[T, N]``: for each sample, the mean of ``returns`` over samples with the same timestep.
+        ``[T, N]``: for each sample, the mean of ``returns`` over samples with the same timestep
+        (each trajectory has at most one sample at a given index, so this is the mean over the
+        batch's trajectories that reach that index).
     """
+    _check({"returns": returns}, {})
+    _check_timesteps(timesteps, returns.shape)
     t = timesteps.reshape(-1).long()
     r = returns.reshape(-1)
     sums = torch.zeros(int(t.max()) + 1, dtype=r.dtype).index_add_(0, t, r)
     counts = torch.zeros_like(sums).index_add_(0, t, torch.ones_like(r))
     return (sums / counts)[t].view_as(returns)
+
+
+def time_dependent_baseline(
+    rewards: Tensor,
+    terminated: Tensor,
+    truncated: Tensor,
+    timesteps: Tensor,
+    gamma: float,
+    next_values: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """The "No VF" condition of sec. 4.6.3: returns R_t and the time-dependent baseline b(k_t).
+
+    R_t is the discounted return (Eq. 32) to the end of the episode's segment in this batch; b(k)
+    is R averaged over the batch's trajectories at within-episode index k, so that the policy step
+    uses Â_t = R_t − b(k_t). Without a value function there is nothing to bootstrap from, so where
+    an episode is cut (time limit or the batch's end) R_t is the truncated sum unless
+    ``next_values`` supplies bootstrap values.
+
+    Args:
+        rewards: ``[T, N]`` float.
+        terminated, truncated: ``[T, N]`` bool.
+        timesteps: ``[T, N]`` int, each step's index within its episode (``Batch.timesteps``;
+            an episode carried over from the previous batch starts above 0). Checked against the
+            flags: it must restart at 0 after each episode end and count up by one otherwise.
+        gamma: γ in [0, 1].
+        next_values: ``[T, N]`` bootstrap values at cuts; zeros if omitted.
+
+    Returns:
+        ``(returns, baseline)``, both ``[T, N]``.
+    """
+    if next_values is None:
+        next_values = torch.zeros_like(rewards)
+    returns = discounted_returns(rewards, next_values, terminated, truncated, gamma)
+    _check_timesteps(timesteps, rewards.shape)
+    expected = episode_timesteps(terminated, truncated, start=timesteps[0])
+    if not torch.equal(timesteps.long(), expected):
+        bad = (timesteps.long() != expected).nonzero()[0].tolist()
+        raise ValueError(
+            f"timesteps disagree with the episode-end flags at [t, n] = {bad}: "
+            f"got {int(timesteps[bad[0], bad[1]])}, expected {int(expected[bad[0], bad[1]])}"
+        )
+    return returns, time_baseline(returns, timesteps)
