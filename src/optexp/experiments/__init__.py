@@ -1,0 +1,1 @@
+"""Experiment drivers: measurements and thesis figures built on the library."""
