@@ -180,3 +180,47 @@ def test_bad_arguments_raise():
         measure_pg_bias_variance(gammas=[1.0], num_batches=1, **kw)
     with pytest.raises(ValueError, match="ran past max_episode_steps=1"):
         measure_pg_bias_variance(gammas=[1.0], max_episode_steps=1, **kw)
+
+
+def test_batch_gradient_equals_per_trajectory_sum():
+    """One cart-pole batch of ragged episodes (terminations and time-limit cuts): the meter's ĝ
+    is (1/M) Σ_n Σ_t ∇log π(a_nt|s_nt) Â_nt over each trajectory's own steps only, with Â the
+    explicit sum Σ_l (γλ)^l δ_{t+l} (Eq. 26) bootstrapped from V(s_T) at a cut only."""
+    from optexp.experiments.pgvar import _rollout, _surrogate_gradients, _values
+
+    torch.manual_seed(3)
+    pi = GaussianPolicy(4, 1, hidden=(), log_std=1.5)
+    w = torch.tensor([0.5, -1.0, 2.0, 0.3])
+
+    def vf(obs):
+        return 3.0 + obs @ w
+
+    env = ContinuousCartPole(6, max_steps=40)
+    env.reset(seed=5)
+    traj = _rollout(env, pi, torch.Generator().manual_seed(0), 100)
+    lengths = traj.alive.sum(0)
+    assert len(set(lengths.tolist())) > 1 and traj.truncated.any() and traj.terminated.any()
+    v, nv = _values(vf, traj.obs), _values(vf, traj.next_obs)
+    from optexp.advantages import gae
+
+    gamma, lam = 0.95, 0.8
+    adv = gae(traj.rewards, v, nv, traj.terminated, traj.truncated, gamma, lam)
+    got = _surrogate_gradients(pi, traj, [adv])[0]
+    params = [p for p in pi.parameters()]
+    want = torch.zeros(sum(p.numel() for p in params), dtype=torch.float64)
+    M = traj.alive.shape[1]
+    for n in range(M):
+        L = int(lengths[n])
+        last = L - 1
+        boot = 0.0 if traj.terminated[last, n] else float(nv[last, n])
+        r = traj.rewards[:L, n]
+        vals = [float(v[t, n]) for t in range(L)] + [boot]
+        for t in range(L):
+            a_hat = sum(
+                (gamma * lam) ** (k - t) * (float(r[k]) + gamma * vals[k + 1] - vals[k])
+                for k in range(t, L)
+            )
+            logp = pi(traj.obs[t, n][None]).log_prob(traj.actions[t, n][None]).sum()
+            g = torch.autograd.grad(logp, params)
+            want += a_hat * torch.cat([x.reshape(-1) for x in g]).double() / M
+    np.testing.assert_allclose(got, want.numpy(), rtol=1e-4, atol=1e-5)

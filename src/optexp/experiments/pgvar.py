@@ -206,9 +206,8 @@ def measure_pg_bias_variance(
     for _ in range(reference_batches):
         traj, v, _ = sample()
         ends = traj.terminated | traj.truncated
-        ret = discounted_returns(
-            traj.rewards, torch.zeros_like(v), ends, torch.zeros_like(ends), 1.0
-        )
+        no_cut = torch.zeros_like(ends)  # every episode end, a time limit too, ends η's sum
+        ret = discounted_returns(traj.rewards, torch.zeros_like(v), ends, no_cut, 1.0)
         ref.append(_surrogate_gradients(policy, traj, [ret - v])[0])
     ref_arr = np.stack(ref)  # [R_ref, P]
     g_ref = ref_arr.mean(0)
