@@ -106,24 +106,25 @@ def _expected(horizons, gamma_lam, w0=0.3, w1=-0.5, b=0.2, sigma=0.7, target=1.0
 
 
 def test_bias_matches_closed_form_on_delayed_reward_chain():
-    H = (2, 4)  # ragged: half the episodes end after 2 steps
+    H = (2, 6)  # ragged: half the episodes end after 2 steps, half after 6
     gammas, lams = [1.0, 0.8], [1.0, 0.5, 0.0]
+    sigma = 0.3  # small noise: the reference resolves a discount of 0.9 on the σ part
     res = measure_pg_bias_variance(
-        policy=_policy(),
+        policy=_policy(sigma=sigma),
         value_fn=_value,
-        env=SumChain(20, H, 1.0),
+        env=SumChain(100, H, 1.0),
         gammas=gammas,
         lams=lams,
-        num_batches=300,
-        reference_batches=300,
+        num_batches=60,
+        reference_batches=400,
         seed=0,
     )
-    exact = _expected(H, 1.0)  # ∇η
+    exact = _expected(H, 1.0, sigma=sigma)  # ∇η
     assert np.all(np.abs(res.reference_grad - exact) <= Z * res.reference_se)
-    assert abs(res.mean_episode_length - 3.0) < 0.1
+    assert abs(res.mean_episode_length - 4.0) < 0.15
     for i, g in enumerate(gammas):
         for j, lm in enumerate(lams):
-            want = _expected(H, g * lm)
+            want = _expected(H, g * lm, sigma=sigma)
             assert np.all(np.abs(res.mean_grad[i, j] - want) <= Z * res.mean_grad_se[i, j]), (g, lm)
             # the reported bias is the closed-form bias, up to noise
             true_bias = np.linalg.norm(want - exact)
@@ -134,7 +135,7 @@ def test_bias_matches_closed_form_on_delayed_reward_chain():
 
 def test_variance_matches_closed_form_one_step():
     """H = 1: Â = r − V(s0), ĝ = (1/M) Σ_n ∇log π(a_n) Â_n; per-sample moments of a Gaussian."""
-    mu, c, sigma, v, M = 0.5, 1.0, 0.7, 0.3, 10
+    mu, c, sigma, v, M = 0.5, 1.0, 0.7, 0.3, 50
     d, K, s2 = mu - c, (mu - c) ** 2 + v, sigma**2
     var_mu = (K * K + 12 * d * d * s2 + 15 * s2 * s2 + 6 * K * s2) / s2 - 4 * d * d
     var_r = 2 * K * K + 10 * (4 * d * d * s2 + 2 * K * s2) + 74 * s2 * s2
@@ -144,7 +145,7 @@ def test_variance_matches_closed_form_one_step():
         env=SumChain(M, (1,), c),
         gammas=[0.5, 1.0],
         lams=[0.0],
-        num_batches=1500,
+        num_batches=400,
         reference_batches=2,
         seed=1,
     )
@@ -224,3 +225,17 @@ def test_batch_gradient_equals_per_trajectory_sum():
             g = torch.autograd.grad(logp, params)
             want += a_hat * torch.cat([x.reshape(-1) for x in g]).double() / M
     np.testing.assert_allclose(got, want.numpy(), rtol=1e-4, atol=1e-5)
+    # next_obs is the state each step reached (the bootstrap state at a time-limit cut), not the
+    # reset state: replay every step from the recorded state on a restored cart-pole
+    one = ContinuousCartPole(1, max_steps=10**6)
+    for n in range(M):
+        for t in range(int(lengths[n])):
+            one.set_state(
+                {
+                    "state": traj.obs[t, n][None].double().numpy(),
+                    "elapsed": [0],
+                    "rng": np.random.default_rng(0).bit_generator.state,
+                }
+            )
+            reached = one.step(traj.actions[t, n][None].numpy()).final_obs[0]
+            np.testing.assert_allclose(traj.next_obs[t, n].numpy(), reached, atol=1e-5)
