@@ -145,7 +145,7 @@ def test_variance_matches_closed_form_one_step():
         env=SumChain(M, (1,), c),
         gammas=[0.5, 1.0],
         lams=[0.0],
-        num_batches=400,
+        num_batches=1000,
         reference_batches=2,
         seed=1,
     )
