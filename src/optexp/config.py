@@ -3,26 +3,275 @@
 CLI flags (``--max-kl``), config-file keys (``max_kl``) and Python keyword arguments
 (``optexp.train(max_kl=...)``) are all generated from :class:`TrainConfig`'s fields, so they cannot
 disagree. Precedence: field defaults < the environment's preset < config file < explicit flags.
+
+Validation is table-driven: each field declares a constraint (``check=`` in its metadata: an
+:class:`Int`, :class:`Real`, :class:`Choice`, ...) that converts a flag, file or keyword value to
+the field's type and rejects NaN, ±inf and out-of-range values with one line naming the value
+and what is allowed. :meth:`TrainConfig.validate` runs them all in one loop, so a new field gets
+the same checks by declaring its constraint.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 DEFAULT_ENV = "ContinuousCartPole-v0"
+PRESET_DIR = Path(__file__).parent / "experiments" / "presets"
+CONFIG_SUFFIXES = (".toml", ".json")
 
 
 class ConfigError(ValueError):
     """A bad configuration value or key (the CLI prints it as one line, exit status 2)."""
 
 
-def _doc(text: str, **kw: Any) -> Any:
-    return field(metadata={"help": text}, **kw)
+# ---------------------------------------------------------------------------------------------
+# Constraints: convert a value to the field's type and check it, or raise ConfigError.
+
+
+def _fmt_num(x: float) -> str:
+    if isinstance(x, int) and abs(x) >= 10_000:
+        return f"{x:_}".replace("_", ",")
+    return repr(x)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Int:
+    """An integer in ``[lo, hi]``; ``"1e6"`` and ``2.0`` are accepted, ``2.5`` and ``True`` not;
+    ``optional`` also allows ``None`` (off)."""
+
+    lo: int = 1
+    hi: int = 10**9
+    optional: bool = False
+
+    def describe(self) -> str:
+        return f"an integer in [{_fmt_num(self.lo)}, {_fmt_num(self.hi)}]"
+
+    def metavar(self) -> str:
+        return "INT"
+
+    def coerce(self, name: str, v: Any) -> int | None:
+        if self.optional and (v is None or (isinstance(v, str) and v.lower() in ("none", "off"))):
+            return None
+        x: Any = v
+        if isinstance(x, str):
+            s = x.strip()
+            try:
+                x = int(s)
+            except ValueError:
+                try:
+                    x = float(s)
+                except ValueError:
+                    raise ConfigError(f"{name} must be {self.describe()}, got {v!r}") from None
+        if isinstance(x, float):
+            if not (math.isfinite(x) and x.is_integer() and abs(x) < 2**63):
+                raise ConfigError(f"{name} must be {self.describe()}, got {v!r}")
+            x = int(x)
+        if not isinstance(x, int) or isinstance(x, bool):
+            raise ConfigError(f"{name} must be {self.describe()}, got {v!r}")
+        if not self.lo <= x <= self.hi:
+            raise ConfigError(f"{name} must be {self.describe()}, got {v!r}")
+        return x
+
+
+@dataclass(frozen=True, kw_only=True)
+class Real:
+    """A finite number in an interval; ``optional`` also allows ``None`` (off)."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+    lo_open: bool = False
+    hi_open: bool = False
+    optional: bool = False
+
+    def describe(self) -> str:
+        if self.lo == -math.inf and self.hi == math.inf:
+            return "a finite number"
+        if self.hi == math.inf:
+            return f"a finite number {'>' if self.lo_open else '>='} {self.lo:g}"
+        if self.lo == -math.inf:
+            return f"a finite number {'<' if self.hi_open else '<='} {self.hi:g}"
+        left, right = "(" if self.lo_open else "[", ")" if self.hi_open else "]"
+        return f"a number in {left}{self.lo:g}, {self.hi:g}{right}"
+
+    def metavar(self) -> str:
+        return "FLOAT"
+
+    def coerce(self, name: str, v: Any) -> float | None:
+        if self.optional and (v is None or (isinstance(v, str) and v.lower() in ("none", "off"))):
+            return None
+        x: Any = v
+        if isinstance(x, str):
+            try:
+                x = float(x.strip())
+            except ValueError:
+                raise ConfigError(f"{name} must be {self.describe()}, got {v!r}") from None
+        if isinstance(x, bool) or not isinstance(x, int | float):
+            raise ConfigError(f"{name} must be {self.describe()}, got {v!r}")
+        x = float(x)
+        ok = math.isfinite(x)
+        ok = ok and (x > self.lo if self.lo_open else x >= self.lo)
+        ok = ok and (x < self.hi if self.hi_open else x <= self.hi)
+        if not ok:
+            raise ConfigError(f"{name} must be {self.describe()}, got {v!r}")
+        return x
+
+
+@dataclass(frozen=True, kw_only=True)
+class Choice:
+    """One of a fixed set of strings (``options`` may be a callable, resolved when checked)."""
+
+    options: Sequence[str] | Callable[[], Sequence[str]]
+    what: str = ""
+
+    def choices(self) -> tuple[str, ...]:
+        opts = self.options() if callable(self.options) else self.options
+        return tuple(opts)
+
+    def describe(self) -> str:
+        return "one of " + ", ".join(self.choices())
+
+    def metavar(self) -> str:
+        return "{" + ",".join(self.choices()) + "}"
+
+    def coerce(self, name: str, v: Any) -> str:
+        if not isinstance(v, str) or v not in self.choices():
+            raise ConfigError(
+                f"unknown {self.what or name} {v!r}: use one of {', '.join(self.choices())}"
+            )
+        return v
+
+
+@dataclass(frozen=True, kw_only=True)
+class Flag:
+    """A boolean (``true/false/1/0/yes/no`` as text)."""
+
+    def describe(self) -> str:
+        return "true or false"
+
+    def metavar(self) -> str:
+        return "BOOL"
+
+    def coerce(self, name: str, v: Any) -> bool:
+        if isinstance(v, bool):
+            return v
+        if isinstance(v, str) and v.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return v.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{name} must be true or false, got {v!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Sizes:
+    """A list of layer widths, each in ``[1, hi]``, at most ``max_len`` of them."""
+
+    hi: int = 65_536
+    max_len: int = 16
+
+    def describe(self) -> str:
+        return f"a list of at most {self.max_len} integers in [1, {self.hi}]"
+
+    def metavar(self) -> str:
+        return "N"
+
+    def coerce(self, name: str, v: Any) -> tuple[int, ...]:
+        items: Any = v
+        if isinstance(items, str):
+            items = [s for s in items.replace(",", " ").split() if s]
+        if not isinstance(items, list | tuple) or len(items) > self.max_len:
+            raise ConfigError(f"{name} must be {self.describe()}, got {v!r}")
+        one = Int(lo=1, hi=self.hi)
+        try:
+            return tuple(one.coerce(name, s) for s in items)
+        except ConfigError:
+            raise ConfigError(f"{name} must be {self.describe()}, got {v!r}") from None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Text:
+    """Any string."""
+
+    def describe(self) -> str:
+        return "a string"
+
+    def metavar(self) -> str:
+        return "STR"
+
+    def coerce(self, name: str, v: Any) -> str:
+        if not isinstance(v, str):
+            raise ConfigError(f"{name} must be a string, got {v!r}")
+        if "\x00" in v:
+            raise ConfigError(f"{name} must not contain NUL characters")
+        return v
+
+
+@dataclass(frozen=True, kw_only=True)
+class EnvId:
+    """An environment id (checked against the registry; aliases become the full id)."""
+
+    def describe(self) -> str:
+        return "an environment id"
+
+    def metavar(self) -> str:
+        return "ID"
+
+    def coerce(self, name: str, v: Any) -> str:
+        from optexp.envs.base import EnvError
+        from optexp.envs.make import check_env_id, register_callable
+
+        if callable(v):
+            return register_callable(v)
+        if not isinstance(v, str) or not v:
+            raise ConfigError(f"{name} must be an environment id string, got {v!r}")
+        try:
+            return check_env_id(v)
+        except EnvError as e:
+            raise ConfigError(str(e)) from None
+
+
+@dataclass(frozen=True, kw_only=True)
+class JsonObject:
+    """A JSON object (dict of keyword arguments); given as JSON text on the command line."""
+
+    def describe(self) -> str:
+        return "a JSON object such as '{\"max_steps\": 500}'"
+
+    def metavar(self) -> str:
+        return "JSON"
+
+    def coerce(self, name: str, v: Any) -> dict[str, Any]:
+        x = v
+        if isinstance(x, str):
+            try:
+                x = json.loads(x) if x.strip() else {}
+            except json.JSONDecodeError as e:
+                raise ConfigError(f"{name} must be {self.describe()}: {e.msg} in {v!r}") from None
+        if not isinstance(x, dict):
+            raise ConfigError(f"{name} must be {self.describe()}, got {v!r}")
+        try:
+            json.dumps(x, allow_nan=False)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name} must hold only finite JSON values, got {v!r}") from None
+        return dict(x)
+
+
+Constraint = Int | Real | Choice | Flag | Sizes | Text | EnvId | JsonObject
+
+
+def _doc(text: str, *, check: Constraint | None = None, **kw: Any) -> Any:
+    """A field with its help text and its constraint."""
+    return field(metadata={"help": text, "check": check}, **kw)
+
+
+def _algorithms() -> tuple[str, ...]:
+    from optexp.algos import ALGORITHMS
+
+    return tuple(ALGORITHMS)
 
 
 @dataclass
@@ -30,90 +279,139 @@ class TrainConfig:
     """Everything one training run depends on."""
 
     env: str = _doc(
-        "environment id: ContinuousCartPole-v0 or any Gymnasium id", default=DEFAULT_ENV
+        "environment: ContinuousCartPole-v0 (alias cartpole), a Gymnasium id, a custom "
+        "'pkg.module:EnvId-v0' (Gymnasium's module:id) or 'pkg.module:make_env' (a callable "
+        "returning a gymnasium.Env)",
+        check=EnvId(),
+        default=DEFAULT_ENV,
     )
-    algo: str = _doc("policy optimizer", default="trpo")
-    iters: int = _doc("policy iterations", default=50)
-    steps_per_iter: int = _doc("environment steps per iteration (batch size N)", default=20000)
-    num_envs: int = _doc("parallel environments in the vector env", default=20)
-    seed: int = _doc("one seed for environments, sampling and initialization", default=0)
-    out: str = _doc("run folder (default: runs/<env>-<algo>-s<seed>)", default="")
-    gamma: float = _doc("discount γ", default=0.99)
-    lam: float = _doc("GAE λ (Eq. 26)", default=0.97)
-    max_kl: float = _doc("trust region δ on the mean KL (Eq. 14)", default=0.01)
-    cg_iters: int = _doc("conjugate gradient iterations", default=10)
-    cg_damping: float = _doc("damping added to the Fisher matrix", default=0.1)
-    fvp_subsample: float = _doc("fraction of the batch for Fisher-vector products", default=0.1)
-    fvp: str = _doc("Fisher-vector product: analytic (Eq. 21) or hessian", default="analytic")
-    backtrack_ratio: float = _doc("line-search shrink factor", default=0.8)
-    max_backtracks: int = _doc("line-search tries", default=10)
-    normalize_advantages: bool = _doc("standardize advantages per batch", default=True)
-    policy_hidden: tuple[int, ...] = _doc("policy hidden sizes; empty = linear", default=())
-    log_std_init: float = _doc("initial log std of the Gaussian policy", default=0.0)
-    vf_hidden: tuple[int, ...] = _doc("value-function hidden sizes", default=(20,))
-    vf_fit: str = _doc("value fitting: trust_region (Eq. 33-34) or adam", default="trust_region")
-    vf_max_kl: float = _doc("value trust region ε (Eq. 33)", default=0.1)
-    vf_iters: int = _doc("value trust-region steps, or Adam epochs", default=5)
-    vf_lr: float = _doc("Adam step size for value fitting", default=1e-3)
-    vf_batch_size: int = _doc("Adam minibatch size for value fitting", default=64)
-    normalize_obs: bool = _doc("running observation normalization", default=True)
+    env_kwargs: dict[str, Any] = _doc(  # noqa: RUF009
+        "keyword arguments for the environment's constructor",
+        check=JsonObject(),
+        default_factory=dict,
+    )
+    algo: str = _doc(
+        "policy optimizer", check=Choice(options=_algorithms, what="algorithm"), default="trpo"
+    )
+    iters: int = _doc("policy iterations", check=Int(lo=1, hi=10**8), default=50)
+    total_steps: int | None = _doc(
+        "environment-step budget; sets iters = ceil(total_steps / steps_per_iter)",
+        check=Int(lo=1, hi=10**12, optional=True),
+        default=None,
+    )
+    steps_per_iter: int = _doc(
+        "environment steps per iteration (batch size; a multiple of num_envs)",
+        check=Int(lo=1, hi=10**7),
+        default=20000,
+    )
+    num_envs: int = _doc(
+        "parallel environments in the vector env", check=Int(lo=1, hi=1024), default=20
+    )
+    seed: int = _doc(
+        "one seed for environments, sampling and initialization",
+        check=Int(lo=0, hi=2**31 - 1),
+        default=0,
+    )
+    out: str = _doc("run folder (default: runs/<env>-<algo>-s<seed>)", check=Text(), default="")
+    gamma: float = _doc("discount γ", check=Real(lo=0.0, hi=1.0), default=0.99)
+    lam: float = _doc("GAE λ (Eq. 26)", check=Real(lo=0.0, hi=1.0), default=0.97)
+    max_kl: float = _doc(
+        "trust region δ on the mean KL (Eq. 14)",
+        check=Real(lo=0.0, hi=10.0, lo_open=True),
+        default=0.01,
+    )
+    cg_iters: int = _doc("conjugate gradient iterations", check=Int(lo=1, hi=1000), default=10)
+    cg_damping: float = _doc(
+        "damping added to the Fisher matrix", check=Real(lo=0.0, hi=1e4), default=0.1
+    )
+    fvp_subsample: float = _doc(
+        "fraction of the batch for Fisher-vector products",
+        check=Real(lo=0.0, hi=1.0, lo_open=True),
+        default=0.1,
+    )
+    fvp: str = _doc(
+        "Fisher-vector product: analytic (Eq. 21) or hessian",
+        check=Choice(options=("analytic", "hessian")),
+        default="analytic",
+    )
+    backtrack_ratio: float = _doc(
+        "line-search shrink factor",
+        check=Real(lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+        default=0.8,
+    )
+    max_backtracks: int = _doc("line-search tries", check=Int(lo=1, hi=100), default=10)
+    normalize_advantages: bool = _doc(
+        "standardize advantages per batch", check=Flag(), default=True
+    )
+    policy_hidden: tuple[int, ...] = _doc(
+        "policy hidden sizes; empty = linear", check=Sizes(), default=()
+    )
+    log_std_init: float = _doc(
+        "initial log std of the Gaussian policy", check=Real(lo=-20.0, hi=5.0), default=0.0
+    )
+    vf_hidden: tuple[int, ...] = _doc("value-function hidden sizes", check=Sizes(), default=(20,))
+    vf_fit: str = _doc(
+        "value fitting: trust_region (Eq. 33-34) or adam",
+        check=Choice(options=("trust_region", "adam")),
+        default="trust_region",
+    )
+    vf_max_kl: float = _doc(
+        "value trust region ε (Eq. 33)", check=Real(lo=0.0, hi=10.0, lo_open=True), default=0.1
+    )
+    vf_iters: int = _doc(
+        "value trust-region steps, or Adam epochs", check=Int(lo=1, hi=10_000), default=5
+    )
+    vf_lr: float = _doc(
+        "Adam step size for value fitting", check=Real(lo=0.0, hi=1.0, lo_open=True), default=1e-3
+    )
+    vf_batch_size: int = _doc(
+        "Adam minibatch size for value fitting", check=Int(lo=1, hi=10**7), default=64
+    )
+    normalize_obs: bool = _doc("running observation normalization", check=Flag(), default=True)
     normalize_rewards: bool = _doc(
-        "scale rewards by the running std of the discounted return", default=False
+        "scale rewards by the running std of the discounted return", check=Flag(), default=False
     )
-    obs_clip: float = _doc("clip normalized observations to ±obs_clip", default=10.0)
-    checkpoint_every: int = _doc("write a checkpoint every k iterations", default=1)
-    torch_threads: int = _doc("torch intra-op threads (0 = torch's default)", default=1)
-    target_return: float = _doc("stop once the iteration's mean return reaches this", default=0.0)
-    progress: bool = _doc("show the progress bar and per-iteration table", default=True)
+    obs_clip: float = _doc(
+        "clip normalized observations to ±obs_clip",
+        check=Real(lo=0.0, hi=1e6, lo_open=True),
+        default=10.0,
+    )
+    checkpoint_every: int = _doc(
+        "write a checkpoint every k iterations", check=Int(lo=1, hi=10**8), default=1
+    )
+    keep_checkpoints: int = _doc(
+        "keep the newest k checkpoints (older ones are deleted)",
+        check=Int(lo=1, hi=1000),
+        default=3,
+    )
+    torch_threads: int = _doc(
+        "torch intra-op threads (0 = torch's default)", check=Int(lo=0, hi=256), default=1
+    )
+    target_return: float | None = _doc(
+        "stop once an iteration's mean return reaches this (default: off)",
+        check=Real(optional=True),
+        default=None,
+    )
+    progress: bool = _doc(
+        "show the progress bar and per-iteration table", check=Flag(), default=True
+    )
 
     def validate(self) -> TrainConfig:
-        """Raise :class:`ConfigError` naming the first bad value and what is allowed."""
-        from optexp.algos import ALGORITHMS
-        from optexp.envs.make import check_env_id
-
-        try:
-            check_env_id(self.env)
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-        if self.algo not in ALGORITHMS:
+        """Check and convert every field (one loop over the declared constraints), then the
+        relations between fields; raise :class:`ConfigError` naming the first bad value."""
+        for f in fields(self):
+            setattr(self, f.name, constraint(f.name).coerce(f.name, getattr(self, f.name)))
+        if self.steps_per_iter % self.num_envs:
+            lo = self.steps_per_iter // self.num_envs * self.num_envs
+            hi = lo + self.num_envs
+            alts = f"{lo} or {hi}" if lo > 0 else str(hi)
             raise ConfigError(
-                f"unknown algorithm {self.algo!r}: use one of {', '.join(ALGORITHMS)}"
+                f"steps_per_iter {self.steps_per_iter} cannot be split evenly over num_envs "
+                f"{self.num_envs}: use a multiple of num_envs, e.g. {alts}"
             )
-        for name in (
-            "iters",
-            "steps_per_iter",
-            "num_envs",
-            "cg_iters",
-            "max_backtracks",
-            "vf_iters",
-            "vf_batch_size",
-            "checkpoint_every",
-        ):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
-        for name in ("gamma", "lam"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ConfigError(f"{name} must be in [0, 1], got {v!r}")
-        for name in ("max_kl", "vf_max_kl", "vf_lr", "obs_clip"):
-            v = getattr(self, name)
-            if not v > 0:
-                raise ConfigError(f"{name} must be > 0, got {v!r}")
-        if self.cg_damping < 0:
-            raise ConfigError(f"cg_damping must be >= 0, got {self.cg_damping!r}")
-        if not 0.0 < self.fvp_subsample <= 1.0:
-            raise ConfigError(f"fvp_subsample must be in (0, 1], got {self.fvp_subsample!r}")
-        if not 0.0 < self.backtrack_ratio < 1.0:
-            raise ConfigError(f"backtrack_ratio must be in (0, 1), got {self.backtrack_ratio!r}")
-        if self.fvp not in ("analytic", "hessian"):
-            raise ConfigError(f"fvp must be analytic or hessian, got {self.fvp!r}")
-        if self.vf_fit not in ("trust_region", "adam"):
-            raise ConfigError(f"vf_fit must be trust_region or adam, got {self.vf_fit!r}")
-        if any((not isinstance(h, int)) or h < 1 for h in (*self.policy_hidden, *self.vf_hidden)):
-            raise ConfigError("hidden sizes must be positive integers")
-        if self.torch_threads < 0:
-            raise ConfigError(f"torch_threads must be >= 0, got {self.torch_threads!r}")
+        if self.total_steps is not None:
+            self.iters = -(-self.total_steps // self.steps_per_iter)
+            Int(lo=1, hi=10**8).coerce("iters (from total_steps)", self.iters)
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -121,6 +419,47 @@ class TrainConfig:
 
 
 FIELD_NAMES = tuple(f.name for f in fields(TrainConfig))
+_FIELDS = {f.name: f for f in fields(TrainConfig)}
+
+
+def _default(name: str) -> Any:
+    f = _FIELDS[name]
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return f.default
+
+
+@dataclass(frozen=True, kw_only=True)
+class _ByType:
+    """The fallback for a field that declares no constraint: its default's type, finite."""
+
+    kind: type
+
+    def describe(self) -> str:
+        return f"a {self.kind.__name__}"
+
+    def metavar(self) -> str:
+        return self.kind.__name__.upper()
+
+    def coerce(self, name: str, v: Any) -> Any:
+        if self.kind is bool:
+            return Flag().coerce(name, v)
+        if self.kind is int:
+            return Int(lo=-(2**62), hi=2**62).coerce(name, v)
+        if self.kind is float:
+            return Real().coerce(name, v)
+        if self.kind is tuple:
+            return Sizes().coerce(name, v)
+        if not isinstance(v, self.kind):
+            raise ConfigError(f"{name} must be of type {self.kind.__name__}, got {v!r}")
+        return v
+
+
+def constraint(name: str) -> Any:
+    """The constraint object of field ``name`` (declared, or derived from its default)."""
+    check = _FIELDS[name].metadata.get("check")
+    return check if check is not None else _ByType(kind=type(_default(name)))
+
 
 # Per-environment presets (applied under the config file and flags).
 # Cart-pole: the thesis's linear policy and 20-unit value network (sec. 4.6.2).
@@ -182,80 +521,115 @@ GENERIC_PRESET: dict[str, Any] = {
 }
 
 
-def _coerce(name: str, value: Any) -> Any:
-    """Convert a file or keyword value to the field's type, or raise ConfigError."""
-    default = getattr(TrainConfig(), name)
-    kind = type(default)
-    if isinstance(default, tuple):
-        if isinstance(value, str):
-            value = [v for v in value.replace(",", " ").split() if v]
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{name} must be a list of integers, got {value!r}")
-        try:
-            return tuple(int(v) for v in value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{name} must be a list of integers, got {value!r}") from None
-    if kind is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
-            return value.lower() in ("true", "1", "yes")
-        raise ConfigError(f"{name} must be true or false, got {value!r}")
-    if kind is int and isinstance(value, float) and value.is_integer():
-        value = int(value)
-    if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if kind is float and isinstance(value, str):
-        try:
-            return float(value)
-        except ValueError:
-            raise ConfigError(f"{name} must be a number, got {value!r}") from None
-    if kind is int and isinstance(value, str):
-        try:
-            return int(value)
-        except ValueError:
-            raise ConfigError(f"{name} must be an integer, got {value!r}") from None
-    if not isinstance(value, kind) or isinstance(value, bool) != (kind is bool):
-        raise ConfigError(f"{name} must be of type {kind.__name__}, got {value!r}")
-    return value
+def preset_for(env: str) -> dict[str, Any]:
+    """The preset of an environment id (``GENERIC_PRESET`` for ids without their own)."""
+    from optexp.envs.make import canonical_env_id
+
+    return PRESETS.get(canonical_env_id(env), GENERIC_PRESET)
+
+
+def named_presets() -> dict[str, tuple[Path, str]]:
+    """Preset files ``experiments/presets/<name>.toml``: ``{name: (path, description)}``.
+
+    The description is the file's first comment line.
+    """
+    out: dict[str, tuple[Path, str]] = {}
+    if PRESET_DIR.is_dir():
+        for p in sorted(PRESET_DIR.glob("*.toml")):
+            desc = ""
+            for line in p.read_text(errors="replace").splitlines():
+                if line.strip().startswith("#"):
+                    desc = line.strip().lstrip("#").strip()
+                    break
+            out[p.stem] = (p, desc)
+    return out
+
+
+def resolve_config_file(name: str | Path) -> Path:
+    """An existing path, or the file of a named preset; else one-line :class:`ConfigError`."""
+    p = Path(name)
+    if p.exists():
+        return p
+    presets = named_presets()
+    if str(name) in presets:
+        return presets[str(name)][0]
+    names = ", ".join(presets) or "none"
+    raise ConfigError(
+        f"config file {str(name)!r} does not exist and is not a preset name (presets: {names}; "
+        "see optexp presets)"
+    )
 
 
 def load_config_file(path: str | Path) -> dict[str, Any]:
-    """Read a JSON or TOML file of config keys (unknown keys are an error)."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"config file {str(p)!r} does not exist")
+    """Read a TOML or JSON file of config keys (or a named preset)."""
+    p = resolve_config_file(path)
+    if p.is_dir():
+        raise ConfigError(f"config file {str(p)!r} is a folder, not a .toml or .json file")
+    if p.suffix.lower() not in CONFIG_SUFFIXES:
+        raise ConfigError(
+            f"config file {str(p)!r} has an unsupported extension {p.suffix or '(none)'!r}: "
+            "optexp reads .toml and .json"
+        )
     try:
-        text = p.read_text()
-        data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"config file {str(p)!r} is not valid: {e}") from None
+        text = p.read_bytes().decode("utf-8")
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {str(p)!r}: {e.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {str(p)!r} is not UTF-8 text (binary content?)") from None
+    if "\x00" in text:
+        raise ConfigError(f"config file {str(p)!r} is not text (it contains NUL bytes)")
+    try:
+        data = tomllib.loads(text) if p.suffix.lower() == ".toml" else json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"config file {str(p)!r} is not valid JSON: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config file {str(p)!r} is not valid TOML: {e}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {str(p)!r} must hold a table of keys")
     return data
 
 
+def _check_keys(source: dict[str, Any], where: str) -> None:
+    unknown = [k for k in source if k not in FIELD_NAMES]
+    if unknown:
+        import difflib
+
+        close = difflib.get_close_matches(str(unknown[0]), FIELD_NAMES, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ConfigError(f"unknown config key {unknown[0]!r}{where}{hint}")
+
+
+def _coerce(name: str, value: Any) -> Any:
+    """Convert a file or keyword value to field ``name``'s type, or raise ConfigError."""
+    return constraint(name).coerce(name, value)
+
+
 def make_config(
     overrides: dict[str, Any] | None = None, config_file: str | Path | None = None
 ) -> TrainConfig:
-    """Build and validate a config: defaults < env preset < ``config_file`` < ``overrides``."""
+    """Build and validate a config: defaults < env preset < ``config_file`` < ``overrides``.
+
+    ``iters`` and ``total_steps`` are alternatives: giving both (in the file or the overrides)
+    is an error; a preset's ``iters`` yields to an explicit ``total_steps``.
+    """
     overrides = dict(overrides or {})
     file_values = load_config_file(config_file) if config_file else {}
-    for source in (file_values, overrides):
-        unknown = [k for k in source if k not in FIELD_NAMES]
-        if unknown:
-            import difflib
-
-            close = difflib.get_close_matches(unknown[0], FIELD_NAMES, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(f"unknown config key {unknown[0]!r}{hint}")
-    env = overrides.get("env", file_values.get("env", DEFAULT_ENV))
-    from optexp.envs.make import ENV_ALIASES
-
-    canonical = ENV_ALIASES.get(env, env)
-    preset = PRESETS.get(canonical, GENERIC_PRESET)
+    _check_keys(file_values, f" in {str(config_file)!r}" if config_file else "")
+    _check_keys(overrides, "")
+    explicit = {**file_values, **overrides}
+    if explicit.get("iters") is not None and explicit.get("total_steps") is not None:
+        raise ConfigError("give iters or total_steps, not both")
+    env = _coerce("env", explicit.get("env", DEFAULT_ENV))
     values: dict[str, Any] = {}
-    for source in (preset, file_values, overrides):
+    for source in (preset_for(env), file_values, overrides):
         for k, v in source.items():
             values[k] = _coerce(k, v)
+    if values.get("total_steps") is not None and "iters" not in explicit:
+        values.pop("iters", None)
     return TrainConfig(**values).validate()
+
+
+def config_from_dict(data: dict[str, Any], where: str) -> TrainConfig:
+    """A config from a saved ``config.json`` (no presets: every value is as saved)."""
+    _check_keys(data, f" in {where}")
+    return TrainConfig(**{k: _coerce(k, v) for k, v in data.items()}).validate()
