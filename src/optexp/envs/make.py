@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import difflib
+import importlib
+import sys
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -24,9 +27,9 @@ class GymVecEnv:
     faster or distributed sampler replaces this class, not the algorithms.)
     """
 
-    def __init__(self, env_id: str, num_envs: int, **kwargs: Any) -> None:
+    def __init__(self, make: Callable[[], gym.Env], num_envs: int) -> None:
         self.env = gym.vector.SyncVectorEnv(
-            [lambda: gym.make(env_id, **kwargs) for _ in range(num_envs)],
+            [make for _ in range(num_envs)],
             autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
         )
         self.num_envs = num_envs
@@ -62,6 +65,9 @@ class GymVecEnv:
         self.env.close()
 
 
+_warned_opaque: list[str] = []
+
+
 def _time_limit(env: gym.Env) -> gym.wrappers.TimeLimit | None:
     while True:
         if isinstance(env, gym.wrappers.TimeLimit):
@@ -86,6 +92,10 @@ def _env_state(env: gym.Env) -> dict[str, Any]:
         out["mujoco"] = buf
     elif hasattr(u, "state"):
         out["state"] = np.array(u.state, copy=True)
+    elif callable(getattr(u, "get_state", None)) and callable(getattr(u, "set_state", None)):
+        out["custom"] = u.get_state()  # a custom env's own get_state() / set_state(s)
+    else:
+        out["opaque"] = type(u).__name__
     return out
 
 
@@ -102,32 +112,126 @@ def _set_env_state(env: gym.Env, s: dict[str, Any]) -> None:
         mujoco.mj_forward(u.model, u.data)
     elif "state" in s:
         u.state = np.array(s["state"], copy=True)
+    elif "custom" in s:
+        u.set_state(s["custom"])
+    elif "opaque" in s and not _warned_opaque:
+        _warned_opaque.append(s["opaque"])
+        sys.stderr.write(
+            f"optexp: warning: {s['opaque']} has no `state` attribute and no get_state()/"
+            "set_state(s) methods, so its episodes in progress were not saved: the resumed run "
+            "is not bit-for-bit identical to an uninterrupted one\n"
+        )
+
+
+_CALLABLES: dict[str, Callable[..., gym.Env]] = {}
+
+
+def register_callable(fn: Callable[..., gym.Env]) -> str:
+    """The env string for a callable returning a ``gymnasium.Env``: ``"module:qualname"``.
+
+    A module-level callable can be found again from the string in any process (so the run can be
+    resumed from the command line); any other (a lambda, a local function) only in this process.
+    """
+    if not callable(fn):
+        raise EnvError(f"env must be an id string or a callable returning a gymnasium.Env: {fn!r}")
+    module = getattr(fn, "__module__", None) or "__main__"
+    name = getattr(fn, "__qualname__", None) or type(fn).__name__
+    key = f"{module}:{name}"
+    _CALLABLES[key] = fn
+    return key
+
+
+def _resolve_module_attr(env_id: str) -> tuple[str, Any]:
+    """``"pkg.mod:Name"``: import ``pkg.mod``; the Gymnasium id or callable it names."""
+    if env_id in _CALLABLES:
+        return "callable", _CALLABLES[env_id]
+    module, _, name = env_id.partition(":")
+    if not module or not name:
+        raise EnvError(f"bad environment {env_id!r}: use 'pkg.module:EnvId-v0' or 'pkg.module:fn'")
+    try:
+        mod = importlib.import_module(module)
+    except Exception as e:
+        raise EnvError(
+            f"cannot import module {module!r} for environment {env_id!r}: "
+            f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+        ) from None
+    if name in gym.registry:
+        return "id", name
+    obj: Any = mod
+    for part in name.split("."):
+        obj = getattr(obj, part, None)
+    if obj is not None and callable(obj):
+        return "callable", obj
+    raise EnvError(
+        f"module {module!r} registers no environment {name!r} and has no callable {name!r}"
+    )
+
+
+def canonical_env_id(env_id: str) -> str:
+    """Resolve the alias (``cartpole``) without checking the id."""
+    return ENV_ALIASES.get(env_id, env_id)
 
 
 def check_env_id(env_id: str) -> str:
-    """Return the canonical id, or raise :class:`EnvError` naming close matches."""
+    """Return the canonical id, or raise :class:`EnvError` naming close matches.
+
+    Accepted: ``ContinuousCartPole-v0`` (alias ``cartpole``), a registered Gymnasium id,
+    ``pkg.module:EnvId-v0`` (Gymnasium's module:id: importing the module registers the id) and
+    ``pkg.module:make_env`` (a callable returning a ``gymnasium.Env``).
+    """
     if env_id in ENV_ALIASES:
         return ENV_ALIASES[env_id]
     if env_id in gym.registry:
+        return env_id
+    if ":" in env_id:
+        _resolve_module_attr(env_id)
         return env_id
     known = [*ENV_ALIASES, *gym.registry.keys()]
     close = difflib.get_close_matches(env_id, known, n=3)
     hint = f"; did you mean {', '.join(close)}?" if close else ""
     raise EnvError(
-        f"unknown environment id {env_id!r}: use ContinuousCartPole-v0 or a Gymnasium id "
-        f"such as CartPole-v1, Pendulum-v1, Hopper-v5{hint}"
+        f"unknown environment id {env_id!r}: use ContinuousCartPole-v0, a Gymnasium id "
+        f"such as CartPole-v1, Pendulum-v1, Hopper-v5, or pkg.module:EnvId{hint}"
     )
+
+
+def _extra_for(env_id: str) -> str:
+    """The optexp extra that installs ``env_id``'s dependencies."""
+    try:
+        entry = str(gym.spec(env_id).entry_point)
+    except Exception:
+        entry = ""
+    for key, extra in (("box2d", "box2d"), ("mujoco", "mujoco")):
+        if key in entry:
+            return f"pip install 'optexp[{extra}]'"
+    return "install the package named above"
+
+
+def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> None:
+    """Raise :class:`EnvError` unless the spaces are ones optexp's policies support."""
+    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+        raise EnvError(
+            f"{env_id}: observation space {obs_space} is not supported: optexp supports a flat "
+            "Box observation (wrap the env with gymnasium.wrappers.FlattenObservation)"
+        )
+    if not isinstance(act_space, gym.spaces.Box | gym.spaces.Discrete | gym.spaces.MultiDiscrete):
+        raise EnvError(
+            f"{env_id}: action space {act_space} is not supported: optexp supports Box, "
+            "Discrete and MultiDiscrete actions"
+        )
+    if isinstance(act_space, gym.spaces.Box) and len(act_space.shape) != 1:
+        raise EnvError(f"{env_id}: action space {act_space} is not supported: need a flat Box")
 
 
 def make_env(env_id: str, num_envs: int = 1, seed: int | None = None, **opts: Any) -> VecEnv:
     """Build ``num_envs`` copies of ``env_id`` as one :class:`VecEnv`, reset with ``seed``.
 
     Args:
-        env_id: ``ContinuousCartPole-v0`` (alias ``cartpole``) or any registered Gymnasium id.
+        env_id: see :func:`check_env_id`.
         num_envs: number of parallel copies ``N``.
         seed: seeds the reset (copy i of a Gymnasium vector env gets ``seed + i``).
         **opts: passed to the environment's constructor (e.g. ``max_steps``, ``hide_velocities``
-            for the cart-pole, or Gymnasium keyword arguments).
+            for the cart-pole, or Gymnasium keyword arguments; ``--env-kwargs`` on the CLI).
     """
     if num_envs < 1:
         raise EnvError(f"num_envs must be a positive integer, got {num_envs}")
@@ -139,12 +243,38 @@ def make_env(env_id: str, num_envs: int = 1, seed: int | None = None, **opts: An
         except TypeError as e:
             raise EnvError(f"bad option for ContinuousCartPole-v0: {e}") from None
     else:
+        make: Callable[[], gym.Env]
+        name = canonical
+        if ":" in canonical and canonical not in gym.registry:
+            kind, target = _resolve_module_attr(canonical)
+            if kind == "callable":
+                make = lambda: _checked_env(canonical, target(**opts))
+            else:
+                name = target
+                make = lambda: gym.make(name, **opts)
+        else:
+            make = lambda: gym.make(name, **opts)
         try:
-            env = GymVecEnv(canonical, num_envs, **opts)
+            env = GymVecEnv(make, num_envs)
         except gym.error.DependencyNotInstalled as e:
+            msg = str(e).splitlines()[0]
             raise EnvError(
-                f"{canonical} needs an extra dependency ({e}); "
-                "install it with: pip install 'optexp[mujoco]'"
+                f"{name} needs an optional dependency ({msg}); {_extra_for(name)}"
             ) from None
+        except (ModuleNotFoundError, ImportError) as e:
+            raise EnvError(f"{name} needs a missing module ({e}); {_extra_for(name)}") from None
+        except TypeError as e:
+            raise EnvError(f"bad option for {name}: {e}") from None
+        try:
+            check_spaces(canonical, env.single_observation_space, env.single_action_space)
+        except EnvError:
+            env.close()
+            raise
     env.reset(seed=seed)
+    return env
+
+
+def _checked_env(env_id: str, env: Any) -> gym.Env:
+    if not isinstance(env, gym.Env):
+        raise EnvError(f"{env_id} returned {type(env).__name__}, not a gymnasium.Env")
     return env
