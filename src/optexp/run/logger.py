@@ -10,6 +10,7 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from optexp.config import ConfigError
 from optexp.run.checkpoint import atomic_write_bytes
 
 COLUMNS = (
@@ -53,14 +54,23 @@ CONSOLE = (
 
 
 def read_progress(path: Path) -> list[dict[str, float]]:
-    """Rows of a progress.csv as floats (empty cells become NaN)."""
+    """Rows of a progress.csv as floats (empty cells become NaN).
+
+    Raises :class:`~optexp.config.ConfigError` (one line) for a file that is not one.
+    """
     if not path.is_file():
         return []
-    with path.open(newline="") as f:
-        return [
-            {k: float(v) if v not in ("", None) else math.nan for k, v in r.items()}
-            for r in csv.DictReader(f)
-        ]
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            rows = [
+                {k: float(v) if v not in ("", None) else math.nan for k, v in r.items()}
+                for r in csv.DictReader(f)
+            ]
+    except (ValueError, TypeError, UnicodeDecodeError, csv.Error):
+        raise ConfigError(f"{str(path)!r} is not a valid progress.csv (numbers only)") from None
+    if rows and ("iteration" not in rows[0] or None in rows[0]):
+        raise ConfigError(f"{str(path)!r} is not a valid progress.csv (no iteration column)")
+    return rows
 
 
 class RunLogger:
@@ -72,9 +82,18 @@ class RunLogger:
         start_iter: on resume, rows at or past this iteration are dropped first (they belong
             to an iteration whose checkpoint was never written).
         show: print the progress bar and table.
+        start_step: environment steps done before ``start_iter`` (TensorBoard's x axis is
+            environment steps, so a resume purges the events written after this step).
     """
 
-    def __init__(self, run_dir: Path, total_iters: int, start_iter: int = 0, show: bool = True):
+    def __init__(
+        self,
+        run_dir: Path,
+        total_iters: int,
+        start_iter: int = 0,
+        show: bool = True,
+        start_step: int = 0,
+    ) -> None:
         self.path = run_dir / "progress.csv"
         kept = [r for r in read_progress(self.path) if r["iteration"] < start_iter]
         lines = [",".join(COLUMNS)] + [",".join(_fmt(r.get(c)) for c in COLUMNS) for r in kept]
@@ -85,7 +104,7 @@ class RunLogger:
         try:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.tb = SummaryWriter(str(run_dir / "events"), purge_step=start_iter)
+            self.tb = SummaryWriter(str(run_dir / "events"), purge_step=start_step)
         except ImportError:
             pass
         self.console = Console(stderr=False, highlight=False)
@@ -109,10 +128,10 @@ class RunLogger:
         self.writer.writerow([_fmt(row.get(c)) for c in COLUMNS])
         self.file.flush()
         if self.tb is not None:
-            it = int(row["iteration"])
+            step = int(row["env_steps"])  # x axis: environment steps
             for k, v in row.items():
-                if k != "iteration" and isinstance(v, int | float) and math.isfinite(v):
-                    self.tb.add_scalar(k, v, it)
+                if k != "env_steps" and isinstance(v, int | float) and math.isfinite(v):
+                    self.tb.add_scalar(k, v, step)
             self.tb.flush()
         if self.progress is not None:
             cells = []
@@ -127,11 +146,14 @@ class RunLogger:
             self.progress.advance(self.task)
 
     def close(self) -> None:
+        """Stop the progress bar and close the files (safe to call twice)."""
         if self.progress is not None:
             self.progress.stop()
+            self.progress = None
         self.file.close()
         if self.tb is not None:
             self.tb.close()
+            self.tb = None
 
 
 def _isnan(v: Any) -> bool:

@@ -8,8 +8,9 @@ and every RNG) lives in the checkpoint, so a resumed run continues bit for bit.
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,12 +26,13 @@ from optexp.envs.base import VecEnv
 from optexp.envs.make import make_env
 from optexp.normalization import Identity, Normalizer, RunningNormalizer
 from optexp.policies import make_policy
-from optexp.run.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
+from optexp.run import run_dir as rd
+from optexp.run.checkpoint import load_latest, save_checkpoint
+from optexp.run.guards import NonFiniteError, check_batch_finite, check_params_finite
 from optexp.run.logger import RunLogger, read_progress
+from optexp.run.resume import apply_resume_overrides, check_consistent
 from optexp.sampling.single_path import SinglePathSampler
 from optexp.values import ValueFitter, ValueFunction
-
-CHECKPOINT = "checkpoints/latest.pt"
 
 
 @dataclass
@@ -76,7 +78,7 @@ def make_actor(cfg: TrainConfig, env: VecEnv) -> tuple[torch.nn.Module, Normaliz
 def build(cfg: TrainConfig) -> Components:
     """Construct environment, networks, sampler and optimizers; all seeded from ``cfg.seed``."""
     torch.manual_seed(cfg.seed)
-    env = make_env(cfg.env, cfg.num_envs, seed=cfg.seed)
+    env = make_env(cfg.env, cfg.num_envs, seed=cfg.seed, **cfg.env_kwargs)
     policy, normalizer = make_actor(cfg, env)
     vf = ValueFunction(int(env.single_observation_space.shape[0]), cfg.vf_hidden)
     sampler = SinglePathSampler(
@@ -114,6 +116,7 @@ def iteration(c: Components) -> dict[str, float]:
     cfg = c.config
     t0 = time.perf_counter()
     batch = c.sampler.collect(c.policy, cfg.steps_per_iter)
+    check_batch_finite(batch)  # stop before a NaN/inf from the environment reaches an update
     t1 = time.perf_counter()
     with torch.no_grad():
         T, N = batch.rewards.shape
@@ -143,10 +146,18 @@ def iteration(c: Components) -> dict[str, float]:
 
 @dataclass
 class RunResult:
-    """What :func:`train` returns: the run folder and its progress rows."""
+    """What :func:`train` returns.
+
+    Attributes:
+        run_dir: the run folder.
+        rows: its progress rows.
+        status: ``"completed"`` (all iterations), ``"target_reached"`` (stopped at
+            ``target_return``) or ``"already_finished"`` (a resume with nothing left to do).
+    """
 
     run_dir: Path
     rows: list[dict[str, float]] = field(default_factory=list)
+    status: str = "completed"
 
     @property
     def final_return(self) -> float:
@@ -154,13 +165,12 @@ class RunResult:
         return vals[-1] if vals else math.nan
 
 
-def _default_out(cfg: TrainConfig) -> Path:
-    base = Path("runs") / f"{cfg.env}-{cfg.algo}-s{cfg.seed}"
-    path, k = base, 1
-    while path.exists():
-        k += 1
-        path = base.with_name(f"{base.name}-{k}")
-    return path
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`train`; ``message`` names the run folder and the resume command."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
 
 
 def train(
@@ -174,44 +184,117 @@ def train(
 
     Args:
         config: a full config; or build one from ``config_file`` and keyword ``overrides``
-            (any :class:`~optexp.config.TrainConfig` field, e.g. ``env="Hopper-v5"``).
-        resume: a run folder to continue from its last checkpoint (its config.json is used;
-            ``iters`` in ``overrides`` may extend the run).
+            (any :class:`~optexp.config.TrainConfig` field, e.g. ``env="Hopper-v5"``, or
+            ``env=<callable returning a gymnasium.Env>``).
+        resume: a run folder to continue from its newest good checkpoint. Its config.json is
+            used; ``overrides`` may change only :data:`optexp.run.resume.RESUMABLE` fields
+            (e.g. ``iters`` to extend the run); others must equal the saved values.
+
+    Nothing is written before the environment and networks are built, and a start that fails
+    before its first checkpoint removes what it wrote. The folder is locked while the run lives.
     """
-    start_iter, env_steps, wall = 0, 0, 0.0
-    state = None
     if resume is not None:
-        run_dir = Path(resume)
-        ckpt = run_dir / CHECKPOINT
-        if not ckpt.is_file():
-            raise ConfigError(f"cannot resume {str(run_dir)!r}: no checkpoint at {ckpt}")
-        saved = json.loads((run_dir / "config.json").read_text())
-        extra = {k: v for k, v in overrides.items() if k in ("iters", "progress")}
-        cfg = make_config({**saved, **extra})
-        state = load_checkpoint(ckpt)
-        start_iter, env_steps, wall = state["next_iter"], state["env_steps"], state["wall_time"]
-    else:
-        cfg = config.validate() if config is not None else make_config(overrides, config_file)
-        run_dir = Path(cfg.out) if cfg.out else _default_out(cfg)
-        if (run_dir / CHECKPOINT).exists():
+        if config is not None or config_file is not None:
             raise ConfigError(
-                f"run folder {str(run_dir)!r} already holds a run: resume it with "
-                f"--resume {run_dir} or choose another --out"
+                "--config cannot be combined with --resume: a resumed run uses its config.json"
             )
-        cfg.out = str(run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2).encode())
+        return _resume(Path(resume), overrides)
+    if config is not None:
+        cfg = dataclasses.replace(config, **overrides) if overrides else config
+        cfg = dataclasses.replace(cfg).validate()  # a copy: the caller's object is left alone
+    else:
+        cfg = make_config(overrides, config_file)
+    run_dir = Path(cfg.out) if cfg.out else rd.default_run_dir(cfg.env, cfg.algo, cfg.seed)
+    rd.check_new_run_dir(run_dir)
+    cfg.out = str(run_dir)
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
-    c = build(cfg)
-    if state is not None:
-        c.load_state_dict(state["components"])
-        torch.set_rng_state(state["torch_rng"])
-    logger = RunLogger(run_dir, cfg.iters, start_iter, show=cfg.progress)
+    c = build(cfg)  # a bad env, a missing dependency or an unsupported space fails here
+    created = not run_dir.exists()
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        lock = rd.RunLock(run_dir).acquire()
+    except BaseException as e:
+        c.env.close()
+        if isinstance(e, OSError):
+            raise ConfigError(f"cannot create run folder {str(run_dir)!r}: {e.strerror}") from None
+        raise
+    try:
+        rd.check_new_run_dir(run_dir)  # again, under the lock: another start may have won
+        rd.write_config_json(run_dir, cfg.to_dict())
+        return _loop(c, run_dir, 0, 0, 0.0, new_run=True)
+    except BaseException:
+        if not any((run_dir / "checkpoints").glob("iter-*.pt")):
+            rd.remove_new_run(run_dir, created)
+        raise
+    finally:
+        lock.release()
+
+
+def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
+    rd.check_run_dir(run_dir, "resume")
+    lock = rd.RunLock(run_dir).acquire()
+    try:
+        saved = rd.read_config_json(run_dir)
+        loaded = load_latest(run_dir)
+        cfg = check_consistent(run_dir, saved, loaded)
+        cfg, changes = apply_resume_overrides(run_dir, cfg, overrides)
+        if loaded is None:
+            sys.stderr.write(
+                f"optexp: {run_dir} has no checkpoint yet: starting it again from iteration 0\n"
+            )
+            start, steps, wall, stopped = 0, 0, 0.0, None
+        else:
+            st = loaded.state
+            start, steps, wall = st["next_iter"], st["env_steps"], st["wall_time"]
+            stopped = st.get("stopped")
+        if start >= cfg.iters or (stopped == "target_return" and not changes):
+            why = (
+                f"reached target_return {cfg.target_return} at iteration {start - 1}"
+                if stopped == "target_return"
+                else f"{start} of {cfg.iters} iterations done"
+            )
+            print(
+                f"run {run_dir} is already finished ({why}); to continue it, resume with a "
+                "larger --iters or --total-steps"
+            )
+            return RunResult(run_dir, read_progress(run_dir / "progress.csv"), "already_finished")
+        rd.write_config_json(run_dir, cfg.to_dict())
+        if cfg.torch_threads > 0:
+            torch.set_num_threads(cfg.torch_threads)
+        c = build(cfg)
+        if loaded is not None:
+            c.load_state_dict(loaded.state["components"])
+            torch.set_rng_state(loaded.state["torch_rng"])
+        return _loop(c, run_dir, start, steps, wall, new_run=False)
+    finally:
+        lock.release()
+
+
+def _loop(
+    c: Components, run_dir: Path, start_iter: int, env_steps: int, wall: float, new_run: bool
+) -> RunResult:
+    """Iterations ``start_iter .. iters-1``: one progress row and (every k) one checkpoint each."""
+    cfg = c.config
+    logger = RunLogger(run_dir, cfg.iters, start_iter, show=cfg.progress, start_step=env_steps)
+    status = "completed"
+    last_saved = start_iter if not new_run else None
+    it = start_iter
     try:
         for it in range(start_iter, cfg.iters):
             t0 = time.perf_counter()
-            stats = iteration(c)
+            try:
+                stats = iteration(c)
+                check_params_finite({"policy": c.policy, "value function": c.vf})
+            except NonFiniteError as e:
+                kept = (
+                    f"the last good checkpoint ({last_saved} iterations done) is kept"
+                    if last_saved is not None
+                    else "no checkpoint had been written yet"
+                )
+                raise NonFiniteError(
+                    f"iteration {it} ({cfg.env}): {e}; training stopped, {kept}"
+                ) from None
             wall += time.perf_counter() - t0
             n = int(stats.pop("batch_steps"))
             env_steps += n
@@ -225,10 +308,11 @@ def train(
             }
             logger.log(row)
             last = it + 1 == cfg.iters
-            reached = cfg.target_return > 0 and row["return_mean"] >= cfg.target_return
+            reached = cfg.target_return is not None and row["return_mean"] >= cfg.target_return
             if (it + 1) % cfg.checkpoint_every == 0 or last or reached:
                 save_checkpoint(
-                    run_dir / CHECKPOINT,
+                    run_dir,
+                    it + 1,
                     {
                         "next_iter": it + 1,
                         "env_steps": env_steps,
@@ -236,10 +320,25 @@ def train(
                         "components": c.state_dict(),
                         "torch_rng": torch.get_rng_state(),
                         "config": cfg.to_dict(),
+                        "stopped": "target_return" if reached else None,
                     },
+                    keep=cfg.keep_checkpoints,
                 )
+                last_saved = it + 1
             if reached:
+                status = "target_reached"
                 break
+    except KeyboardInterrupt:
+        logger.close()  # stop the progress bar before the message
+        if last_saved is None:
+            msg = f"interrupted in iteration {it}, before the first checkpoint: nothing was kept"
+        else:
+            msg = (
+                f"interrupted in iteration {it}; run folder {run_dir} holds {last_saved} "
+                f"iterations; resume with: optexp train --resume {run_dir}"
+            )
+        sys.stderr.write(f"optexp: {msg}\n")
+        raise RunInterrupted(msg) from None
     finally:
         logger.close()
         c.env.close()
@@ -250,4 +349,4 @@ def train(
         plot_runs([run_dir], run_dir / "learning_curve.png", title=f"{cfg.env} {cfg.algo}")
     except Exception as e:  # a plot must never lose a finished run
         print(f"warning: could not plot the learning curve: {e}")
-    return RunResult(run_dir, rows)
+    return RunResult(run_dir, rows, status)
