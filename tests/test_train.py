@@ -11,7 +11,7 @@ import torch
 
 import optexp
 from optexp.run.logger import read_progress
-from optexp.run.trainer import CHECKPOINT
+from optexp.run.checkpoint import load_latest
 
 SMALL = {"steps_per_iter": 2000, "num_envs": 4, "progress": False}
 TIMING = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
@@ -65,8 +65,8 @@ def test_resume_is_bit_for_bit(tmp_path, extra):
     optexp.train(out=str(tmp_path / "part"), iters=2, **extra, **SMALL)
     resumed = optexp.train(resume=tmp_path / "part", iters=4, progress=False)
     assert _strip(resumed.rows) == _strip(full.rows)
-    p1 = torch.load(tmp_path / "full" / CHECKPOINT, weights_only=False)["components"]["policy"]
-    p2 = torch.load(tmp_path / "part" / CHECKPOINT, weights_only=False)["components"]["policy"]
+    p1 = load_latest(tmp_path / "full").state["components"]["policy"]
+    p2 = load_latest(tmp_path / "part").state["components"]["policy"]
     for k in p1:
         assert torch.equal(p1[k], p2[k])
 

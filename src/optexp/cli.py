@@ -1,13 +1,29 @@
-"""``optexp train | evaluate | plot``: the command line, generated from :class:`TrainConfig`."""
+"""``optexp train | evaluate | plot | presets | export``: the command line.
+
+The train flags are generated from :class:`TrainConfig` (help text, choices and constraint from
+each field's metadata). Every bad input ends as one line on stderr and exit status 2.
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
+from pathlib import Path
 from typing import Any, NoReturn
 
-from optexp.config import FIELD_NAMES, ConfigError, TrainConfig
+from optexp.config import (
+    FIELD_NAMES,
+    GENERIC_PRESET,
+    PRESETS,
+    ConfigError,
+    TrainConfig,
+    _default,
+    constraint,
+    make_config,
+    named_presets,
+)
 from optexp.envs.base import EnvError
 
 
@@ -19,19 +35,49 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+def _group_envs(envs: list[str]) -> str:
+    mujoco = [e for e in envs if e.endswith("-v5")]
+    if len(mujoco) > 3:
+        rest = [e for e in envs if e not in mujoco]
+        return ", ".join([*rest, "the MuJoCo tasks"])
+    return ", ".join(envs)
+
+
+def default_text(name: str) -> str:
+    """The defaults that apply to field ``name``: the field's, then each preset's."""
+    base = _default(name)
+    show = lambda v: (
+        "none"
+        if v is None or v == ()
+        else (" ".join(map(str, v)) if isinstance(v, tuple) else str(v))
+    )
+    by_value: dict[Any, list[str]] = {}
+    for env, preset in PRESETS.items():
+        if name in preset and preset[name] != base:
+            by_value.setdefault(preset[name], []).append(env)
+    parts = [f"default: {show(base)}"]
+    generic = GENERIC_PRESET.get(name, base)
+    for value, envs in by_value.items():
+        tail = " and any other Gymnasium id" if value == generic else ""
+        parts.append(f"{show(value)} for {_group_envs(envs)}{tail}")
+    if generic != base and generic not in by_value:
+        parts.append(f"{show(generic)} for any other Gymnasium id")
+    return "; ".join(parts)
+
+
 def _add_config_flags(p: argparse.ArgumentParser) -> None:
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
-        default = f.default
-        help_text = f"{f.metadata.get('help', '')} (default: {default!r})"
-        if isinstance(default, bool):
+        check = constraint(f.name)
+        help_text = f"{f.metadata.get('help', '')} ({check.describe()}; {default_text(f.name)})"
+        if isinstance(_default(f.name), bool):
             p.add_argument(
                 flag,
                 action=argparse.BooleanOptionalAction,
                 default=argparse.SUPPRESS,
                 help=help_text,
             )
-        elif isinstance(default, tuple):
+        elif isinstance(_default(f.name), tuple):
             p.add_argument(
                 flag,
                 nargs="*",
@@ -41,12 +87,14 @@ def _add_config_flags(p: argparse.ArgumentParser) -> None:
             )
         else:
             p.add_argument(
-                flag,
-                type=str,
-                default=argparse.SUPPRESS,
-                metavar=type(default).__name__.upper(),
-                help=help_text,
+                flag, type=str, default=argparse.SUPPRESS, metavar=check.metavar(), help=help_text
             )
+
+
+def _version() -> str:
+    from optexp import __version__
+
+    return __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,47 +103,131 @@ def build_parser() -> argparse.ArgumentParser:
         description="TRPO, GAE and stochastic computation graphs (Schulman, Optimizing "
         "Expectations, 2016).",
     )
+    parser.add_argument("--version", action="version", version=f"optexp {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     t = sub.add_parser(
         "train",
         help="train a policy (default: TRPO + GAE on continuous cart-pole)",
-        epilog="Defaults shown are the field defaults (the cart-pole's). --env selects a preset "
-        "that overrides them (optexp.config.PRESETS); a --config file overrides the preset; "
-        "flags override the file.",
+        description="Train a policy. Precedence: field defaults < the environment's preset < "
+        "--config file < flags; --print-config shows the result.",
+        epilog="Each flag's help gives the field default and the presets' values "
+        "(optexp presets lists them).",
     )
     t.add_argument(
-        "--config", default=None, metavar="FILE", help="JSON or TOML file of config keys"
+        "--config",
+        default=None,
+        metavar="FILE|NAME",
+        help="a .toml or .json file of config keys, or a preset name (optexp presets)",
     )
     t.add_argument(
-        "--resume", default=None, metavar="DIR", help="continue a run from its checkpoint"
+        "--resume",
+        default=None,
+        metavar="DIR",
+        help="continue a run from its newest good checkpoint; only --iters, --total-steps, "
+        "--target-return, --progress, --checkpoint-every and --keep-checkpoints may change "
+        "(logged in the run's changes.log)",
+    )
+    t.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the effective config (after preset, file and flags) as JSON and exit",
     )
     _add_config_flags(t)
     e = sub.add_parser("evaluate", help="evaluate a run's policy (stochastic and mean action)")
-    e.add_argument("run_dir", metavar="DIR")
-    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("run_dir", metavar="DIR", help="a run folder made by optexp train")
+    e.add_argument("--episodes", type=int, default=10, help="episodes per mode (default: 10)")
     e.add_argument("--deterministic", action="store_true", help="only the mean action")
     e.add_argument("--stochastic", action="store_true", help="only sampled actions")
-    e.add_argument("--seed", type=int, default=None)
-    pl = sub.add_parser("plot", help="plot learning curves of one or more runs")
-    pl.add_argument("run_dirs", nargs="+", metavar="DIR")
-    pl.add_argument("--out", default="learning_curves.png", metavar="FILE.png")
-    pl.add_argument("--x", default="env_steps", help="progress.csv column on the x axis")
-    pl.add_argument("--y", default="return_mean", help="progress.csv column on the y axis")
+    e.add_argument(
+        "--seed", type=int, default=None, help="evaluation seed (default: the run's seed + 1000003)"
+    )
+    e.add_argument(
+        "--video",
+        default=None,
+        metavar="FILE",
+        help="also record deterministic episodes to FILE (.mp4 or .gif; MuJoCo renders "
+        "headless with MUJOCO_GL=egl, the default, or osmesa)",
+    )
+    e.add_argument(
+        "--video-episodes",
+        type=int,
+        default=1,
+        metavar="N",
+        help="episodes in the video (default: 1)",
+    )
+    pl = sub.add_parser(
+        "plot", help="plot learning curves; several seeds of one setting as mean ± s.e."
+    )
+    pl.add_argument("run_dirs", nargs="+", metavar="DIR", help="run folders")
+    pl.add_argument(
+        "--out",
+        default="learning_curves.png",
+        metavar="FILE",
+        help="image file: .png, .pdf, .svg or .jpg (default: learning_curves.png)",
+    )
+    pl.add_argument(
+        "--x", default="env_steps", help="progress.csv column on the x axis (default: env_steps)"
+    )
+    pl.add_argument(
+        "--y",
+        default="return_mean",
+        help="progress.csv column on the y axis (default: return_mean)",
+    )
+    pl.add_argument("--title", default=None, help="plot title (default: none)")
+    sub.add_parser("presets", help="list the per-environment presets and the named preset files")
+    x = sub.add_parser(
+        "export", help="export a run's deterministic policy (normalizer included) for deployment"
+    )
+    x.add_argument("run_dir", metavar="DIR", help="a run folder made by optexp train")
+    x.add_argument(
+        "out", metavar="FILE.pt2", help="output file; load with torch.export.load(FILE).module()"
+    )
     return parser
 
 
+def _config_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: v for k, v in vars(args).items() if k in FIELD_NAMES}
+
+
 def _train(args: argparse.Namespace) -> None:
+    overrides = _config_overrides(args)
+    if args.print_config:
+        print(json.dumps(_effective_config(args, overrides).to_dict(), indent=2))
+        return
     from optexp.run.trainer import train
 
-    overrides: dict[str, Any] = {k: v for k, v in vars(args).items() if k in FIELD_NAMES}
     res = train(resume=args.resume, config_file=args.config, **overrides)
     final = res.final_return
     print(f"run folder: {res.run_dir}  (final mean return {final:.1f})")
 
 
-def _evaluate(args: argparse.Namespace) -> None:
-    from optexp.run.evaluate import evaluate
+def _effective_config(args: argparse.Namespace, overrides: dict[str, Any]) -> TrainConfig:
+    if args.resume is None:
+        cfg = make_config(overrides, args.config)
+        if not cfg.out:
+            from optexp.run.run_dir import default_run_dir
 
+            cfg.out = str(default_run_dir(cfg.env, cfg.algo, cfg.seed))
+        return cfg
+    from optexp.run import run_dir as rd
+    from optexp.run.checkpoint import load_latest
+    from optexp.run.resume import apply_resume_overrides, check_consistent
+
+    if args.config is not None:
+        raise ConfigError("--config cannot be combined with --resume")
+    path = Path(args.resume)
+    rd.check_run_dir(path, "resume")
+    cfg = check_consistent(path, rd.read_config_json(path), load_latest(path))
+    return apply_resume_overrides(path, cfg, overrides, log=False)[0]
+
+
+def _evaluate(args: argparse.Namespace) -> None:
+    from optexp.run.evaluate import check_video_path, evaluate, record_video
+
+    if args.video is not None:
+        check_video_path(args.video)
+        if not 1 <= args.video_episodes <= 1000:
+            raise ConfigError(f"--video-episodes must be in [1, 1000], got {args.video_episodes}")
     modes: tuple[str, ...] = ("stochastic", "deterministic")
     if args.deterministic and not args.stochastic:
         modes = ("deterministic",)
@@ -113,30 +245,83 @@ def _evaluate(args: argparse.Namespace) -> None:
             mode, f"{r['return_mean']:.1f}", f"{r['return_std']:.1f}", f"{r['length_mean']:.1f}"
         )
     Console().print(table)
+    if args.video is not None:
+        from optexp.agent import load
+
+        info = record_video(load(args.run_dir), args.video, args.video_episodes)
+        print(f"video: {info['path']} ({info['frames']} frames)")
 
 
 def _plot(args: argparse.Namespace) -> None:
-    from pathlib import Path
+    from optexp.run import run_dir as rd
+    from optexp.run.plots import check_plot_out, plot_runs
 
-    from optexp.run.plots import plot_runs
+    check_plot_out(args.out)
+    for d in args.run_dirs:
+        rd.check_run_dir(Path(d), "plot")
+        if not (Path(d) / "progress.csv").is_file():
+            raise ConfigError(f"cannot plot {d!r}: it has no progress.csv yet")
+    print(plot_runs(args.run_dirs, args.out, x=args.x, y=args.y, title=args.title))
 
-    missing = [d for d in args.run_dirs if not (Path(d) / "progress.csv").is_file()]
-    if missing:
-        raise ConfigError(
-            f"no progress.csv in {missing[0]!r}: pass run folders made by optexp train"
-        )
-    print(plot_runs(args.run_dirs, args.out, x=args.x, y=args.y))
+
+def _presets(args: argparse.Namespace) -> None:
+    print(
+        "Per-environment presets (applied under --config and flags; any other id gets the "
+        "generic one):"
+    )
+    for env, p in [*PRESETS.items(), ("(any other Gymnasium id)", GENERIC_PRESET)]:
+        keys = " ".join(f"{k}={_short(v)}" for k, v in p.items()) or "(field defaults)"
+        print(f"  {env:<28} {keys}")
+    named = named_presets()
+    print("\nNamed presets (optexp train --config NAME):")
+    if not named:
+        print("  (none)")
+    for name, (_, desc) in named.items():
+        print(f"  {name:<28} {desc}")
+
+
+def _short(v: Any) -> str:
+    return ",".join(map(str, v)) if isinstance(v, tuple) else str(v)
+
+
+def _export(args: argparse.Namespace) -> None:
+    from optexp.agent import load
+
+    out = Path(args.out)
+    if out.suffix != ".pt2":
+        raise ConfigError(f"export file {str(out)!r} must end in .pt2 (a torch.export program)")
+    if out.is_dir():
+        raise ConfigError(f"export file {str(out)!r} is a folder")
+    agent = load(args.run_dir)
+    try:
+        path = agent.export(out)
+    except OSError as e:
+        raise ConfigError(f"cannot write {str(out)!r}: {e.strerror}") from None
+    print(f"exported: {path} (obs [B, {agent.obs_dim}] float32 -> deterministic action)")
 
 
 def main(argv: list[str] | None = None) -> None:
+    from optexp.run.checkpoint import CheckpointError
+    from optexp.run.guards import NonFiniteError
+    from optexp.run.trainer import RunInterrupted
+
     args = build_parser().parse_args(argv)
+    commands = {
+        "train": _train,
+        "evaluate": _evaluate,
+        "plot": _plot,
+        "presets": _presets,
+        "export": _export,
+    }
     try:
-        {"train": _train, "evaluate": _evaluate, "plot": _plot}[args.command](args)
-    except (ConfigError, EnvError) as e:
+        commands[args.command](args)
+    except (ConfigError, EnvError, CheckpointError, NonFiniteError) as e:
         sys.stderr.write(f"optexp: error: {e}\n")
         sys.exit(2)
+    except RunInterrupted:
+        sys.exit(130)  # train() printed the run folder and the resume command
     except KeyboardInterrupt:
-        sys.stderr.write("optexp: interrupted; resume with optexp train --resume <run folder>\n")
+        sys.stderr.write("optexp: interrupted\n")
         sys.exit(130)
 
 

@@ -1,17 +1,23 @@
-"""Evaluate a trained policy: stochastic and deterministic (mean-action) returns."""
+"""Evaluate a trained policy: stochastic and deterministic (mean-action) returns; videos."""
 
 from __future__ import annotations
 
 import json
+import math
+import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from optexp.config import ConfigError, make_config
+from optexp.agent import Agent, load
+from optexp.config import ConfigError
+from optexp.envs.base import EnvError
 from optexp.envs.make import make_env
-from optexp.run.checkpoint import load_checkpoint
-from optexp.run.trainer import make_actor
+from optexp.run.checkpoint import atomic_write_bytes
+
+VIDEO_SUFFIXES = (".mp4", ".gif")
 
 
 def evaluate(
@@ -20,29 +26,23 @@ def evaluate(
     modes: tuple[str, ...] = ("stochastic", "deterministic"),
     seed: int | None = None,
 ) -> dict[str, dict[str, float]]:
-    """Run ``episodes`` full episodes per mode with the run's last checkpoint.
+    """Run ``episodes`` full episodes per mode with the run's newest good checkpoint.
 
     Published numbers mix the two modes (ANCHORS.md: SB3's Hopper gives 2400 deterministic and
     1110 stochastic for the same policy), so both are reported by default.
 
     Returns:
         ``{mode: {"return_mean", "return_std", "length_mean", "episodes"}}`` (undiscounted,
-        raw environment rewards).
+        raw environment rewards); also written to ``eval.json`` in the run folder.
     """
-    run_dir = Path(run_dir)
-    ckpt = run_dir / "checkpoints" / "latest.pt"
-    if not ckpt.is_file():
-        raise ConfigError(f"no checkpoint in {str(run_dir)!r} (expected {ckpt})")
-    if episodes < 1:
-        raise ConfigError(f"episodes must be a positive integer, got {episodes}")
-    cfg = make_config(json.loads((run_dir / "config.json").read_text()))
-    state = load_checkpoint(ckpt)["components"]
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= 10**6:
+        raise ConfigError(f"episodes must be an integer in [1, 1,000,000], got {episodes!r}")
+    if seed is not None and not 0 <= seed <= 2**31 - 1:
+        raise ConfigError(f"seed must be an integer in [0, 2147483647], got {seed!r}")
+    agent = load(run_dir)
+    cfg = agent.config
     seed = cfg.seed + 1_000_003 if seed is None else seed
-    probe = make_env(cfg.env, 1, seed=seed)
-    policy, norm = make_actor(cfg, probe)
-    probe.close()
-    policy.load_state_dict(state["policy"])
-    norm.load_state_dict(state["sampler"]["normalizer"])  # frozen: evaluation does not update it
+    net = agent.net
     gen = torch.Generator().manual_seed(seed)
     out: dict[str, dict[str, float]] = {}
     for mode in modes:
@@ -51,15 +51,18 @@ def evaluate(
         round_seed = seed
         while remaining > 0:
             n = min(remaining, 16)
-            env = make_env(cfg.env, n)
+            env = make_env(cfg.env, n, **cfg.env_kwargs)
             obs = env.reset(seed=round_seed)
             round_seed += n
             ret, length = np.zeros(n), np.zeros(n, dtype=np.int64)
             active = np.ones(n, dtype=bool)
             with torch.inference_mode():
                 while active.any():
-                    dist = policy(torch.from_numpy(norm(obs)))
-                    a = dist.mode() if mode == "deterministic" else dist.sample(gen)
+                    x = torch.from_numpy(obs)
+                    if mode == "deterministic":
+                        a = net(x)
+                    else:
+                        a = net.bound(net.policy(net.normalized(x)).sample(gen))
                     res = env.step(a.numpy())
                     ret += res.rewards * active
                     length += active
@@ -75,5 +78,136 @@ def evaluate(
             "length_mean": float(np.mean(lengths)),
             "episodes": float(len(returns)),
         }
-    (run_dir / "eval.json").write_text(json.dumps(out, indent=2))
+    atomic_write_bytes(Path(run_dir) / "eval.json", json.dumps(out, indent=2).encode())
     return out
+
+
+def check_video_path(path: str | Path) -> Path:
+    """Refuse a video path with an unknown suffix or an unwritable folder (before any work)."""
+    p = Path(path)
+    if p.suffix.lower() not in VIDEO_SUFFIXES:
+        raise ConfigError(
+            f"--video {str(p)!r}: unsupported format {p.suffix or '(none)'!r}; use .mp4 or .gif"
+        )
+    if p.is_dir():
+        raise ConfigError(f"--video {str(p)!r} is a folder: give a file name")
+    parent = p.absolute().parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise ConfigError(f"--video {str(p)!r}: folder {str(parent)!r} is missing or not writable")
+    if p.suffix.lower() == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise ConfigError(
+                "--video .mp4 needs imageio-ffmpeg: pip install 'optexp[video]' (or use .gif)"
+            ) from None
+    return p
+
+
+def _cartpole_frame(state: np.ndarray, w: int = 480, h: int = 240) -> np.ndarray:
+    """An RGB frame ``[h, w, 3]`` of the embedded cart-pole (cart, pole, track)."""
+    img = np.full((h, w, 3), 255, np.uint8)
+    scale = w / 4.8 * 0.9
+    ground = int(h * 0.7)
+    img[ground, :] = 0
+    cx = int(w / 2 + state[0] * scale)
+    x0, x1 = max(cx - 25, 0), min(cx + 25, w)
+    img[ground - 15 : ground + 1, x0:x1] = (40, 40, 40)
+    s = np.linspace(0.0, 1.0, 200)
+    length = 0.5 * 2 * scale  # pole length 2 × half-length 0.5
+    px = (cx + s * length * math.sin(state[2])).astype(int)
+    py = (ground - 15 - s * length * math.cos(state[2])).astype(int)
+    for dx in (-2, -1, 0, 1, 2):
+        ok = (px + dx >= 0) & (px + dx < w) & (py >= 0) & (py < h)
+        img[py[ok], px[ok] + dx] = (200, 120, 60)
+    return img
+
+
+def record_video(
+    agent: Agent, path: str | Path, episodes: int = 1, seed: int = 0, max_frames: int = 3000
+) -> dict[str, Any]:
+    """Record ``episodes`` deterministic episodes into ``path`` (.mp4 or .gif).
+
+    Gymnasium environments render with ``render_mode="rgb_array"`` (MuJoCo headless: set
+    ``MUJOCO_GL=egl``, the default here, or ``osmesa``); the embedded cart-pole is drawn by
+    :func:`_cartpole_frame`.
+    """
+    import imageio.v2 as imageio
+
+    path = check_video_path(path)
+    cfg = agent.config
+    frames: list[np.ndarray] = []
+    returns: list[float] = []
+    if cfg.env == "ContinuousCartPole-v0":
+        venv = make_env(cfg.env, 1, seed=seed, **cfg.env_kwargs)
+        obs = venv.reset(seed=seed)
+        for _ in range(episodes):
+            ret, done = 0.0, False
+            while not done and len(frames) < max_frames:
+                frames.append(_cartpole_frame(venv.state[0]))  # type: ignore[attr-defined]
+                res = venv.step(agent.predict(obs))
+                ret += float(res.rewards[0])
+                done = bool(res.terminated[0] or res.truncated[0])
+                obs = res.obs
+            returns.append(ret)
+        venv.close()
+    else:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        env = _render_env(cfg.env, cfg.env_kwargs)
+        try:
+            for k in range(episodes):
+                obs, _ = env.reset(seed=seed + k)
+                ret, done = 0.0, False
+                while not done and len(frames) < max_frames:
+                    frame = env.render()
+                    if frame is None:
+                        raise EnvError(f"{cfg.env} rendered no frame (render_mode rgb_array)")
+                    frames.append(np.asarray(frame))
+                    obs, r, term, trunc, _ = env.step(agent.predict(obs))
+                    ret += float(r)
+                    done = bool(term or trunc)
+                returns.append(ret)
+        except EnvError:
+            raise
+        except Exception as e:  # a renderer failure (no GL context, ...)
+            first = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise EnvError(
+                f"{cfg.env} could not render ({type(e).__name__}: {first}); for MuJoCo set "
+                "MUJOCO_GL=egl or MUJOCO_GL=osmesa"
+            ) from None
+        finally:
+            env.close()
+    if path.suffix.lower() == ".mp4":
+        imageio.mimwrite(path, frames, fps=_fps(cfg.env), macro_block_size=1)
+    else:
+        imageio.mimwrite(path, frames, duration=1000 / _fps(cfg.env), loop=0)
+    return {"frames": len(frames), "returns": returns, "path": str(path)}
+
+
+def _fps(env_id: str) -> int:
+    if env_id == "ContinuousCartPole-v0":
+        return 50  # τ = 0.02 s
+    try:
+        import gymnasium as gym
+
+        return int(gym.spec(env_id).kwargs.get("render_fps") or 30)
+    except Exception:
+        return 30
+
+
+def _render_env(env_id: str, kwargs: dict[str, Any]) -> Any:
+    import gymnasium as gym
+
+    from optexp.envs.make import _resolve_module_attr
+
+    try:
+        if ":" in env_id and env_id not in gym.registry:
+            kind, target = _resolve_module_attr(env_id)
+            if kind == "callable":
+                return target(render_mode="rgb_array", **kwargs)
+            env_id = target
+        return gym.make(env_id, render_mode="rgb_array", **kwargs)
+    except gym.error.DependencyNotInstalled as e:
+        raise EnvError(f"{env_id} cannot render: {str(e).splitlines()[0]}") from None
+    except TypeError as e:
+        raise EnvError(f"{env_id} cannot render with render_mode='rgb_array': {e}") from None
