@@ -16,28 +16,6 @@ def _run(*args):
     )
 
 
-@pytest.mark.parametrize(
-    "args,needle",
-    [
-        (["train", "--env", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
-        (["train", "--algo", "ppo"], "unknown algorithm 'ppo'"),
-        (["train", "--max-kl", "0"], "max_kl must be > 0"),
-        (["train", "--max-kl", "-0.1"], "max_kl must be > 0"),
-        (["train", "--gamma", "1.5"], "gamma must be in [0, 1]"),
-        (["train", "--lam", "-0.1"], "lam must be in [0, 1]"),
-        (["train", "--steps-per-iter", "0"], "steps_per_iter must be a positive integer"),
-        (["train", "--iters", "ten"], "iters must be an integer"),
-        (["train", "--bogus"], "unrecognized arguments: --bogus"),
-    ],
-)
-def test_bad_input_one_line_exit_2(args, needle):
-    r = _run(*args)
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1, r.stderr
-    assert needle in lines[0]
-
-
 def test_bad_config_file_keys(tmp_path):
     f = tmp_path / "c.json"
     f.write_text(json.dumps({"max_kll": 0.02}))

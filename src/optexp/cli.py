@@ -257,8 +257,11 @@ def _plot(args: argparse.Namespace) -> None:
     from optexp.run.plots import check_plot_out, plot_runs
 
     check_plot_out(args.out)
+    from optexp.config import config_from_dict
+
     for d in args.run_dirs:
         rd.check_run_dir(Path(d), "plot")
+        config_from_dict(rd.read_config_json(Path(d)), repr(str(Path(d) / rd.CONFIG)))
         if not (Path(d) / "progress.csv").is_file():
             raise ConfigError(f"cannot plot {d!r}: it has no progress.csv yet")
     print(plot_runs(args.run_dirs, args.out, x=args.x, y=args.y, title=args.title))

@@ -85,12 +85,12 @@ def evaluate(
 def check_video_path(path: str | Path) -> Path:
     """Refuse a video path with an unknown suffix or an unwritable folder (before any work)."""
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"--video {str(p)!r} is a folder: give a file name")
     if p.suffix.lower() not in VIDEO_SUFFIXES:
         raise ConfigError(
             f"--video {str(p)!r}: unsupported format {p.suffix or '(none)'!r}; use .mp4 or .gif"
         )
-    if p.is_dir():
-        raise ConfigError(f"--video {str(p)!r} is a folder: give a file name")
     parent = p.absolute().parent
     if not parent.is_dir() or not os.access(parent, os.W_OK):
         raise ConfigError(f"--video {str(p)!r}: folder {str(parent)!r} is missing or not writable")

@@ -45,13 +45,13 @@ def mean_and_stderr(
 def check_plot_out(out: str | Path) -> Path:
     """Refuse an output path that cannot be written, before any work."""
     p = Path(out)
+    if p.is_dir():
+        raise ConfigError(f"plot --out {str(p)!r} is a folder: give a file name")
     if p.suffix.lower() not in PLOT_SUFFIXES:
         raise ConfigError(
             f"plot --out {str(p)!r}: unsupported format {p.suffix or '(none)'!r}; use one of "
             + ", ".join(PLOT_SUFFIXES)
         )
-    if p.is_dir():
-        raise ConfigError(f"plot --out {str(p)!r} is a folder: give a file name")
     parent = p.absolute().parent
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent

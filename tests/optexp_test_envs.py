@@ -1,0 +1,72 @@
+"""Small custom environments for the tests (importable as ``optexp_test_envs:...``).
+
+Importing the module registers ``optexp_test_envs:Drift-v0`` style ids with Gymnasium.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+
+class Drift(gym.Env):
+    """1-D point: action moves it, reward = −|x|; 50-step episodes; full state in ``state``."""
+
+    def __init__(self, scale: float = 1.0, bad_step: int = -1, bad_value: float = np.nan):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.scale = scale
+        self.state = np.zeros(2)
+        self.t = 0
+        self.total_steps = 0
+        self.bad_step = bad_step
+        self.bad_value = bad_value
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        super().reset(seed=seed)
+        self.state = self.np_random.uniform(-1, 1, 2)
+        self.t = 0
+        return self.state.astype(np.float32), {}
+
+    def step(self, action):
+        self.state = self.state + self.scale * np.array([float(action[0]), 0.0]) * 0.1
+        self.t += 1
+        self.total_steps += 1
+        reward = -abs(self.state[0])
+        if self.total_steps == self.bad_step:
+            reward = self.bad_value
+        return self.state.astype(np.float32), float(reward), False, self.t >= 50, {}
+
+
+_made: list[int] = []
+
+
+def make_drift(scale: float = 1.0) -> gym.Env:
+    """A factory: a callable returning a gymnasium.Env."""
+    return Drift(scale=scale)
+
+
+def make_bad_second(bad_step: int = 250, bad_value: float = float("nan")) -> gym.Env:
+    """Every second env made returns a non-finite reward at its ``bad_step``-th step."""
+    _made.append(1)
+    k = len(_made) - 1
+    return Drift(bad_step=bad_step if k % 2 == 1 else -1, bad_value=bad_value)
+
+
+class DictActions(Drift):
+    def __init__(self) -> None:
+        super().__init__()
+        self.action_space = gym.spaces.Dict({"a": gym.spaces.Discrete(2)})
+
+
+class ImageObs(Drift):
+    def __init__(self) -> None:
+        super().__init__()
+        self.observation_space = gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)
+
+
+gym.register("optexp_test_envs/Drift-v0", entry_point=Drift, max_episode_steps=50)
+gym.register("optexp_test_envs/DictActions-v0", entry_point=DictActions)
+gym.register("optexp_test_envs/ImageObs-v0", entry_point=ImageObs)

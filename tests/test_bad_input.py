@@ -1,0 +1,458 @@
+"""Every bad input: exit status 2, one line on stderr naming the value, no traceback, and no
+folder or file left behind (issue 7's table, one row per case).
+
+The cases run ``optexp.cli.main`` in-process (an uncaught exception fails the case just as a
+traceback would); a few run as real subprocesses at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+import optexp
+from optexp.cli import main
+from optexp.config import TrainConfig, constraint
+
+SMALL = ["--steps-per-iter", "200", "--num-envs", "2", "--no-progress"]
+TESTS = Path(__file__).parent
+
+
+@pytest.fixture(scope="module")
+def good_run(tmp_path_factory) -> Path:
+    """A finished 2-iteration cart-pole run to corrupt copies of."""
+    d = tmp_path_factory.mktemp("good") / "run"
+    optexp.train(out=str(d), iters=2, steps_per_iter=200, num_envs=2, progress=False)
+    return d
+
+
+def _copy(good: Path, dst: Path) -> Path:
+    shutil.copytree(good, dst)
+    return dst
+
+
+def _edit_config(d: Path, **changes) -> None:
+    cfg = json.loads((d / "config.json").read_text())
+    cfg.update(changes)
+    (d / "config.json").write_text(json.dumps(cfg))
+
+
+def _ckpts(d: Path) -> list[Path]:
+    return sorted((d / "checkpoints").glob("iter-*.pt"))
+
+
+def _write(name: str, data: str | bytes) -> Callable[[Path, Path], list[str]]:
+    def setup(tmp: Path, good: Path) -> list[str]:
+        p = tmp / name
+        p.write_bytes(data if isinstance(data, bytes) else data.encode())
+        return []
+
+    return setup
+
+
+def _corrupt_all(how: str) -> Callable[[Path], None]:
+    def f(d: Path) -> None:
+        for p in _ckpts(d):
+            if how == "empty":
+                p.write_bytes(b"")
+            elif how == "truncate":
+                p.write_bytes(p.read_bytes()[:100])
+            elif how == "garbage":
+                p.write_bytes(os.urandom(2000))
+            elif how == "bitflip":
+                b = bytearray(p.read_bytes())
+                b[len(b) // 2] ^= 0x10
+                p.write_bytes(bytes(b))
+
+    return f
+
+
+# --- numeric flags: values no numeric field accepts, and field-specific bad values ----------
+NUMERIC = [
+    f.name
+    for f in __import__("dataclasses").fields(TrainConfig)
+    if type(constraint(f.name)).__name__ in ("Int", "Real")
+]
+ALWAYS_BAD = ["nan", "inf", "-inf", "abc", "1e400"]
+NUMERIC_CASES = [  # --flag=value: argparse would take "-inf" for an option
+    (["train", f"--{n.replace('_', '-')}={v}"], n) for n in NUMERIC for v in ALWAYS_BAD
+]
+HUGE = [
+    (["train", "--" + n.replace("_", "-"), "1e300"], n) for n in NUMERIC if n != "target_return"
+]
+
+FLAG_CASES = [
+    (["train", "--max-kl", "0"], "max_kl must be a number in (0, 10], got '0'"),
+    (["train", "--max-kl", "-0.1"], "max_kl must be"),
+    (["train", "--max-kl", "inf"], "max_kl must be"),
+    (["train", "--cg-damping", "nan"], "cg_damping must be"),
+    (["train", "--cg-damping", "-1"], "cg_damping must be"),
+    (["train", "--gamma", "1.5"], "gamma must be a number in [0, 1], got '1.5'"),
+    (["train", "--lam", "-0.1"], "lam must be"),
+    (["train", "--steps-per-iter", "0"], "steps_per_iter must be an integer in [1,"),
+    (["train", "--iters", "ten"], "iters must be an integer"),
+    (["train", "--iters", "2.5"], "iters must be an integer"),
+    (["train", "--iters", "0"], "iters must be"),
+    (["train", "--seed", "-1"], "seed must be an integer in [0, 2,147,483,647], got '-1'"),
+    (["train", "--seed", "99999999999999999999"], "seed must be"),
+    (["train", "--torch-threads", "100000"], "torch_threads must be an integer in [0, 256]"),
+    (["train", "--torch-threads", "-2"], "torch_threads must be"),
+    (["train", "--num-envs", "0"], "num_envs must be"),
+    (["train", "--num-envs", "100000"], "num_envs must be"),
+    (["train", "--fvp-subsample", "0"], "fvp_subsample must be"),
+    (["train", "--fvp-subsample", "1.5"], "fvp_subsample must be"),
+    (["train", "--backtrack-ratio", "1"], "backtrack_ratio must be"),
+    (["train", "--obs-clip", "0"], "obs_clip must be"),
+    (["train", "--vf-lr", "0"], "vf_lr must be"),
+    (["train", "--vf-max-kl", "-1"], "vf_max_kl must be"),
+    (["train", "--target-return", "nan"], "target_return must be a finite number, got 'nan'"),
+    (["train", "--target-return", "inf"], "target_return must be"),
+    (["train", "--total-steps", "0"], "total_steps must be"),
+    (["train", "--total-steps", "1000", "--iters", "5"], "give iters or total_steps, not both"),
+    (["train", "--log-std-init", "100"], "log_std_init must be"),
+    (["train", "--policy-hidden", "0"], "policy_hidden must be a list"),
+    (["train", "--policy-hidden", "64", "-5"], "policy_hidden must be"),
+    (["train", "--vf-hidden", "2.5"], "vf_hidden must be"),
+    (["train", "--policy-hidden", *["8"] * 17], "policy_hidden must be a list of at most 16"),
+    (
+        ["train", "--steps-per-iter", "2001", "--num-envs", "4"],
+        "steps_per_iter 2001 cannot be split evenly over num_envs 4: use a multiple of "
+        "num_envs, e.g. 2000 or 2004",
+    ),
+    (["train", "--algo", "ppo"], "unknown algorithm 'ppo': use one of trpo"),
+    (["train", "--fvp", "exact"], "unknown fvp 'exact': use one of analytic, hessian"),
+    (["train", "--vf-fit", "sgd"], "unknown vf_fit 'sgd'"),
+    (["train", "--env-kwargs", "{bad json"], "env_kwargs must be a JSON object"),
+    (["train", "--env-kwargs", "[1, 2]"], "env_kwargs must be a JSON object"),
+    (["train", "--env-kwargs", '{"x": NaN}'], "env_kwargs must hold only finite JSON values"),
+    (["train", "--bogus"], "unrecognized arguments: --bogus"),
+    (["train", "--normalize-obs", "yes"], "unrecognized arguments: yes"),
+    (["evaluate", "nowhere", "--episodes", "x"], "invalid int value: 'x'"),
+    (["plot"], "the following arguments are required: DIR"),
+]
+
+ENV_CASES = [
+    (["train", "--env", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
+    (["train", "--env", "Hoper-v5"], "did you mean Hopper-v5"),
+    (["train", "--env", "no_such_pkg_xyz:Foo-v0"], "cannot import module 'no_such_pkg_xyz'"),
+    (["train", "--env", "math:Nope-v0"], "module 'math' registers no environment 'Nope-v0'"),
+    (["train", "--env", "Blackjack-v1"], "observation space Tuple("),
+    (["train", "--env", "FrozenLake-v1"], "optexp supports a flat Box observation"),
+    (
+        ["train", "--env", "optexp_test_envs:optexp_test_envs/ImageObs-v0"],
+        "observation space Box(0, 255, (8, 8, 3), uint8) is not supported",
+    ),
+    (
+        ["train", "--env", "optexp_test_envs:optexp_test_envs/DictActions-v0"],
+        "optexp supports Box, Discrete and MultiDiscrete actions",
+    ),
+    (
+        ["train", "--env", "optexp_test_envs:make_drift", "--env-kwargs", '{"nope": 1}'],
+        "bad option for optexp_test_envs:make_drift",
+    ),
+    (["train", "--env-kwargs", '{"nope": 1}'], "bad option for ContinuousCartPole-v0"),
+]
+try:
+    import Box2D  # noqa: F401
+except ImportError:
+    ENV_CASES.append((["train", "--env", "LunarLander-v3"], "pip install 'optexp[box2d]'"))
+
+CONFIG_CASES = [
+    (
+        ["train", "--config", "c.json"],
+        "unknown config key 'max_kll' in 'c.json' (did you mean",
+        _write("c.json", '{"max_kll": 0.02}'),
+    ),
+    (
+        ["train", "--config", "c.json"],
+        "cg_iters must be an integer",
+        _write("c.json", '{"cg_iters": "many"}'),
+    ),
+    (
+        ["train", "--config", "c.json"],
+        "normalize_obs must be true or false",
+        _write("c.json", '{"normalize_obs": 3}'),
+    ),
+    (["train", "--config", "c.toml"], "max_kl must be", _write("c.toml", 'max_kl = "big"\n')),
+    (["train", "--config", "c.toml"], "max_kl must be", _write("c.toml", "max_kl = nan\n")),
+    (
+        ["train", "--config", "c.toml"],
+        "policy_hidden must be",
+        _write("c.toml", "[policy_hidden]\na = 1\n"),
+    ),
+    (["train", "--config", "c.toml"], "is not valid TOML", _write("c.toml", "max_kl = = 1\n")),
+    (["train", "--config", "c.json"], "is not valid JSON", _write("c.json", "{max_kl: 1")),
+    (["train", "--config", "c.json"], "must hold a table of keys", _write("c.json", "[1, 2]")),
+    (
+        ["train", "--config", "c.toml"],
+        "is not UTF-8 text",
+        _write("c.toml", b"\xff\xfe\x00\x81binary"),
+    ),
+    (["train", "--config", "c.json"], "is not text", _write("c.json", b"{\x00\x00}")),
+    (
+        ["train", "--config", "c.yaml"],
+        "unsupported extension '.yaml': optexp reads .toml and .json",
+        _write("c.yaml", "max_kl: 0.1\n"),
+    ),
+    (["train", "--config", "missing.toml"], "does not exist and is not a preset name", None),
+]
+
+
+# --- run folders: (command, mutation of a copy of the good run, expected text) -------------
+RUN_MUTATIONS: list[tuple[str, Callable[[Path], None] | None, str]] = [
+    ("not-a-run", None, "not an optexp run folder (no config.json)"),
+    ("missing", None, "no such folder"),
+    (
+        "config-garbage",
+        lambda d: (d / "config.json").write_bytes(b"\x80\x04garbage"),
+        "is not valid JSON",
+    ),
+    ("config-list", lambda d: (d / "config.json").write_text("[1]"), "must hold a JSON object"),
+    ("config-unknown", lambda d: _edit_config(d, max_kll=1), "unknown config key 'max_kll'"),
+    ("config-badvalue", lambda d: _edit_config(d, max_kl=-1), "max_kl must be"),
+    (
+        "config-edited",
+        lambda d: _edit_config(d, max_kl=0.02),
+        "disagrees with checkpoint iter-000002.pt on max_kl",
+    ),
+    (
+        "config-env",
+        lambda d: _edit_config(d, env="Pendulum-v1"),
+        "disagrees with checkpoint iter-000002.pt on env",
+    ),
+    ("config-size", lambda d: _edit_config(d, vf_hidden=[7]), "on vf_hidden"),
+    ("ckpt-empty", _corrupt_all("empty"), "no usable checkpoint"),
+    ("ckpt-truncated", _corrupt_all("truncate"), "no usable checkpoint"),
+    ("ckpt-garbage", _corrupt_all("garbage"), "checksum mismatch"),
+    ("ckpt-bitflip", _corrupt_all("bitflip"), "checksum mismatch"),
+    (
+        "ckpt-no-sha",
+        lambda d: [p.with_name(p.name + ".sha256").unlink() for p in _ckpts(d)],
+        "has no checksum file",
+    ),
+]
+RUN_COMMANDS = [
+    (["train", "--resume", "{d}", "--iters", "3"], "resume"),
+    (["evaluate", "{d}", "--episodes", "1"], "load"),
+    (["plot", "{d}", "--out", "{tmp}/p.png"], "plot"),
+]
+
+
+def _snapshot(root: Path) -> dict[str, bytes | None]:
+    out: dict[str, bytes | None] = {}
+    for p in sorted(root.rglob("*")):
+        out[str(p.relative_to(root))] = p.read_bytes() if p.is_file() else None
+    return out
+
+
+def _expect_one_line(argv: list[str], needle: str, capsys, root: Path) -> None:
+    before = _snapshot(root)
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2, (argv, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, (argv, err)
+    assert lines[0].startswith("optexp: error: ") and "Traceback" not in err
+    assert needle in lines[0], (argv, lines[0])
+    after = _snapshot(root)
+    assert after == before, (argv, set(after) ^ set(before))  # nothing created or changed
+
+
+def _train_argv(args: list[str]) -> list[str]:
+    return [args[0], *SMALL, *args[1:]] if args[0] == "train" else args
+
+
+@pytest.fixture
+def in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+@pytest.mark.parametrize(
+    "args,needle", NUMERIC_CASES + HUGE, ids=lambda a: " ".join(a) if isinstance(a, list) else None
+)
+def test_numeric_flag_rejected(args, needle, in_tmp, capsys):
+    _expect_one_line(_train_argv(args), needle + " must be", capsys, in_tmp)
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    FLAG_CASES + ENV_CASES,
+    ids=lambda a: " ".join(a) if isinstance(a, list) else None,
+)
+def test_bad_flag_or_env(args, needle, in_tmp, capsys):
+    _expect_one_line(_train_argv(args), needle, capsys, in_tmp)
+
+
+@pytest.mark.parametrize(
+    "args,needle,setup", CONFIG_CASES, ids=lambda a: " ".join(a) if isinstance(a, list) else None
+)
+def test_bad_config_file(args, needle, setup, in_tmp, capsys):
+    if setup is not None:
+        setup(in_tmp, in_tmp)
+    _expect_one_line(_train_argv(args), needle, capsys, in_tmp)
+
+
+@pytest.mark.parametrize("name,mutate,needle", RUN_MUTATIONS, ids=[m[0] for m in RUN_MUTATIONS])
+@pytest.mark.parametrize("command,action", RUN_COMMANDS, ids=["resume", "evaluate", "plot"])
+def test_bad_run_folder(name, mutate, needle, command, action, good_run, in_tmp, capsys):
+    d = in_tmp / "run"
+    if name == "not-a-run":
+        d.mkdir()
+    elif name != "missing":
+        _copy(good_run, d)
+        assert mutate is not None
+        mutate(d)
+    if command[0] == "plot" and name.startswith(
+        ("ckpt", "config-edited", "config-env", "config-size")
+    ):
+        pytest.skip("plot reads progress.csv only")
+    argv = [a.format(d=d, tmp=in_tmp) for a in command]
+    _expect_one_line(argv, needle, capsys, in_tmp)
+
+
+def test_bad_resume_flags_and_outputs(good_run, in_tmp, capsys):
+    d = _copy(good_run, in_tmp / "run")
+    cases = [
+        (
+            ["train", "--resume", str(d), "--max-kl", "0.02", "--seed", "3"],
+            "cannot change --max-kl, --seed when resuming",
+        ),
+        (["train", "--resume", str(d), "--env", "Pendulum-v1"], "cannot change --env"),
+        (
+            ["train", "--resume", str(d), "--config", "x.toml"],
+            "--config cannot be combined with --resume",
+        ),
+        (["train", "--resume", str(d), "--out", str(in_tmp / "elsewhere")], "cannot change --out"),
+        (["train", "--out", str(d)], "already holds a run: resume it with --resume"),
+        (["train", "--out", str(d / "config.json")], "is an existing file"),
+        (["train", "--out", str(d / "config.json" / "sub")], "is not writable"),
+        (["train", "--out", str(d / "checkpoints")], "exists and is not empty"),
+        (["plot", str(d), "--out", str(in_tmp / "c.xyz")], "unsupported format '.xyz'"),
+        (["plot", str(d), "--out", str(d / "config.json" / "c.png")], "is not writable"),
+        (["plot", str(d), "--out", str(d)], "is a folder"),
+        (
+            ["plot", str(d), "--out", str(in_tmp / "p.png"), "--y", "reward"],
+            "column 'reward' is not in",
+        ),
+        (
+            ["plot", str(d), "--out", str(in_tmp / "p.png"), "--x", "time"],
+            "column 'time' is not in",
+        ),
+        (["evaluate", str(d), "--episodes", "0"], "episodes must be an integer in [1,"),
+        (["evaluate", str(d), "--video", str(in_tmp / "v.avi")], "unsupported format '.avi'"),
+        (
+            ["evaluate", str(d), "--video", str(in_tmp / "v.mp4"), "--video-episodes", "0"],
+            "--video-episodes must be",
+        ),
+        (["export", str(d), str(in_tmp / "p.onnx")], "must end in .pt2"),
+    ]
+    for argv, needle in cases:
+        _expect_one_line(
+            _train_argv(argv) if "--resume" not in argv else argv, needle, capsys, in_tmp
+        )
+
+
+def test_progress_csv_garbage_for_plot(good_run, in_tmp, capsys):
+    d = _copy(good_run, in_tmp / "run")
+    (d / "progress.csv").write_bytes(b"\x80\x04\x95garbage,\n1,2,3\x00")
+    _expect_one_line(
+        ["plot", str(d), "--out", str(in_tmp / "p.png")],
+        "is not a valid progress.csv",
+        capsys,
+        in_tmp,
+    )
+
+
+def test_nonfinite_env_keeps_last_good_checkpoint(in_tmp, capsys):
+    """NaN reward from sub-environment 1 in iteration 2: one line naming both; 1-2 stay."""
+    d = in_tmp / "nan"
+    argv = [
+        "train",
+        "--env",
+        "optexp_test_envs:make_bad_second",
+        "--out",
+        str(d),
+        "--iters",
+        "4",
+        "--steps-per-iter",
+        "200",
+        "--num-envs",
+        "2",
+        "--no-progress",
+    ]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1
+    assert "iteration 2" in err[0] and "non-finite reward" in err[0]
+    assert "sub-environment 1;" in err[0] and "(2 iterations done) is kept" in err[0]
+    assert [p.name for p in _ckpts(d)] == ["iter-000001.pt", "iter-000002.pt"]
+    assert len(optexp.run.logger.read_progress(d / "progress.csv")) == 2
+
+
+def test_nan_at_first_iteration_leaves_no_folder(in_tmp, capsys):
+    argv = [
+        "train",
+        "--env",
+        "optexp_test_envs:make_bad_second",
+        "--env-kwargs",
+        '{"bad_step": 3}',
+        "--out",
+        str(in_tmp / "nan0"),
+        *SMALL,
+    ]
+    _expect_one_line(argv, "iteration 0", capsys, in_tmp)
+
+
+def test_nonfinite_parameters_stop_the_update(in_tmp, capsys, monkeypatch):
+    """An update that writes NaN parameters stops the run; nothing NaN is checkpointed."""
+    import torch
+
+    from optexp.run import trainer
+
+    real = trainer.iteration
+    calls = []
+
+    def poisoned(c):
+        stats = real(c)
+        calls.append(1)
+        if len(calls) == 2:
+            with torch.no_grad():
+                next(c.policy.parameters()).fill_(math.nan)
+        return stats
+
+    monkeypatch.setattr(trainer, "iteration", poisoned)
+    d = in_tmp / "p"
+    with pytest.raises(SystemExit) as e:
+        main(["train", *SMALL, "--iters", "3", "--out", str(d)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1
+    assert "iteration 1" in err[0] and "policy update produced non-finite parameters" in err[0]
+    assert [p.name for p in _ckpts(d)] == ["iter-000001.pt"]
+
+
+def test_real_subprocess_one_line(tmp_path):
+    """Through a real process: no traceback, exit 2 (and no segfault) for a few cases."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS.parent / "src"), str(TESTS)])}
+    for args in (["--max-kl", "inf"], ["--num-envs", "1e9"], ["--policy-hidden", "99999999"]):
+        r = subprocess.run(
+            [sys.executable, "-m", "optexp.cli", "train", *args],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env=env,
+        )
+        assert r.returncode == 2, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert not any(tmp_path.iterdir())
