@@ -10,8 +10,8 @@ import pytest
 import torch
 
 import optexp
-from optexp.run.logger import read_progress
 from optexp.run.checkpoint import load_latest
+from optexp.run.logger import read_progress
 
 SMALL = {"steps_per_iter": 2000, "num_envs": 4, "progress": False}
 TIMING = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
