@@ -12,13 +12,17 @@ import numpy as np
 
 
 class Drift(gym.Env):
-    """1-D point: action moves it, reward = −|x|; 50-step episodes; full state in ``state``."""
+    """1-D point: action moves it, reward = −|x|; 50-step episodes.
+
+    Its whole state goes through ``get_state()`` / ``set_state(s)`` (the custom-env protocol
+    optexp's checkpoints use), so a resumed run is bit for bit.
+    """
 
     def __init__(self, scale: float = 1.0, bad_step: int = -1, bad_value: float = np.nan):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.scale = scale
-        self.state = np.zeros(2)
+        self.pos = np.zeros(2)
         self.t = 0
         self.total_steps = 0
         self.bad_step = bad_step
@@ -26,21 +30,33 @@ class Drift(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: Any = None):
         super().reset(seed=seed)
-        self.state = self.np_random.uniform(-1, 1, 2)
+        self.pos = self.np_random.uniform(-1, 1, 2)
         self.t = 0
-        return self.state.astype(np.float32), {}
+        return self.pos.astype(np.float32), {}
+
+    def get_state(self) -> dict[str, Any]:
+        return {"pos": self.pos.copy(), "t": self.t, "total": self.total_steps}
+
+    def set_state(self, s: dict[str, Any]) -> None:
+        self.pos, self.t, self.total_steps = np.array(s["pos"]), int(s["t"]), int(s["total"])
 
     def step(self, action):
-        self.state = self.state + self.scale * np.array([float(action[0]), 0.0]) * 0.1
+        self.pos = self.pos + self.scale * np.array([float(action[0]), 0.0]) * 0.1
         self.t += 1
         self.total_steps += 1
-        reward = -abs(self.state[0])
+        reward = -abs(self.pos[0])
         if self.total_steps == self.bad_step:
             reward = self.bad_value
-        return self.state.astype(np.float32), float(reward), False, self.t >= 50, {}
+        return self.pos.astype(np.float32), float(reward), False, self.t >= 50, {}
 
 
 _made: list[int] = []
+
+
+class Opaque(Drift):
+    """A Drift without the state protocol (optexp cannot save its episodes)."""
+
+    get_state = None  # type: ignore[assignment]
 
 
 def make_drift(scale: float = 1.0) -> gym.Env:
@@ -70,3 +86,7 @@ class ImageObs(Drift):
 gym.register("optexp_test_envs/Drift-v0", entry_point=Drift, max_episode_steps=50)
 gym.register("optexp_test_envs/DictActions-v0", entry_point=DictActions)
 gym.register("optexp_test_envs/ImageObs-v0", entry_point=ImageObs)
+
+
+def make_opaque() -> gym.Env:
+    return Opaque()

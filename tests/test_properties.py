@@ -50,7 +50,7 @@ def _brute_gae(r, v, nv, term, trunc, gamma, lam):
 
 
 def _brute_returns(r, nv, term, trunc, gamma):
-    """Σ_l γ^l r_{t+l} to the episode's end, + γ^(L+1) V(s_end) unless terminal (Eq. 32's target)."""
+    """Σ_l γ^l r_{t+l} to the episode's end, + γ^(L+1) V(s_end) unless terminal (Eq. 32)."""
     T, N = r.shape
     out = np.zeros((T, N))
     for n in range(N):

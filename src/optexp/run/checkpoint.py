@@ -18,6 +18,7 @@ import os
 import re
 import sys
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,12 +26,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from optexp.config import ConfigError
+
 CHECKPOINT_DIR = "checkpoints"
 _NAME = re.compile(r"^iter-(\d{6,})\.pt$")
 _ND = "__ndarray__"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(ConfigError):
     """No usable checkpoint (reported as one line by the CLI)."""
 
 
@@ -146,16 +149,27 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         kind = "empty" if not data else "corrupt (checksum mismatch)"
         raise CheckpointError(f"checkpoint {str(path)!r} is {kind}")
     try:
-        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about foreign pickle protocols
+            warnings.simplefilter("ignore")
+            state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # UnpicklingError for anything but tensors and plain values
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CheckpointError(
             f"checkpoint {str(path)!r} is not a safe optexp checkpoint (refused to unpickle: "
-            f"{msg[:120]})"
+            f"{_reason(e)})"
         ) from None
     if not isinstance(state, dict) or "next_iter" not in state:
         raise CheckpointError(f"checkpoint {str(path)!r} is not an optexp checkpoint")
     return decode(state)
+
+
+def _reason(e: Exception) -> str:
+    """The informative line of torch's (long) weights-only refusal."""
+    text = str(e)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    first = lines[0] if lines else type(e).__name__
+    return first.split(" was not an allowed global")[0][:160]
 
 
 @dataclass(frozen=True)

@@ -236,6 +236,7 @@ def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
     lock = rd.RunLock(run_dir).acquire()
     try:
         saved = rd.read_config_json(run_dir)
+        read_progress(run_dir / "progress.csv")  # a damaged file is refused before any write
         loaded = load_latest(run_dir)
         cfg = check_consistent(run_dir, saved, loaded)
         cfg, changes = apply_resume_overrides(run_dir, cfg, overrides)
