@@ -172,7 +172,7 @@ def test_plot_over_seeds_draws_mean_band(tmp_path, capsys):
         plt.Axes.fill_between = real
     rows = [optexp.run.logger.read_progress(tmp_path / f"s{s}" / "progress.csv") for s in range(3)]
     y = np.array([[r["return_mean"] for r in rs] for rs in rows])
-    x, lo, hi = captured["band"]
+    _x, lo, hi = captured["band"]
     np.testing.assert_allclose((lo + hi) / 2, y.mean(0))
     np.testing.assert_allclose((hi - lo) / 2, y.std(0, ddof=1) / math.sqrt(3))
     assert (tmp_path / "seeds.png").stat().st_size > 1000

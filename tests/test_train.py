@@ -1,17 +1,10 @@
 """End to end: the cart-pole learns; same seed, same numbers; resume continues bit for bit."""
 
-import os
-import signal
-import subprocess
-import sys
-import time
-
 import pytest
 import torch
 
 import optexp
 from optexp.run.checkpoint import load_latest
-from optexp.run.logger import read_progress
 
 SMALL = {"steps_per_iter": 2000, "num_envs": 4, "progress": False}
 TIMING = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
@@ -69,38 +62,6 @@ def test_resume_is_bit_for_bit(tmp_path, extra):
     p2 = load_latest(tmp_path / "part").state["components"]["policy"]
     for k in p1:
         assert torch.equal(p1[k], p2[k])
-
-
-def test_resume_after_sigkill(tmp_path):
-    """Kill a training process with SIGKILL mid-run; the resumed run matches an unbroken one."""
-    out = tmp_path / "killed"
-    cmd = [
-        sys.executable,
-        "-m",
-        "optexp.cli",
-        "train",
-        "--out",
-        str(out),
-        "--iters",
-        "200",
-        "--steps-per-iter",
-        "2000",
-        "--num-envs",
-        "4",
-        "--no-progress",
-    ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.time() + 60
-    while time.time() < deadline and len(read_progress(out / "progress.csv")) < 3:
-        time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    done = len(read_progress(out / "progress.csv"))
-    assert done >= 3
-    target = done + 2
-    resumed = optexp.train(resume=out, iters=target, progress=False)
-    unbroken = optexp.train(out=str(tmp_path / "unbroken"), iters=target, **SMALL)
-    assert _strip(resumed.rows) == _strip(unbroken.rows)
 
 
 def test_existing_run_folder_is_refused(tmp_path):

@@ -374,3 +374,33 @@ def test_presets_lists_env_presets_and_files(capsys):
     assert "cartpole-quick" in out and "a quick check" in out
     cfg = optexp.make_config(config_file="cartpole-quick")
     assert cfg.iters == 20 and cfg.target_return == 950.0
+
+
+def test_tensorboard_x_axis_is_env_steps(tmp_path, monkeypatch):
+    """Scalars are logged at step = env_steps; a resume purges events after its start step."""
+    import types
+
+    calls: list[tuple[str, float, int]] = []
+    purges: list[int] = []
+
+    class FakeWriter:
+        def __init__(self, logdir: str, purge_step: int = 0) -> None:
+            purges.append(purge_step)
+
+        def add_scalar(self, tag: str, value: float, step: int) -> None:
+            calls.append((tag, value, step))
+
+        def flush(self) -> None: ...
+
+        def close(self) -> None: ...
+
+    fake = types.ModuleType("torch.utils.tensorboard")
+    fake.SummaryWriter = FakeWriter  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", fake)
+    d = tmp_path / "tb"
+    optexp.train(out=str(d), iters=2, **SMALL)
+    optexp.train(resume=d, iters=3, progress=False)
+    assert purges == [0, 400]
+    steps = sorted({s for tag, _, s in calls if tag == "return_mean"})
+    assert steps == [200, 400, 600]
+    assert ("iteration", 1.0, 400) in calls
