@@ -302,9 +302,20 @@ def test_bad_config_file(args, needle, setup, in_tmp, capsys):
     _expect_one_line(_train_argv(args), needle, capsys, in_tmp)
 
 
-@pytest.mark.parametrize("name,mutate,needle", RUN_MUTATIONS, ids=[m[0] for m in RUN_MUTATIONS])
-@pytest.mark.parametrize("command,action", RUN_COMMANDS, ids=["resume", "evaluate", "plot"])
-def test_bad_run_folder(name, mutate, needle, command, action, good_run, in_tmp, capsys):
+PLOT_SKIPS = ("ckpt", "config-edited", "config-env", "config-size")  # plot reads no checkpoint
+RUN_CASES = [
+    (m, c)
+    for c in RUN_COMMANDS
+    for m in RUN_MUTATIONS
+    if not (c[0][0] == "plot" and m[0].startswith(PLOT_SKIPS))
+]
+
+
+@pytest.mark.parametrize(
+    "mutation,command", RUN_CASES, ids=[f"{c[1]}-{m[0]}" for m, c in RUN_CASES]
+)
+def test_bad_run_folder(mutation, command, good_run, in_tmp, capsys):
+    name, mutate, needle = mutation
     d = in_tmp / "run"
     if name == "not-a-run":
         d.mkdir()
@@ -312,11 +323,7 @@ def test_bad_run_folder(name, mutate, needle, command, action, good_run, in_tmp,
         _copy(good_run, d)
         assert mutate is not None
         mutate(d)
-    if command[0] == "plot" and name.startswith(
-        ("ckpt", "config-edited", "config-env", "config-size")
-    ):
-        pytest.skip("plot reads progress.csv only")
-    argv = [a.format(d=d, tmp=in_tmp) for a in command]
+    argv = [a.format(d=d, tmp=in_tmp) for a in command[0]]
     _expect_one_line(argv, needle, capsys, in_tmp)
 
 
