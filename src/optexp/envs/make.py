@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -265,6 +266,16 @@ def make_env(env_id: str, num_envs: int = 1, seed: int | None = None, **opts: An
             raise EnvError(f"{name} needs a missing module ({e}); {_extra_for(name)}") from None
         except TypeError as e:
             raise EnvError(f"bad option for {name}: {e}") from None
+        except EnvError:
+            raise
+        except Exception as e:  # e.g. a broken GL backend fails MuJoCo's import
+            first = str(e).splitlines()[0] if str(e) else ""
+            hint = ""
+            if "GL" in first or os.environ.get("MUJOCO_GL"):
+                hint = f"; MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}: try MUJOCO_GL=egl"
+            raise EnvError(
+                f"{name} could not be created ({type(e).__name__}: {first}){hint}"
+            ) from None
         try:
             check_spaces(canonical, env.single_observation_space, env.single_action_space)
         except EnvError:

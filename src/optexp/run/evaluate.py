@@ -153,7 +153,13 @@ def record_video(
         venv.close()
     else:
         os.environ.setdefault("MUJOCO_GL", "egl")
-        env = _render_env(cfg.env, cfg.env_kwargs)
+        try:
+            env = _render_env(cfg.env, cfg.env_kwargs)
+        except EnvError:
+            raise
+        except Exception as e:
+            first = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise EnvError(f"{cfg.env} could not render ({type(e).__name__}: {first})") from None
         try:
             for k in range(episodes):
                 obs, _ = env.reset(seed=seed + k)
