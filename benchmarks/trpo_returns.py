@@ -49,7 +49,7 @@ def run_optexp(env: str, steps: int, seed: int, out: Path, extra: dict) -> None:
     cfg = make_config({"env": env, "seed": seed, **extra})
     iters = -(-steps // cfg.steps_per_iter)
     run_dir = out / "run"
-    if (run_dir / "checkpoints" / "latest.pt").exists():
+    if (run_dir / "config.json").exists():
         res = optexp.train(resume=run_dir, iters=iters, progress=False)
     else:
         res = optexp.train(

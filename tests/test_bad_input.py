@@ -238,7 +238,18 @@ RUN_MUTATIONS: list[tuple[str, Callable[[Path], None] | None, str]] = [
         lambda d: [p.with_name(p.name + ".sha256").unlink() for p in _ckpts(d)],
         "has no checksum file",
     ),
+    ("ckpt-legacy", lambda d: _legacy(d), "written by an older optexp"),
 ]
+
+
+def _legacy(d: Path) -> None:
+    """A run folder of the old format: one full-pickle checkpoints/latest.pt."""
+    newest = _ckpts(d)[-1]
+    newest.rename(newest.with_name("latest.pt"))
+    for p in (d / "checkpoints").glob("iter-*"):
+        p.unlink()
+
+
 RUN_COMMANDS = [
     (["train", "--resume", "{d}", "--iters", "3"], "resume"),
     (["evaluate", "{d}", "--episodes", "1"], "load"),

@@ -187,6 +187,12 @@ def load_latest(run_dir: Path, warn: bool = True) -> Loaded | None:
     Raises :class:`CheckpointError` if there are checkpoints but none verifies.
     """
     paths = list_checkpoints(run_dir)
+    legacy = Path(run_dir) / CHECKPOINT_DIR / "latest.pt"
+    if not paths and legacy.exists():
+        raise CheckpointError(
+            f"{str(run_dir)!r} was written by an older optexp (checkpoints/latest.pt, a full "
+            "pickle that cannot be loaded safely): it cannot be resumed or loaded; retrain it"
+        )
     errors: list[str] = []
     for p in paths:
         try:
