@@ -13,7 +13,8 @@ from optexp.algos.problem import PolicyGradientProblem, surrogate_loss
 from optexp.algos.trpo import TRPO
 from optexp.algos.vpg import VanillaPolicyGradient
 
-ALGORITHMS = tuple(REGISTRY)
+_ORDER = ("trpo", "npg", "vpg", "cem", "cma")
+ALGORITHMS = tuple(sorted(REGISTRY, key=lambda n: (_ORDER.index(n) if n in _ORDER else 99, n)))
 
 __all__ = [
     "ALGORITHMS",

@@ -24,6 +24,7 @@ from optexp.algos.problem import PolicyGradientProblem
 from optexp.algos.steps import StepRule
 from optexp.normalization import Identity, Normalizer, RunningNormalizer
 from optexp.policies import make_policy
+from optexp.run.guards import check_batch_finite
 from optexp.sampling.batch import UpdateBatch
 from optexp.sampling.single_path import SinglePathSampler
 from optexp.values import ValueFitter, ValueFunction
@@ -99,6 +100,7 @@ class SinglePathGAE:
 
     def collect(self, policy: nn.Module) -> Sample:
         batch = self.sampler.collect(policy, self.steps)
+        check_batch_finite(batch)  # stop before a NaN/inf from the environment reaches an update
         with torch.no_grad():
             T, N = batch.rewards.shape
             values = self.vf(batch.flat(batch.obs)).view(T, N)  # V_φi, used by the policy step
