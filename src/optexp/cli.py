@@ -1,4 +1,4 @@
-"""``optexp train | evaluate | plot | presets | export``: the command line.
+"""``optexp train | evaluate | plot | presets | export | reproduce``: the command line.
 
 The train flags are generated from :class:`TrainConfig` (help text, choices and constraint from
 each field's metadata). Every bad input ends as one line on stderr and exit status 2.
@@ -182,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument(
         "out", metavar="FILE.pt2", help="output file; load with torch.export.load(FILE).module()"
     )
+    from optexp.experiments.cli import add_reproduce_parser
+
+    add_reproduce_parser(sub)
     return parser
 
 
@@ -303,6 +306,12 @@ def _export(args: argparse.Namespace) -> None:
     print(f"exported: {path} (obs [B, {agent.obs_dim}] float32 -> deterministic action)")
 
 
+def _reproduce(args: argparse.Namespace) -> None:
+    from optexp.experiments.cli import run_reproduce
+
+    run_reproduce(args)
+
+
 def main(argv: list[str] | None = None) -> None:
     from optexp.run.checkpoint import CheckpointError
     from optexp.run.guards import NonFiniteError
@@ -315,6 +324,7 @@ def main(argv: list[str] | None = None) -> None:
         "plot": _plot,
         "presets": _presets,
         "export": _export,
+        "reproduce": _reproduce,
     }
     try:
         commands[args.command](args)

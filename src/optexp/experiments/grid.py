@@ -1,0 +1,257 @@
+"""A resumable grid of training runs (tasks × settings × seeds) in parallel worker processes.
+
+Every thesis figure is a grid: :class:`Cell` names one run (``<out>/<task>/<setting>/s<seed>``)
+and its config overrides; :func:`run_grid` runs the cells that are not finished, ``workers`` at a
+time, each in its own process (``spawn``: nothing is shared), resuming a cell that has a
+checkpoint and restarting one that failed before its first. A cell is finished once its
+``done.json`` exists, so a stopped grid continues where it stopped, and a finished one costs
+nothing to rerun. :func:`collect` reads the finished cells back for plots and tables.
+
+The figure drivers (:mod:`optexp.experiments.figure4`, and the chapter-4 and Atari figures)
+only build the list of cells and summarize it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import shutil
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DONE = "done.json"
+FAILED = "failed.txt"
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run of a grid.
+
+    Attributes:
+        task: the panel it belongs to (e.g. ``hopper``).
+        setting: the curve it belongs to (e.g. ``trpo-vine``).
+        seed: its seed.
+        config: ``TrainConfig`` keys for :func:`optexp.train` (``env`` included).
+    """
+
+    task: str
+    setting: str
+    seed: int
+    config: dict[str, Any] = field(default_factory=dict)
+
+    def folder(self, out: Path) -> Path:
+        return Path(out) / self.task / self.setting / f"s{self.seed}"
+
+
+def cell_status(cell: Cell, out: Path) -> str:
+    """``done``, ``partial`` (has a checkpoint), ``failed`` or ``new``."""
+    d = cell.folder(out)
+    if (d / DONE).is_file():
+        return "done"
+    if (d / FAILED).is_file():
+        return "failed"
+    if (d / "run" / "checkpoints").is_dir() and any((d / "run" / "checkpoints").iterdir()):
+        return "partial"
+    return "new"
+
+
+def run_cell(cell: Cell, out: str) -> dict[str, Any]:
+    """Train (or resume) one cell; write ``done.json`` with its final figures. Runs in a worker."""
+    import optexp
+
+    d = cell.folder(Path(out))
+    run = d / "run"
+    d.mkdir(parents=True, exist_ok=True)
+    (d / FAILED).unlink(missing_ok=True)
+    t0 = time.perf_counter()
+    try:
+        cfg = {**cell.config, "seed": cell.seed, "progress": False}
+        if cell_status(cell, Path(out)) == "partial":
+            res = optexp.train(resume=run, iters=cfg.get("iters"), progress=False)
+        else:
+            if run.exists():
+                shutil.rmtree(run)  # a start that never reached its first checkpoint
+            res = optexp.train(out=str(run), **cfg)
+        rows = res.rows
+        rets = [r["return_mean"] for r in rows]
+        summary = {
+            "task": cell.task,
+            "setting": cell.setting,
+            "seed": cell.seed,
+            "final_return": final_return(rets),
+            "iterations": len(rows),
+            "env_steps": rows[-1]["env_steps"] if rows else 0,
+            "wall_time": time.perf_counter() - t0,
+        }
+        (d / DONE).write_text(json.dumps(summary, indent=2))
+        return summary
+    except Exception as e:  # one failed cell must not stop the grid
+        (d / FAILED).write_text(f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}")
+        return {"task": cell.task, "setting": cell.setting, "seed": cell.seed, "error": str(e)}
+
+
+def final_return(returns: Sequence[float], frac: float = 0.1) -> float:
+    """Mean of the iterations' mean returns over the last ``frac`` of iterations (at least one
+    iteration with episodes), the figure a summary table reports."""
+    vals = [r for r in returns if not math.isnan(r)]
+    if not vals:
+        return math.nan
+    k = max(1, int(round(frac * len(returns))))
+    tail = [r for r in returns[-k:] if not math.isnan(r)] or vals[-1:]
+    return float(np.mean(tail))
+
+
+def run_grid(
+    cells: Sequence[Cell],
+    out: str | Path,
+    *,
+    workers: int = 1,
+    retry_failed: bool = False,
+    on_done: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run every unfinished cell, ``workers`` processes at a time; return their summaries.
+
+    Finished cells are skipped; cells with a checkpoint resume; failed cells are skipped unless
+    ``retry_failed`` (their error is in ``failed.txt``).
+    """
+    out = Path(out)
+    todo = []
+    for c in cells:
+        st = cell_status(c, out)
+        if st == "done" or (st == "failed" and not retry_failed):
+            continue
+        if st == "failed":
+            (c.folder(out) / FAILED).unlink()
+        todo.append(c)
+    results: list[dict[str, Any]] = []
+    if not todo:
+        return results
+    if workers <= 1:
+        for c in todo:
+            r = run_cell(c, str(out))
+            results.append(r)
+            if on_done:
+                on_done(r)
+        return results
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        pending: set[Future] = {pool.submit(run_cell, c, str(out)) for c in todo}
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in finished:
+                r = f.result()
+                results.append(r)
+                if on_done:
+                    on_done(r)
+    return results
+
+
+def collect(cells: Sequence[Cell], out: str | Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """``{(task, setting): [per finished seed: done.json + its progress rows]}``."""
+    from optexp.run.logger import read_progress
+
+    out = Path(out)
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for c in cells:
+        d = c.folder(out)
+        if not (d / DONE).is_file():
+            continue
+        info = json.loads((d / DONE).read_text())
+        info["rows"] = read_progress(d / "run" / "progress.csv")
+        groups.setdefault((c.task, c.setting), []).append(info)
+    return groups
+
+
+def mean_se(values: Sequence[float]) -> tuple[float, float, int]:
+    """Mean, standard error (sample std / √n; NaN for one value) and n of the finite values."""
+    v = np.array([x for x in values if math.isfinite(x)], dtype=float)
+    n = len(v)
+    if n == 0:
+        return math.nan, math.nan, 0
+    se = float(v.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
+    return float(v.mean()), se, n
+
+
+def summary_table(
+    groups: dict[tuple[str, str], list[dict[str, Any]]],
+    tasks: Sequence[str],
+    settings: Sequence[str],
+) -> str:
+    """A markdown table: per task and setting, mean ± s.e. of the final return and every seed."""
+    lines = [
+        "| task | setting | seeds | final return, mean ± s.e. | every seed |",
+        "|---|---|---|---|---|",
+    ]
+    for t in tasks:
+        for s in settings:
+            runs = groups.get((t, s))
+            if not runs:
+                continue
+            runs = sorted(runs, key=lambda r: r["seed"])
+            m, se, n = mean_se([r["final_return"] for r in runs])
+            each = ", ".join(f"{r['final_return']:.1f}" for r in runs)
+            lines.append(f"| {t} | {s} | {n} | {m:.1f} ± {se:.1f} | {each} |")
+    return "\n".join(lines)
+
+
+def curves(runs: list[dict[str, Any]], x: str = "iteration") -> tuple[np.ndarray, ...]:
+    """Mean and standard error of ``return_mean`` over seeds at each common x: (x, m, se)."""
+    n = min(len(r["rows"]) for r in runs)
+    if n == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    xs = np.array([row[x] for row in runs[0]["rows"][:n]], dtype=float)
+    Y = np.array([[row["return_mean"] for row in r["rows"][:n]] for r in runs], dtype=float)
+    m = np.nanmean(Y, 0)
+    se = np.nanstd(Y, 0, ddof=1) / np.sqrt(len(runs)) if len(runs) > 1 else np.zeros(n)
+    return xs, m, se
+
+
+def plot_panels(
+    groups: dict[tuple[str, str], list[dict[str, Any]]],
+    tasks: Sequence[str],
+    settings: Sequence[str],
+    path: str | Path,
+    *,
+    title: str = "",
+    x: str = "iteration",
+) -> Path:
+    """One panel per task, one curve per setting: mean ± standard error over seeds (as Fig. 4)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [t for t in tasks if any((t, s) in groups for s in settings)]
+    if not shown:
+        raise ValueError("no finished cells to plot")
+    fig, axes = plt.subplots(1, len(shown), figsize=(4.6 * len(shown), 3.6), dpi=100)
+    axes = np.atleast_1d(axes)
+    for ax, t in zip(axes, shown, strict=True):
+        for i, s in enumerate(settings):
+            runs = groups.get((t, s))
+            if not runs:
+                continue
+            xs, m, se = curves(runs, x)
+            ax.plot(xs, m, color=f"C{i % 10}", label=f"{s} ({len(runs)})", lw=1.4)
+            ax.fill_between(xs, m - se, m + se, color=f"C{i % 10}", alpha=0.2, lw=0)
+        ax.set_title(t)
+        ax.set_xlabel(x.replace("_", " "))
+        ax.set_ylabel("mean episode return")
+        ax.grid(alpha=0.3)
+    axes[-1].legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
