@@ -138,6 +138,8 @@ def register_callable(fn: Callable[..., gym.Env]) -> str:
     module = getattr(fn, "__module__", None) or "__main__"
     name = getattr(fn, "__qualname__", None) or type(fn).__name__
     key = f"{module}:{name}"
+    if "<" in name:  # a lambda or local function: unique per object, found in this process only
+        key = f"{key}#{id(fn):x}"
     _CALLABLES[key] = fn
     return key
 
