@@ -8,6 +8,7 @@ and every RNG) lives in the checkpoint, so a resumed run continues bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import sys
@@ -219,13 +220,20 @@ def train(
         if isinstance(e, OSError):
             raise ConfigError(f"cannot create run folder {str(run_dir)!r}: {e.strerror}") from None
         raise
+    wrote = False
     try:
         rd.check_new_run_dir(run_dir)  # again, under the lock: another start may have won
+        wrote = True
         rd.write_config_json(run_dir, cfg.to_dict())
         return _loop(c, run_dir, 0, 0, 0.0, new_run=True)
     except BaseException:
-        if not any((run_dir / "checkpoints").glob("iter-*.pt")):
-            rd.remove_new_run(run_dir, created)
+        c.env.close()  # (a second close is a no-op)
+        if wrote and not any((run_dir / "checkpoints").glob("iter-*.pt")):
+            rd.remove_new_run(run_dir, created)  # only what this start wrote
+        elif created and not wrote:
+            (run_dir / rd.LOCK).unlink(missing_ok=True)
+            with contextlib.suppress(OSError):
+                run_dir.rmdir()
         raise
     finally:
         lock.release()
