@@ -404,3 +404,12 @@ def test_tensorboard_x_axis_is_env_steps(tmp_path, monkeypatch):
     steps = sorted({s for tag, _, s in calls if tag == "return_mean"})
     assert steps == [200, 400, 600]
     assert ("iteration", 1.0, 400) in calls
+
+
+def test_print_config_with_resume_changes_nothing(run3, tmp_path, capsys):
+    d = _copy(run3, tmp_path / "run")
+    before = (d / "config.json").read_bytes()
+    main(["train", "--resume", str(d), "--iters", "7", "--print-config"])
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["iters"] == 7 and cfg["out"] == str(d)
+    assert (d / "config.json").read_bytes() == before and not (d / "changes.log").exists()
