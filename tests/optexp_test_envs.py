@@ -18,7 +18,13 @@ class Drift(gym.Env):
     optexp's checkpoints use), so a resumed run is bit for bit.
     """
 
-    def __init__(self, scale: float = 1.0, bad_step: int = -1, bad_value: float = np.nan):
+    def __init__(
+        self,
+        scale: float = 1.0,
+        bad_step: int = -1,
+        bad_value: float = np.nan,
+        bad_what: str = "reward",
+    ):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.scale = scale
@@ -26,7 +32,8 @@ class Drift(gym.Env):
         self.t = 0
         self.total_steps = 0
         self.bad_step = bad_step
-        self.bad_value = bad_value
+        self.bad_value = float(bad_value)  # "inf" as text: JSON kwargs are finite
+        self.bad_what = bad_what
 
     def reset(self, *, seed: int | None = None, options: Any = None):
         super().reset(seed=seed)
@@ -45,9 +52,13 @@ class Drift(gym.Env):
         self.t += 1
         self.total_steps += 1
         reward = -abs(self.pos[0])
+        obs = self.pos.astype(np.float32)
         if self.total_steps == self.bad_step:
-            reward = self.bad_value
-        return self.pos.astype(np.float32), float(reward), False, self.t >= 50, {}
+            if self.bad_what == "reward":
+                reward = self.bad_value
+            else:
+                obs = np.full_like(obs, self.bad_value)
+        return obs, float(reward), False, self.t >= 50, {}
 
 
 _made: list[int] = []
@@ -64,11 +75,14 @@ def make_drift(scale: float = 1.0) -> gym.Env:
     return Drift(scale=scale)
 
 
-def make_bad_second(bad_step: int = 250, bad_value: float = float("nan")) -> gym.Env:
-    """Every second env made returns a non-finite reward at its ``bad_step``-th step."""
+def make_bad_second(
+    bad_step: int = 250, bad_value: float = float("nan"), bad_what: str = "reward"
+) -> gym.Env:
+    """Every second env made returns a non-finite reward (or observation) at its
+    ``bad_step``-th step."""
     _made.append(1)
     k = len(_made) - 1
-    return Drift(bad_step=bad_step if k % 2 == 1 else -1, bad_value=bad_value)
+    return Drift(bad_step=bad_step if k % 2 == 1 else -1, bad_value=bad_value, bad_what=bad_what)
 
 
 class DictActions(Drift):

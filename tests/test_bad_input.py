@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -266,9 +267,12 @@ def _snapshot(root: Path) -> dict[str, bytes | None]:
 
 def _expect_one_line(argv: list[str], needle: str, capsys, root: Path) -> None:
     before = _snapshot(root)
-    with pytest.raises(SystemExit) as e:
+    with warnings.catch_warnings(record=True) as caught, pytest.raises(SystemExit) as e:
+        warnings.simplefilter("always")
         main(argv)
     err = capsys.readouterr().err
+    shown = [w for w in caught if not issubclass(w.category, DeprecationWarning)]
+    assert not shown, (argv, [str(w.message) for w in shown])  # the CLI would print these
     assert e.value.code == 2, (argv, err)
     lines = err.strip().splitlines()
     assert len(lines) == 1, (argv, err)
@@ -474,3 +478,17 @@ def test_real_subprocess_one_line(tmp_path):
         assert r.returncode == 2, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "normalize,where",
+    [
+        ("--no-normalize-obs", "at step 24 in sub-environment 1;"),
+        ("--normalize-obs", "at step 24 in every sub-environment (0-1; a running normalizer"),
+    ],
+)
+def test_nonfinite_observation_names_the_sub_environment(normalize, where, in_tmp, capsys):
+    kw = '{"bad_step": 25, "bad_value": "inf", "bad_what": "obs"}'
+    argv = ["train", *SMALL, "--env", "optexp_test_envs:make_bad_second", "--env-kwargs", kw]
+    argv += [normalize, "--out", str(in_tmp / "o")]
+    _expect_one_line(argv, "non-finite observation " + where, capsys, in_tmp)

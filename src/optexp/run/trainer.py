@@ -293,7 +293,9 @@ def _loop(
         for it in range(start_iter, cfg.iters):
             t0 = time.perf_counter()
             try:
-                stats = iteration(c)
+                # numpy's NaN/inf warnings would print before the guards' one-line error
+                with np.errstate(all="ignore"):
+                    stats = iteration(c)
                 check_params_finite({"policy": c.policy, "value function": c.vf})
             except NonFiniteError as e:
                 kept = (
