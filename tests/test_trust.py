@@ -188,7 +188,7 @@ def test_keeps_the_last_k_checkpoints(tmp_path):
 
 _HOLD = (
     "import sys, time; from optexp.run.run_dir import RunLock; "
-    "RunLock(sys.argv[1]).acquire(); print('locked', flush=True); time.sleep(120)"
+    "RunLock(run_dir=sys.argv[1]).acquire(); print('locked', flush=True); time.sleep(120)"
 )
 
 

@@ -172,7 +172,7 @@ def _reason(e: Exception) -> str:
     return first.split(" was not an allowed global")[0][:160]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Loaded:
     """A verified checkpoint: its file and its decoded state."""
 
@@ -203,7 +203,7 @@ def load_latest(run_dir: Path, warn: bool = True) -> Loaded | None:
         if warn and errors:
             for msg in errors:
                 sys.stderr.write(f"optexp: warning: {msg}; using {p.name} instead\n")
-        return Loaded(p, state)
+        return Loaded(path=p, state=state)
     if errors:
         raise CheckpointError(f"no usable checkpoint in {str(run_dir)!r}: {errors[0]}")
     return None

@@ -103,7 +103,7 @@ def write_config_json(path: Path, cfg: dict[str, Any]) -> None:
 class RunLock:
     """An exclusive, process-lifetime lock on a run folder (``fcntl.flock`` on ``run.lock``)."""
 
-    def __init__(self, run_dir: Path) -> None:
+    def __init__(self, *, run_dir: Path) -> None:
         self.path = Path(run_dir) / LOCK
         self.fd: int | None = None
 

@@ -214,7 +214,7 @@ def train(
     created = not run_dir.exists()
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        lock = rd.RunLock(run_dir).acquire()
+        lock = rd.RunLock(run_dir=run_dir).acquire()
     except BaseException as e:
         c.env.close()
         if isinstance(e, OSError):
@@ -241,7 +241,7 @@ def train(
 
 def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
     rd.check_run_dir(run_dir, "resume")
-    lock = rd.RunLock(run_dir).acquire()
+    lock = rd.RunLock(run_dir=run_dir).acquire()
     try:
         saved = rd.read_config_json(run_dir)
         read_progress(run_dir / "progress.csv")  # a damaged file is refused before any write
