@@ -413,3 +413,11 @@ def test_print_config_with_resume_changes_nothing(run3, tmp_path, capsys):
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["iters"] == 7 and cfg["out"] == str(d)
     assert (d / "config.json").read_bytes() == before and not (d / "changes.log").exists()
+
+
+def test_missing_dependency_names_the_right_extra():
+    from optexp.envs.make import _extra_for
+
+    assert _extra_for("Hopper-v5") == "pip install 'optexp[mujoco]'"
+    assert _extra_for("LunarLander-v3") == "pip install 'optexp[box2d]'"
+    assert _extra_for("CarRacing-v3") == "pip install 'optexp[box2d]'"
