@@ -188,7 +188,7 @@ def test_keeps_the_last_k_checkpoints(tmp_path):
 
 _HOLD = (
     "import sys, time; from optexp.run.run_dir import RunLock; "
-    "RunLock(sys.argv[1]).acquire(); print('locked', flush=True); time.sleep(120)"
+    "RunLock(run_dir=sys.argv[1]).acquire(); print('locked', flush=True); time.sleep(120)"
 )
 
 
@@ -404,3 +404,20 @@ def test_tensorboard_x_axis_is_env_steps(tmp_path, monkeypatch):
     steps = sorted({s for tag, _, s in calls if tag == "return_mean"})
     assert steps == [200, 400, 600]
     assert ("iteration", 1.0, 400) in calls
+
+
+def test_print_config_with_resume_changes_nothing(run3, tmp_path, capsys):
+    d = _copy(run3, tmp_path / "run")
+    before = (d / "config.json").read_bytes()
+    main(["train", "--resume", str(d), "--iters", "7", "--print-config"])
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["iters"] == 7 and cfg["out"] == str(d)
+    assert (d / "config.json").read_bytes() == before and not (d / "changes.log").exists()
+
+
+def test_missing_dependency_names_the_right_extra():
+    from optexp.envs.make import _extra_for
+
+    assert _extra_for("Hopper-v5") == "pip install 'optexp[mujoco]'"
+    assert _extra_for("LunarLander-v3") == "pip install 'optexp[box2d]'"
+    assert _extra_for("CarRacing-v3") == "pip install 'optexp[box2d]'"

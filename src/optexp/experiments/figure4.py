@@ -209,7 +209,7 @@ def summarize(grid: list[Cell], out: Path, tasks: tuple[str, ...], settings: tup
                 plot_groups[(t, "npg (best step)")] = runs
         else:
             plot_groups[(t, s)] = runs
-    curve_names = ["npg (best step)" if s == "npg" else s for s in settings if s != "npg" or True]
+    curve_names = ["npg (best step)" if s == "npg" else s for s in settings]
     paths = {"table": out / "summary.md", "json": out / "summary.json"}
     if plot_groups:
         paths["plot"] = plot_panels(

@@ -104,7 +104,7 @@ def final_return(returns: Sequence[float], frac: float = 0.1) -> float:
     vals = [r for r in returns if not math.isnan(r)]
     if not vals:
         return math.nan
-    k = max(1, int(round(frac * len(returns))))
+    k = max(1, round(frac * len(returns)))
     tail = [r for r in returns[-k:] if not math.isnan(r)] or vals[-1:]
     return float(np.mean(tail))
 

@@ -11,6 +11,7 @@ and every RNG) lives in the checkpoint, so a resumed run continues bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import sys
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from optexp.algos.base import get_algorithm
@@ -150,19 +152,26 @@ def train(
     created = not run_dir.exists()
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        lock = rd.RunLock(run_dir).acquire()
+        lock = rd.RunLock(run_dir=run_dir).acquire()
     except BaseException as e:
         c.env.close()
         if isinstance(e, OSError):
             raise ConfigError(f"cannot create run folder {str(run_dir)!r}: {e.strerror}") from None
         raise
+    wrote = False
     try:
         rd.check_new_run_dir(run_dir)  # again, under the lock: another start may have won
+        wrote = True
         rd.write_config_json(run_dir, cfg.to_dict())
         return _loop(c, run_dir, 0, 0, 0.0, new_run=True)
     except BaseException:
-        if not any((run_dir / "checkpoints").glob("iter-*.pt")):
-            rd.remove_new_run(run_dir, created)
+        c.env.close()  # (a second close is a no-op)
+        if wrote and not any((run_dir / "checkpoints").glob("iter-*.pt")):
+            rd.remove_new_run(run_dir, created)  # only what this start wrote
+        elif created and not wrote:
+            (run_dir / rd.LOCK).unlink(missing_ok=True)
+            with contextlib.suppress(OSError):
+                run_dir.rmdir()
         raise
     finally:
         lock.release()
@@ -170,7 +179,7 @@ def train(
 
 def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
     rd.check_run_dir(run_dir, "resume")
-    lock = rd.RunLock(run_dir).acquire()
+    lock = rd.RunLock(run_dir=run_dir).acquire()
     try:
         saved = rd.read_config_json(run_dir)
         read_progress(run_dir / "progress.csv")  # a damaged file is refused before any write
@@ -222,7 +231,9 @@ def _loop(
         for it in range(start_iter, cfg.iters):
             t0 = time.perf_counter()
             try:
-                stats = iteration(c)
+                # numpy's NaN/inf warnings would print before the guards' one-line error
+                with np.errstate(all="ignore"):
+                    stats = iteration(c)
                 check_params_finite(c.modules())
             except NonFiniteError as e:
                 kept = (
