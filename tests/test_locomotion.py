@@ -14,7 +14,11 @@ import optexp.envs  # noqa: F401  (registers the ids)
 from optexp.envs.locomotion import THESIS_ENV_IDS
 from optexp.envs.make import make_env
 
-mujoco = pytest.importorskip("mujoco")
+try:
+    import mujoco
+except ImportError:  # the registration test runs without it
+    mujoco = None
+needs_mujoco = pytest.mark.skipif(mujoco is None, reason="needs pip install 'optexp[mujoco]'")
 
 # control step (s) and weights as the thesis states them (sec. 3.8.1, 4.6.2); the 2D tasks keep
 # their v5 control steps
@@ -50,6 +54,7 @@ def test_import_registers_without_mujoco():
     assert out.stdout.strip() == "2000"
 
 
+@needs_mujoco
 def test_ids_time_limits_and_timestep():
     assert tuple(DT) == THESIS_ENV_IDS
     for env_id, dt in DT.items():
@@ -129,6 +134,7 @@ def _hand_terms(env_id, model, qpos_before, data, action):
     return terms, bool(terminated)
 
 
+@needs_mujoco
 @pytest.mark.parametrize("env_id", THESIS_ENV_IDS)
 def test_reward_terms_and_termination_by_hand(env_id):
     env = gym.make(env_id)
@@ -172,6 +178,7 @@ def test_reward_terms_and_termination_by_hand(env_id):
     env.close()
 
 
+@needs_mujoco
 def test_ground_forces_leave_out_self_contacts():
     """On the humanoid the robot touches itself: those forces are not impacts."""
     env = gym.make("ThesisHumanoid-v0")
@@ -199,6 +206,7 @@ def test_ground_forces_leave_out_self_contacts():
     assert seen >= 1
 
 
+@needs_mujoco
 def test_standup_starts_on_its_back():
     env = gym.make("ThesisHumanoidStandup-v0")
     env.reset(seed=0)
@@ -212,6 +220,7 @@ def test_standup_starts_on_its_back():
     assert head[0] < feet[0]
 
 
+@needs_mujoco
 @pytest.mark.parametrize("env_id", [*THESIS_ENV_IDS, "Hopper-v5"])
 def test_state_restore_replays_exactly(env_id):
     """Full simulator state (mjSTATE_INTEGRATION) + np_random + TimeLimit steps → identical replay.
@@ -244,6 +253,7 @@ def test_state_restore_replays_exactly(env_id):
     env.close()
 
 
+@needs_mujoco
 @pytest.mark.parametrize(
     "env_id,scale",
     [("ThesisHumanoid-v0", 0.01), ("ThesisAnt-v0", 0.1), ("ThesisHumanoidStandup-v0", 0.01)],
