@@ -19,7 +19,7 @@ import torch
 
 from optexp.advantages import discounted_returns
 from optexp.envs.cartpole import ContinuousCartPole
-from optexp.experiments.pgvar import _rollout, measure_pg_bias_variance, plot_pgvar
+from optexp.experiments.pgvar import measure_pg_bias_variance, plot_pgvar, sample_episodes
 from optexp.policies import GaussianPolicy
 from optexp.values import ValueFitter, ValueFunction
 
@@ -41,7 +41,7 @@ def main() -> None:
     gen = torch.Generator().manual_seed(args.seed + 1000)
     obs, targets = [], []
     for _ in range(10):  # fit V to γ = 0.99 returns of 200 episodes
-        tr = _rollout(env, policy, gen, 10**6)
+        tr = sample_episodes(env, policy, gen, 10**6)
         ret = discounted_returns(
             tr.rewards, torch.zeros_like(tr.rewards), tr.terminated, tr.truncated, 0.99
         )

@@ -187,7 +187,7 @@ def test_batch_gradient_equals_per_trajectory_sum():
     """One cart-pole batch of ragged episodes (terminations and time-limit cuts): the meter's ĝ
     is (1/M) Σ_n Σ_t ∇log π(a_nt|s_nt) Â_nt over each trajectory's own steps only, with Â the
     explicit sum Σ_l (γλ)^l δ_{t+l} (Eq. 26) bootstrapped from V(s_T) at a cut only."""
-    from optexp.experiments.pgvar import _rollout, _surrogate_gradients, _values
+    from optexp.experiments.pgvar import _surrogate_gradients, _values, sample_episodes
 
     torch.manual_seed(3)
     pi = GaussianPolicy(4, 1, hidden=(), log_std=1.5)
@@ -198,7 +198,7 @@ def test_batch_gradient_equals_per_trajectory_sum():
 
     env = ContinuousCartPole(6, max_steps=40)
     env.reset(seed=5)
-    traj = _rollout(env, pi, torch.Generator().manual_seed(0), 100)
+    traj = sample_episodes(env, pi, torch.Generator().manual_seed(0), 100)
     lengths = traj.alive.sum(0)
     assert len(set(lengths.tolist())) > 1 and traj.truncated.any() and traj.terminated.any()
     v, nv = _values(vf, traj.obs), _values(vf, traj.next_obs)

@@ -72,7 +72,7 @@ class PGVarResult:
 
 
 @dataclass(frozen=True, kw_only=True)
-class _Trajectories:
+class Episodes:
     """``M`` complete episodes, time-major and padded: ``alive [T, M]`` marks real steps."""
 
     obs: Tensor  # [T, M, obs_dim]
@@ -84,10 +84,15 @@ class _Trajectories:
     alive: Tensor  # [T, M] bool
 
 
-def _rollout(
+def sample_episodes(
     env: VecEnv, policy: nn.Module, generator: torch.Generator, max_episode_steps: int
-) -> _Trajectories:
-    """One episode from each of the ``env.num_envs`` environments, from a fresh reset."""
+) -> Episodes:
+    """One episode from each of the ``env.num_envs`` environments, from a fresh (unseeded) reset.
+
+    Actions are sampled from ``policy`` with ``generator``; steps after a copy's episode ended are
+    padding (``alive`` False, reward 0). Raises ``ValueError`` if an episode runs past
+    ``max_episode_steps``.
+    """
     o = env.reset()
     m = env.num_envs
     alive = np.ones(m, dtype=bool)
@@ -112,7 +117,7 @@ def _rollout(
             f"an episode ran past max_episode_steps={max_episode_steps}: the objective needs "
             "episodes that end (give the environment a time limit, or raise max_episode_steps)"
         )
-    return _Trajectories(
+    return Episodes(
         obs=torch.from_numpy(np.stack(obs)),
         next_obs=torch.from_numpy(np.stack(next_obs)),
         actions=torch.stack(actions),
@@ -136,7 +141,7 @@ def _values(value_fn: Callable[[Tensor], Tensor], obs: Tensor) -> Tensor:
 
 
 def _surrogate_gradients(
-    policy: nn.Module, traj: _Trajectories, advantages: Sequence[Tensor]
+    policy: nn.Module, traj: Episodes, advantages: Sequence[Tensor]
 ) -> np.ndarray:
     """∇_θ of Eq. (35)'s surrogate at θold for each ``[T, M]`` advantage, × B/M: ``[C, P]``."""
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -196,8 +201,8 @@ def measure_pg_bias_variance(
     env.reset(seed=seed)
     lengths: list[int] = []
 
-    def sample() -> tuple[_Trajectories, Tensor, Tensor]:
-        traj = _rollout(env, policy, generator, max_episode_steps)
+    def sample() -> tuple[Episodes, Tensor, Tensor]:
+        traj = sample_episodes(env, policy, generator, max_episode_steps)
         lengths.extend(traj.alive.sum(0).tolist())
         return traj, _values(value_fn, traj.obs), _values(value_fn, traj.next_obs)
 
