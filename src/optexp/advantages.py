@@ -1,4 +1,4 @@
-"""Returns and advantage estimators over time-major batches (thesis sec. 4.3).
+"""Returns, advantage estimators and value targets over time-major batches (sec. 4.3-4.6).
 
 All functions take ``[T, N]`` tensors (T steps of N parallel environments) and treat the two
 kinds of episode end differently:
@@ -144,7 +144,7 @@ def td_lambda_returns(
 
 
 def value_targets(
-    kind: str,
+    kind: ValueTarget,
     rewards: Tensor,
     values: Tensor,
     next_values: Tensor,
