@@ -270,3 +270,24 @@ def test_initial_state_uniform_around_reference(env_id, scale):
     assert dev.max() <= scale  # a normal draw of this scale would exceed it in ~1/3 of entries
     assert dev.max() > 0.95 * scale and dev.mean() == pytest.approx(scale / 2, rel=0.1)
     env.close()
+
+
+@needs_mujoco
+def test_observation_is_the_full_state():
+    """Sec. 3.8.1: the state is all generalized positions and velocities (its dimensions: swimmer
+    10, hopper 12, walker 18, quadruped 29 include the root's position)."""
+    dims = {
+        "ThesisSwimmer-v0": 10,
+        "ThesisHopper-v0": 12,
+        "ThesisWalker2d-v0": 18,
+        "ThesisAnt-v0": 29,
+        "ThesisHumanoid-v0": 47,
+        "ThesisHumanoidStandup-v0": 47,
+    }
+    for env_id, dim in dims.items():
+        env = gym.make(env_id)
+        obs, _ = env.reset(seed=0)
+        d = env.unwrapped.data
+        assert obs.shape == (dim,) == env.observation_space.shape
+        np.testing.assert_array_equal(obs[: d.qpos.size], d.qpos)
+        env.close()

@@ -14,6 +14,11 @@ Quantities (the same in every class):
 * f_impact: the ground's contact forces on the robot, from MuJoCo's contact data
   (``mj_contactForce`` per contact, rotated to the world frame and summed per body);
   ‖f_impact‖² = Σ_bodies ‖F_b‖². Contacts of the robot with itself are not impacts and are left out.
+* the observation is the full state, all generalized positions (the root's x, and y in 3D,
+  included) and velocities: sec. 3.8.1 says "the states of the robots are their generalized
+  positions and velocities", and its dimensions match only with the root position in (swimmer 10,
+  hopper 12, walker 18, quadruped 29). Pass ``exclude_current_positions_from_observation=True``
+  for v5's convention.
 * the centre of mass and the head height: from ``data.xipos``/``data.geom_xpos`` recomputed
   (``mj_kinematics``) at the state reached, so they are exact functions of ``qpos`` (Gymnasium v5
   reads them one physics substep stale). The contact forces are those MuJoCo solved in the last
@@ -122,11 +127,13 @@ class _ThesisStep:
 class ThesisSwimmer(_ThesisStep, SwimmerEnv):
     """Swimmer, sec. 3.8.1: r = v_x − 1e-5‖u‖².
 
-    Swimmer-v5's model, timestep (0.01 s × 4 = 0.04 s), observation and reset (uniform ±0.1 around
-    the reference configuration); never terminates; 1000 steps (Table 2's path length).
+    Swimmer-v5's model, timestep (0.01 s × 4 = 0.04 s) and reset (uniform ±0.1 around the reference
+    configuration); observation the full state (10 numbers); never terminates; 1000 steps
+    (Table 2's path length).
     """
 
     def __init__(self, *, ctrl_cost_weight: float = 1e-5, **kwargs: Any) -> None:
+        kwargs.setdefault("exclude_current_positions_from_observation", False)  # full state
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
 
@@ -144,7 +151,8 @@ class ThesisHopper(_ThesisStep, HopperEnv):
     (Hopper-v5's thresholds; the thesis names height and angle but no values). Hopper-v5's third
     test (every state entry within ±100) is not applied: the thesis names only height and angle.
     The bonus follows v5: it is 0 on the step that reaches a terminal state. Hopper-v5's model,
-    timestep (0.008 s), observation and reset; 1000 steps.
+    timestep (0.008 s) and reset; observation the full state (12 numbers; v5 clips the velocities
+    to ±10); 1000 steps.
     """
 
     def __init__(
@@ -156,6 +164,7 @@ class ThesisHopper(_ThesisStep, HopperEnv):
         max_abs_angle: float = 0.2,
         **kwargs: Any,
     ) -> None:
+        kwargs.setdefault("exclude_current_positions_from_observation", False)  # full state
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.alive_bonus = alive_bonus
@@ -184,8 +193,8 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):
     weight: the quadratic form and the weight 1e-5 are its 3D biped's (sec. 4.6.2), and the base
     reward is the hopper's (Figure 4's note: standing still scores 1 per step for the hopper and
     the walker). Ends as Walker2d-v5: torso height outside (0.8, 2.0) or angle outside (−1, 1).
-    Walker2d-v5's model (``walker2d_v5.xml``), timestep (0.008 s), observation and reset; 1000
-    steps.
+    Walker2d-v5's model (``walker2d_v5.xml``), timestep (0.008 s) and reset; observation the full
+    state (18 numbers, velocities clipped to ±10 as in v5); 1000 steps.
     """
 
     FEET = ("foot", "foot_left")
@@ -198,6 +207,7 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):
         alive_bonus: float = 1.0,
         **kwargs: Any,
     ) -> None:
+        kwargs.setdefault("exclude_current_positions_from_observation", False)  # full state
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
@@ -220,7 +230,7 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):
 
 
 class _Thesis3D(_ThesisStep):
-    """Sec. 4.6.2's common setup: 0.01 s control step, observation = (qpos without x, y; qvel)."""
+    """Sec. 4.6.2's common setup: 0.01 s control step, observation = (qpos, qvel)."""
 
     SIM_TIMESTEP: float  # physics step; × frame_skip = 0.01 s
 
@@ -237,8 +247,8 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):
     """3D biped locomotion, sec. 4.6.2: r = v_fwd − 1e-5‖u‖² − 1e-5‖f_impact‖² + 0.2.
 
     Ends when the centre of mass falls below 0.8 m (no upper bound). Humanoid-v5's model (17
-    actuators, not the thesis's 10) at a 0.005 s physics step × 2 = 0.01 s; observation qpos[2:] and
-    qvel (45 numbers: the state, as in the thesis; v5's cinert/cvel/qfrc_actuator/cfrc_ext terms
+    actuators, not the thesis's 10) at a 0.005 s physics step × 2 = 0.01 s; observation qpos and
+    qvel (47 numbers: the state, as in the thesis; v5's cinert/cvel/qfrc_actuator/cfrc_ext terms
     are off); reset uniform ±0.01 around the reference configuration (v5's); 2000 steps. The
     +0.2 is a constant on every step.
     """
@@ -257,6 +267,7 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):
         kwargs.setdefault("frame_skip", 2)
         for key in ("cinert", "cvel", "qfrc_actuator", "cfrc_ext"):
             kwargs.setdefault(f"include_{key}_in_observation", False)
+        kwargs.setdefault("exclude_current_positions_from_observation", False)  # full state
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
@@ -283,7 +294,7 @@ class ThesisAnt(_Thesis3D, AntEnv):
 
     Ends when the centre of mass falls below 0.2 m (no upper bound; v5 tests the torso's height
     against (0.2, 1.0)). Ant-v5's model (``ant.xml``, 0.01 s physics step) with one physics step per
-    control step (0.01 s); observation qpos[2:] and qvel (27 numbers; v5's cfrc_ext terms off);
+    control step (0.01 s); observation qpos and qvel (29 numbers, as the thesis's; no cfrc_ext);
     reset uniform ±0.1 around the reference configuration for both qpos and qvel (v5 draws qvel
     from a normal); 2000 steps. v_fwd is the centre of mass's x velocity (v5 uses the torso's).
     """
@@ -301,6 +312,7 @@ class ThesisAnt(_Thesis3D, AntEnv):
     ) -> None:
         kwargs.setdefault("frame_skip", 1)
         kwargs.setdefault("include_cfrc_ext_in_observation", False)
+        kwargs.setdefault("exclude_current_positions_from_observation", False)  # full state
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
@@ -335,7 +347,7 @@ class ThesisHumanoidStandup(_Thesis3D, HumanoidStandupEnv):
     h_head is the height (m) of the centre of the ``head`` geom. Starts on its back
     (HumanoidStandup-v5's reference configuration lies supine), uniform ±0.01 around it (v5's);
     never terminates; 2000 steps. HumanoidStandup-v5's model at a 0.005 s physics step × 2 =
-    0.01 s; observation qpos[2:] and qvel (45 numbers).
+    0.01 s; observation qpos and qvel (47 numbers).
     """
 
     SIM_TIMESTEP = 0.005
@@ -344,6 +356,7 @@ class ThesisHumanoidStandup(_Thesis3D, HumanoidStandupEnv):
         kw.setdefault("frame_skip", 2)
         for key in ("cinert", "cvel", "qfrc_actuator", "cfrc_ext"):
             kw.setdefault(f"include_{key}_in_observation", False)
+        kw.setdefault("exclude_current_positions_from_observation", False)  # full state
         super().__init__(**kw)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.target_height = target_height
