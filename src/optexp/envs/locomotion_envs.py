@@ -1,9 +1,9 @@
 """The thesis's locomotion tasks (sec. 3.8.1, 4.6.2) as subclasses of Gymnasium's MuJoCo v5 envs.
 
 Each class keeps its v5 parent's model, simulation (``do_simulation``), observation code and reset
-and replaces ``step`` (reward and termination); through the parent's keyword arguments it also
-sets the observation to the full state and, where the thesis asks for it, the physics timestep
-and the reset distribution. Registered by
+and replaces ``step`` (reward and termination). It also sets the observation to the full state
+(a parent keyword) and, where the thesis asks for it, the physics timestep and the reset
+distribution. Registered by
 :func:`optexp.envs.locomotion.register_thesis_envs`; this module imports ``mujoco``.
 
 Quantities (the same in every class):
