@@ -38,8 +38,11 @@ def test_cartpole_learns(tmp_path):
         "time_value",
     ):
         assert c in cols
-    # KL never exceeds δ on an accepted step
-    assert all(r["kl"] <= 0.01 for r in res.rows)
+    # the steps are taken and use a good part of δ (not a property of the line search alone:
+    # a wrong step length β or Fisher product shows up here)
+    accepted = [r for r in res.rows if r["step_accepted"] == 1.0]
+    assert len(accepted) >= 0.8 * len(res.rows)
+    assert sorted(r["kl"] for r in accepted)[len(accepted) // 2] > 0.3 * 0.01
 
 
 def test_same_seed_same_numbers(tmp_path):

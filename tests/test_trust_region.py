@@ -49,9 +49,11 @@ def test_line_search_shrinks_until_divergence_satisfied():
         backtrack_ratio=0.8,
         max_backtracks=15,
     )
-    assert res.accepted and res.line_search_steps > 1
-    assert res.divergence <= 0.01
-    assert 4.0 * float(m.x.detach() @ m.x.detach()) <= 0.01
+    # s = b, β = sqrt(2δ/‖b‖²), D(f β b) = 8 f² δ: the first f = 0.8^k with 8 f² ≤ 1 is k = 5
+    assert res.accepted and res.line_search_steps == 6
+    assert res.step_fraction == pytest.approx(0.8**5)
+    beta = math.sqrt(2 * 0.01 / 3.0)
+    torch.testing.assert_close(m.x.detach(), 0.8**5 * beta * b)
 
 
 def test_failed_search_restores_parameters_exactly():

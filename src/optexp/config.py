@@ -550,7 +550,8 @@ def constraint(name: str) -> Any:
 # Per-environment presets (applied under the config file and flags).
 # Cart-pole: the thesis's linear policy and 20-unit value network (sec. 4.6.2).
 # MuJoCo: 64-64 tanh networks with observation normalization, as in every strong published
-# TRPO result (ANCHORS.md).
+# TRPO result (ANCHORS.md); CG 25 iterations on the full batch and 20 Adam epochs of minibatch
+# 128 for V, as rl-baselines3-zoo's tuned TRPO (hyperparams/trpo.yml).
 _MUJOCO = {
     "policy_hidden": (64, 64),
     "vf_hidden": (64, 64),
@@ -560,11 +561,11 @@ _MUJOCO = {
     "lam": 0.95,
     "normalize_obs": True,
     "normalize_rewards": True,
-    "cg_iters": 15,
+    "cg_iters": 25,
     "fvp_subsample": 1.0,
     "vf_fit": "adam",
-    "vf_iters": 10,
-    "vf_batch_size": 256,
+    "vf_iters": 20,
+    "vf_batch_size": 128,
     "vf_lr": 1e-3,
     "pg_lr": 3e-4,
     "npg_step_size": 0.3,
@@ -595,6 +596,10 @@ PRESETS: dict[str, dict[str, Any]] = {
             "Reacher-v5",
         )
     },
+    # Ant: σ = e⁻¹ initially. At σ = 1 the control cost 0.5‖u‖² (≈ 2.1 a step) outweighs the +1
+    # alive bonus and the policy learns to end episodes early (1M steps: 377 mean action; with
+    # log σ = −1, 2881 on seed 0, BENCHMARKS.md).
+    "Ant-v5": {**_MUJOCO, "log_std_init": -1.0},
     # Swimmer: long-horizon credit assignment; λ 0.95 stalls at return ≈ 125, λ 0.99 reaches ≈ 355
     # (BENCHMARKS.md).
     "Swimmer-v5": {**_MUJOCO, "gamma": 0.9999, "lam": 0.99},
