@@ -9,7 +9,8 @@ step, each ``zero_grad → sample → surrogate → backward``:
 * ``scg.trace()`` ("auto": provenance tracking).
 
 The three are timed in interleaved rounds in one process (1 torch thread); we report the median
-per variant and its ratio to the hand-written step. The three gradients are checked to agree on
+per variant and the median over rounds of the per-round ratio to the hand-written step (paired:
+both saw the same machine load). The three gradients are checked to agree on
 the same draws first. Run: ``PYTHONPATH=src python benchmarks/scg/frontend_overhead.py``.
 """
 
@@ -76,17 +77,29 @@ def main() -> None:
     for gr in grads.values():
         torch.testing.assert_close(gr, grads["hand-written"], rtol=1e-5, atol=1e-6)
     times: dict[str, list[float]] = {k: [] for k in variants}
+    ratios: dict[str, list[float]] = {k: [] for k in variants}
     for r in range(args.rounds + 1):
+        medians = {}
         for name, step in variants.items():
+            ts = []
             for _ in range(args.steps):
                 t0 = time.perf_counter()
                 step()
-                if r:  # round 0 warms up
-                    times[name].append(time.perf_counter() - t0)
-    ref = statistics.median(times["hand-written"])
+                ts.append(time.perf_counter() - t0)
+            medians[name] = statistics.median(ts)
+            if r:  # round 0 warms up
+                times[name].extend(ts)
+        if r:  # paired within a round: both variants saw the same machine load
+            for name in variants:
+                ratios[name].append(medians[name] / medians["hand-written"])
     for name, ts in times.items():
-        med = statistics.median(ts)
-        print(f"{name:13s} {1e3 * med:.3f} ms per step (median of {len(ts)}), {med / ref:.2f}×")
+        print(
+            f"{name:13s} {1e3 * statistics.median(ts):.3f} ms per step (median of {len(ts)}),"
+            f" ratio to hand-written: median over {args.rounds} rounds"
+            f" {statistics.median(ratios[name]):.3f}"
+            f" (quartiles {statistics.quantiles(ratios[name], n=4)[0]:.3f}-"
+            f"{statistics.quantiles(ratios[name], n=4)[2]:.3f})"
+        )
 
 
 if __name__ == "__main__":

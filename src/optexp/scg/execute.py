@@ -42,7 +42,7 @@ def _reduce_log_prob(lp: Tensor, n: int, name: str) -> Tensor:
             f"node {name!r}: log_prob has shape {list(lp.shape)}; expected a leading sample"
             f" dimension of size {n}"
         )
-    return lp.reshape(n, -1).sum(1)
+    return lp if lp.dim() == 1 else lp.reshape(n, -1).sum(1)
 
 
 def _frozen(x: Any) -> Any:
@@ -91,10 +91,13 @@ def run_graph(
     """
     order = graph.validate()
     nodes = graph.nodes
-    for name in order:
-        node = nodes[name]
-        if node.baseline is not None:
-            check_baseline_inputs(graph, name, node.baseline)
+    key = tuple(id(nodes[k].baseline) for k in order)  # a baseline may be set after building
+    if graph._cache.get("baselines_checked") != key:
+        for name in order:
+            node = nodes[name]
+            if node.baseline is not None:
+                check_baseline_inputs(graph, name, node.baseline)
+        graph._cache["baselines_checked"] = key
     if enumerate_:
         n = 1
     elif n is None:
@@ -133,7 +136,11 @@ def _forward(
     # Checks 2 and 3 of gradcheck run on the first sample of each version of the graph.
     thorough = grad_on and not graph._cache.get("grad_checked", False)
     stop_fns: list[Any] = []  # grad_fns of earlier node values: reachability stops there
-    input_names = {id(nd.value): k for k, nd in nodes.items() if nd.kind is NodeKind.INPUT}
+    input_names = (
+        {id(nd.value): k for k, nd in nodes.items() if nd.kind is NodeKind.INPUT}
+        if thorough
+        else {}
+    )
 
     def call(node: Node, args: list[Any]) -> tuple[Any, list[tuple[str, list[Tensor]]]]:
         if not thorough:

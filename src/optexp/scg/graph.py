@@ -475,8 +475,12 @@ class Graph:
 
     def q_hat_costs(self, v: str | NodeRef) -> list[str]:
         """Names of the costs summed in ``Q̂_v = Σ_{c ≻ v} ĉ`` (sec. 5.3.1), in insertion order."""
-        infl = self.influenced(v)
-        return [c for c in self.names(NodeKind.COST) if c in infl]
+        name = self.node(v).name
+        key = f"qhat:{name}"
+        if key not in self._cache:
+            infl = self.influenced(name)
+            self._cache[key] = [c for c in self.names(NodeKind.COST) if c in infl]
+        return list(self._cache[key])
 
     def parameters(self) -> list[str]:
         """Input nodes whose tensor has ``requires_grad=True`` (the Θ we differentiate)."""
@@ -496,7 +500,11 @@ class Graph:
             Condition1Error: naming θ, the offending node and the unblocked path's kind.
         """
         self.validate()
-        for theta in self.parameters() if inputs is None else inputs:
+        thetas = self.parameters() if inputs is None else inputs
+        key = f"cond1:{thetas}"
+        if self._cache.get(key):
+            return
+        for theta in thetas:
             for w in sorted(self.det_influenced(theta)):
                 node = self._nodes[w]
                 if node.kind is NodeKind.DETERMINISTIC and not node.differentiable:
@@ -511,6 +519,7 @@ class Graph:
                         f" deterministically influenced by input {theta!r}; give it a Distribution"
                         " or block the path with a stochastic node"
                     )
+        self._cache[key] = True
 
     # ------------------------------------------------------------------ sampling
     def sample(self, n: int | None = None, seed: int | None = None) -> Sample:

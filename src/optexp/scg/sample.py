@@ -7,6 +7,7 @@ costs it influences; per cost node its value (one number per sample).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -82,6 +83,7 @@ class Sample:
     rng_states: dict[str, Tensor] = field(default_factory=dict)
     baseline_values: dict[str, Tensor] = field(default_factory=dict)
     baselines_done: bool = False
+    _q_cache: dict[str, Tensor] = field(default_factory=dict, repr=False)
 
     @property
     def costs(self) -> Tensor:
@@ -94,11 +96,17 @@ class Sample:
 
     def q_hat(self, name: str) -> Tensor:
         """``Q̂_v``: sum of the sampled costs influenced by ``v``, detached, shape ``[n]``."""
-        rec = self.stochastic[name]
-        ref = next(iter(self.cost_values.values()))
-        q = torch.zeros(self.n, dtype=ref.dtype, device=ref.device)
-        for c in rec.influenced_costs:
-            q = q + self.cost_values[c].detach()
+        q = self._q_cache.get(name)
+        if q is None:
+            costs = [self.cost_values[c].detach() for c in self.stochastic[name].influenced_costs]
+            if not costs:
+                ref = next(iter(self.cost_values.values()))
+                q = torch.zeros(self.n, dtype=ref.dtype, device=ref.device)
+            else:
+                q = costs[0]
+                for c in costs[1:]:
+                    q = q + c
+            self._q_cache[name] = q
         return q
 
     def check_finite(self, value: Tensor, *also: Sample) -> Tensor:
@@ -107,7 +115,8 @@ class Sample:
         One check of the reduced value replaces a check per node: NaN and ±inf in any cost or
         log-probability propagate into it. ``also``: further samples the value was built from.
         """
-        if bool(torch.isfinite(value.detach().sum())):
+        v = value.detach()
+        if math.isfinite(float(v if v.dim() == 0 else v.sum())):
             return value
         from .errors import InvalidValueError
 

@@ -38,7 +38,9 @@ def _reduce(sample: Sample, per: Tensor, reduction: str) -> Tensor:
     if reduction == "none":
         return per
     if reduction == "mean":
-        return (sample.sample_weights() * per).sum()
+        if sample.weights is None:
+            return per.mean()
+        return (sample.weights.detach() * per).sum()
     if reduction == "sum":
         return per.sum()
     raise NodeSpecError(f"reduction={reduction!r} is not allowed; use 'mean', 'sum' or 'none'")
@@ -119,7 +121,7 @@ def surrogate(
     if form not in FORMS:
         raise NodeSpecError(f"form={form!r} is not allowed; use one of {FORMS}")
     b, fit = baseline_values(sample, fit=fit_baselines) if baselines else ({}, None)
-    per = sample.costs.clone() if form != "dice" else torch.zeros_like(sample.costs)
+    per = sample.costs if form != "dice" else torch.zeros_like(sample.costs)  # never in place
     if form == "dice":
         tau: dict[str, Tensor] = {c: torch.zeros_like(per) for c in sample.cost_values}
         for name, rec in sample.stochastic.items():

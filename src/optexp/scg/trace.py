@@ -42,10 +42,10 @@ distribution (for :func:`~optexp.scg.surrogate.mm_bound` and
 
 from __future__ import annotations
 
+import contextlib
+import re
 import sys
 import warnings
-from collections.abc import Iterator
-from contextlib import contextmanager
 from contextvars import ContextVar
 from typing import Any
 
@@ -70,6 +70,8 @@ _ESCAPES = frozenset(
     {"item", "tolist", "numpy", "__array__", "__float__", "__int__", "__bool__", "__index__",
      "__complex__"}
 )  # fmt: skip
+# Names that need a closer look in __torch_function__ (besides in-place "*_" and out=).
+_SPECIAL = _ESCAPES | {"dim", "size", "__setitem__"}
 # Methods ending in "_" that do not write tensor data.
 _NOT_WRITES = frozenset({"requires_grad_", "share_memory_", "retain_grad", "record_stream"})
 # Frames of torch's dispatch wrappers between a user's call and __torch_function__.
@@ -84,20 +86,42 @@ class _Tracked(Tensor):
 
     @classmethod
     def __torch_function__(cls, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
-        prov = _collect(args)
+        prov = _EMPTY
+        for a in args:  # _collect, unrolled for the common flat case (speed)
+            if isinstance(a, _Tracked):
+                prov = prov | _own(a)
+            elif isinstance(a, list | tuple | dict):
+                prov = prov | _collect(a)
         if kwargs:
             prov = prov | _collect(kwargs)
         else:
             kwargs = {}
-        if prov and _CURRENT.get() is not None:
-            _check_call(func, args, kwargs, prov)
+        if not prov:
+            with torch._C.DisableTorchFunctionSubclass():
+                return func(*args, **kwargs)
+        name = getattr(func, "__name__", "") or ""
+        target = None
+        if (
+            name in _SPECIAL
+            or (name[-1:] == "_" and name[-2:] != "__")
+            or "out" in kwargs
+            or "inplace" in kwargs
+        ):
+            target = _check_call(func, name, args, kwargs, prov)
         with torch._C.DisableTorchFunctionSubclass():
             out = func(*args, **kwargs)
-        if prov:
-            target = _write_target(func, args, kwargs)
-            if target is not None:
-                _record_write(target, prov)
-        return _wrap(out, prov) if prov else out
+        if target is not None:
+            _record_write(target, prov)
+        return _wrap(out, prov)
+
+
+def _own(t: _Tracked) -> frozenset[str]:
+    prov = t.__dict__.get("_scg_prov", _EMPTY)
+    if _WRITES:
+        extra = _WRITES.get(_storage_key(t))
+        if extra is not None:
+            prov = prov | extra
+    return prov
 
 
 def _storage_key(t: Tensor) -> int:
@@ -107,12 +131,7 @@ def _storage_key(t: Tensor) -> int:
 
 def _collect(obj: Any) -> frozenset[str]:
     if isinstance(obj, _Tracked):
-        prov = getattr(obj, "_scg_prov", _EMPTY)
-        if _WRITES:
-            extra = _WRITES.get(_storage_key(obj))
-            if extra is not None:
-                prov = prov | extra
-        return prov
+        return _own(obj)
     if isinstance(obj, list | tuple):
         out: frozenset[str] = _EMPTY
         for o in obj:
@@ -126,8 +145,12 @@ def _collect(obj: Any) -> frozenset[str]:
 
 def _wrap(obj: Any, prov: frozenset[str]) -> Any:
     if isinstance(obj, Tensor):
-        t = obj if isinstance(obj, _Tracked) else obj.as_subclass(_Tracked)
-        t._scg_prov = getattr(t, "_scg_prov", _EMPTY) | prov
+        if isinstance(obj, _Tracked):
+            old = obj.__dict__.get("_scg_prov")
+            obj._scg_prov = prov if old is None or old is prov else old | prov
+            return obj
+        t = obj.as_subclass(_Tracked)
+        t._scg_prov = prov
         return t
     if isinstance(obj, tuple):
         items = [_wrap(o, prov) for o in obj]
@@ -197,16 +220,19 @@ def _in_functorch() -> bool:
     return False
 
 
-def _check_call(func: Any, args: tuple, kwargs: dict, prov: frozenset[str]) -> None:
-    """Refuse, in an "auto" trace, a call that would drop the provenance ``prov``."""
+def _check_call(func: Any, name: str, args: tuple, kwargs: dict, prov: frozenset[str]) -> Any:
+    """Refuse, in an "auto" trace, a call that would drop the provenance ``prov``.
+
+    Returns the tensor(s) the call writes into, if any (their provenance is updated after it).
+    """
+    target = _write_target(func, args, kwargs)
     tracer = _CURRENT.get()
     if tracer is None or tracer.dependencies != "auto":
-        return
-    name = _fname(func)
+        return target
     nodes = sorted(prov)
     if name in _ESCAPES:
         if _called_from_torch():
-            return
+            return target
         raise TraceError(
             f"Tensor.{name}() on a value computed from samples {nodes} leaves torch and loses"
             " its provenance (a cost built from the result would miss those score terms); keep"
@@ -219,9 +245,8 @@ def _check_call(func: Any, args: tuple, kwargs: dict, prov: frozenset[str]) -> N
             f" provenance of samples {nodes}; apply the function without vmap (torch ops"
             " broadcast over the sample dimension) or use scg.trace('time')"
         )
-    target = _write_target(func, args, kwargs)
     if target is None:
-        return
+        return None
     plain = [
         t
         for t in (target if isinstance(target, list | tuple) else (target,))
@@ -235,6 +260,7 @@ def _check_call(func: Any, args: tuple, kwargs: dict, prov: frozenset[str]) -> N
             " (torch.where(mask, x, r), r + x, torch.cat) or write into a tensor derived from"
             " a sample"
         )
+    return target
 
 
 def provenance(value: Any) -> frozenset[str]:
@@ -368,6 +394,7 @@ class Tracer:
                     f"cost {name!r} got {type(value).__name__}; a cost must be a real scalar per"
                     " sample"
                 ) from None
+        value = _plain(value)
         if not torch.is_floating_point(value) or value.dim() > 1:
             raise NonScalarCostError(
                 f"cost {name!r} has shape {list(value.shape)} and dtype {value.dtype}; a cost must"
@@ -376,7 +403,7 @@ class Tracer:
         if self.dependencies == "time":
             prov = frozenset(self._records)  # every earlier node (Eq. 44-45 reward-to-go)
         self.ancestors[name] = prov
-        self._costs[name] = _plain(value)
+        self._costs[name] = value
         self._sample = None
 
     # -------------------------------------------------------------- results
@@ -413,7 +440,8 @@ class Tracer:
                         f" shape [{n}] it needs a leading sample dimension of size {n} (or be a"
                         " single shared draw)"
                     )
-                lp = lp.reshape(n, -1).sum(1) if n > 1 else lp.sum().reshape(1)
+                if lp.dim() > 1 or n == 1:
+                    lp = lp.reshape(n, -1).sum(1) if n > 1 else lp.sum().reshape(1)
             infl = tuple(c for c in self._costs if name in self.ancestors[c])
             records[name] = StochasticRecord(
                 name,
@@ -439,36 +467,64 @@ class Tracer:
         return self.to_sample().surrogate(form, **kwargs)
 
 
-@contextmanager
-def trace(dependencies: str = "auto", *, replay: Sample | None = None) -> Iterator[Tracer]:
+# torch.tensor(t) copies t's data without calling back into Python: the only signal is torch's own
+# warning, which an "auto" trace turns into an error (a filter entry added and removed around it;
+# cheaper than warnings.catch_warnings, which copies every filter on each trace).
+_COPY_FILTER = ("error", re.compile(_COPY_WARNING, re.I), UserWarning, None, 0)
+_filters_mutated = getattr(warnings, "_filters_mutated", None)
+
+
+class _TraceContext:
+    """The context manager returned by :func:`trace`."""
+
+    def __init__(self, dependencies: str, replay: Sample | None) -> None:
+        self.tracer = Tracer(dependencies, replay=replay)
+
+    def __enter__(self) -> Tracer:
+        global _WRITES
+        self._token = _CURRENT.set(self.tracer)
+        self._saved, _WRITES = _WRITES, {}
+        self._filtered = self.tracer.dependencies == "auto"
+        if self._filtered:
+            if _filters_mutated is None:  # no private hook: the public (slower) way
+                self._catch = warnings.catch_warnings()
+                self._catch.__enter__()
+                warnings.filterwarnings("error", message=_COPY_WARNING, category=UserWarning)
+            else:
+                warnings.filters.insert(0, _COPY_FILTER)  # type: ignore[attr-defined]
+                _filters_mutated()
+        return self.tracer
+
+    def __exit__(self, tp: Any, exc: Any, tb: Any) -> bool:
+        global _WRITES
+        _WRITES = self._saved
+        _CURRENT.reset(self._token)
+        if self._filtered:
+            if _filters_mutated is None:
+                self._catch.__exit__(None, None, None)
+            else:
+                # (already gone if a catch_warnings inside the trace restored the filters)
+                with contextlib.suppress(ValueError):
+                    warnings.filters.remove(_COPY_FILTER)  # type: ignore[attr-defined]
+                _filters_mutated()
+        if isinstance(exc, UserWarning) and _COPY_WARNING in str(exc):
+            raise TraceError(
+                "torch.tensor(t) inside scg.trace() copies t without its provenance; use"
+                " t.clone().detach() or torch.as_tensor(t), which keep it"
+            ) from None
+        return False
+
+
+def trace(dependencies: str = "auto", *, replay: Sample | None = None) -> _TraceContext:
     """Record the ``scg.sample`` / ``scg.cost`` statements of the enclosed code in a Tracer.
+
+    Use as ``with scg.trace() as t:``.
 
     Args:
         dependencies: ``"auto"`` (provenance tracking; leaving torch raises) or ``"time"``.
         replay: re-run with the values of this sample (see the module docstring).
     """
-    global _WRITES
-    tracer = Tracer(dependencies, replay=replay)
-    token = _CURRENT.set(tracer)
-    saved_writes, _WRITES = _WRITES, {}
-    try:
-        with warnings.catch_warnings():
-            if dependencies == "auto":
-                # torch.tensor(t) copies t's data without calling back into Python: the only
-                # signal is torch's own warning, which we turn into an error here.
-                warnings.filterwarnings("error", message=_COPY_WARNING, category=UserWarning)
-            try:
-                yield tracer
-            except UserWarning as e:
-                if _COPY_WARNING not in str(e):
-                    raise
-                raise TraceError(
-                    "torch.tensor(t) inside scg.trace() copies t without its provenance; use"
-                    " t.clone().detach() or torch.as_tensor(t), which keep it"
-                ) from None
-    finally:
-        _WRITES = saved_writes
-        _CURRENT.reset(token)
+    return _TraceContext(dependencies, replay)
 
 
 def _current(what: str) -> Tracer:
