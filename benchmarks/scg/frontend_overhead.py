@@ -10,8 +10,10 @@ step, each ``zero_grad → sample → surrogate → backward``:
 
 The three are timed in interleaved rounds in one process (1 torch thread); we report the median
 per variant and the median over rounds of the per-round ratio to the hand-written step (paired:
-both saw the same machine load). The three gradients are checked to agree on
-the same draws first. Run: ``PYTHONPATH=src python benchmarks/scg/frontend_overhead.py``.
+both saw the same machine load). Times are CPU time of this process (``time.process_time``), so
+that other processes on a shared machine do not count (1 thread: every op runs in this one).
+The three gradients are checked to agree on the same draws first.
+Run: ``PYTHONPATH=src python benchmarks/scg/frontend_overhead.py``.
 """
 
 from __future__ import annotations
@@ -83,9 +85,9 @@ def main() -> None:
         for name, step in variants.items():
             ts = []
             for _ in range(args.steps):
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 step()
-                ts.append(time.perf_counter() - t0)
+                ts.append(time.process_time() - t0)
             medians[name] = statistics.median(ts)
             if r:  # round 0 warms up
                 times[name].extend(ts)
@@ -94,7 +96,7 @@ def main() -> None:
                 ratios[name].append(medians[name] / medians["hand-written"])
     for name, ts in times.items():
         print(
-            f"{name:13s} {1e3 * statistics.median(ts):.3f} ms per step (median of {len(ts)}),"
+            f"{name:13s} {1e3 * statistics.median(ts):.3f} ms CPU per step (median of {len(ts)}),"
             f" ratio to hand-written: median over {args.rounds} rounds"
             f" {statistics.median(ratios[name]):.3f}"
             f" (quartiles {statistics.quantiles(ratios[name], n=4)[0]:.3f}-"

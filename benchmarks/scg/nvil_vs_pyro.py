@@ -216,10 +216,15 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip", default="", help="comma list of parts to skip: timing,variance,time")
     ap.add_argument("--replot", action="store_true", help="only redraw the PNG from the JSON")
+    ap.add_argument(
+        "--out",
+        default=os.path.join(HERE, "nvil_vs_pyro.json"),
+        help="results JSON (the plot is written next to it, same name, .png)",
+    )
     args = ap.parse_args()
     if args.replot:
-        with open(os.path.join(HERE, "nvil_vs_pyro.json")) as f:
-            plot(json.load(f))
+        with open(args.out) as f:
+            plot(json.load(f), args.out)
         return
     torch.set_num_threads(args.threads)
     skip = set(args.skip.split(","))
@@ -244,12 +249,13 @@ def main() -> None:
         res["equal_time_no_baseline"] = equal_time(
             train_x, test_x, False, args.seconds_no_baseline, 10.0
         )
-        plot(res)
-    with open(os.path.join(HERE, "nvil_vs_pyro.json"), "w") as f:
+        plot(res, args.out)
+    res["load_average_at_end"] = os.getloadavg()
+    with open(args.out, "w") as f:
         json.dump(res, f, indent=1)
 
 
-def plot(res: dict[str, object]) -> None:
+def plot(res: dict[str, object], out: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -272,7 +278,7 @@ def plot(res: dict[str, object]) -> None:
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(os.path.join(HERE, "nvil_vs_pyro.png"))
+    fig.savefig(os.path.splitext(out)[0] + ".png")
     plt.close(fig)
 
 
