@@ -102,8 +102,11 @@ def test_leaving_torch_raises_in_auto_mode(escape) -> None:  # type: ignore[no-u
 
 def test_torch_tensor_copy_raises() -> None:
     _, dist = _normal()
-    with pytest.raises(scg.TraceError, match=r"torch\.tensor\(t\) inside scg\.trace"), scg.trace():
+    msg = r"torch\.tensor\(t\) or r\.new_tensor\(t\) inside scg\.trace"
+    with pytest.raises(scg.TraceError, match=msg), scg.trace():
         torch.tensor(scg.sample("x", dist))
+    with pytest.raises(scg.TraceError, match=msg), scg.trace():
+        torch.ones(8, dtype=D).new_tensor(scg.sample("x", dist))
     # a list of 0-d values goes through __float__
     with pytest.raises(scg.TraceError, match="leaves torch"), scg.trace():
         x = scg.sample("x", dist)

@@ -24,6 +24,10 @@ value computed from a sample would leave torch's tracking:
   ``.tolist()``, ``.numpy()``, ``np.asarray``) and ``torch.tensor(t)`` copies of tensors;
 * ``torch.func.vmap`` over traced values.
 
+Not detected (no callback into Python exists): ``torch.func.grad`` / ``jacrev`` / ``jvp`` on traced
+values, the legacy constructor ``torch.Tensor(x)``, and sizes that depend on sampled values used
+as numbers (``len(x.nonzero())``).
+
 Calls made by torch's own Python code (e.g. a distribution validating its arguments) are allowed.
 Programs that must leave torch (a numpy simulator) use ``dependencies="time"``: a cost then counts
 as influenced by every node sampled before it — a superset of the true ancestors, still unbiased
@@ -509,8 +513,8 @@ class _TraceContext:
                 _filters_mutated()
         if isinstance(exc, UserWarning) and _COPY_WARNING in str(exc):
             raise TraceError(
-                "torch.tensor(t) inside scg.trace() copies t without its provenance; use"
-                " t.clone().detach() or torch.as_tensor(t), which keep it"
+                "torch.tensor(t) or r.new_tensor(t) inside scg.trace() copies t without its"
+                " provenance; use t.clone().detach() or torch.as_tensor(t), which keep it"
             ) from None
         return False
 
