@@ -97,3 +97,29 @@ def test_continuous_piecewise_functions_and_validation_are_accepted() -> None:
     s = g.sample(n=32, seed=0)
     s.surrogate().backward()
     assert lin.bias.grad is not None and t.grad is not None
+
+
+def test_traced_step_of_a_parameter_is_refused() -> None:
+    # The traced version of f = 1[x > t]: t's gradient would silently be 0.
+    t = _theta()
+    with scg.trace() as tr:
+        x = scg.sample("x", Normal(torch.zeros(16, dtype=D), 1.0))
+        scg.cost("f", (x > t).to(D))
+    with pytest.raises(scg.Condition1Error, match=r"in the trace: torch op 'gt'"):
+        tr.surrogate()
+    lin = torch.nn.Linear(1, 1).double()
+    with scg.trace() as tr:
+        u = scg.sample("u", Normal(torch.zeros(16, 1, dtype=D), 1.0))
+        y = scg.sample("y", Bernoulli(logits=(lin(u) > 0).to(D)[:, 0]))
+        scg.cost("f", y)
+    with pytest.raises(scg.Condition1Error, match=r"a tensor of shape \[1\]"):
+        tr.surrogate()
+
+
+def test_traced_continuous_masks_are_accepted() -> None:
+    t = _theta()
+    with scg.trace() as tr:
+        z = scg.sample("z", Normal(t.expand(16), 1.0), reparam=True)
+        scg.cost("f", torch.where(z > 0, z, 0.1 * z) * (z > -1))
+    tr.surrogate().backward()
+    assert t.grad is not None and float(t.grad.abs()) > 0

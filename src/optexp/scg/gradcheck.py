@@ -31,7 +31,7 @@ from torch.overrides import TorchFunctionMode
 
 from .errors import Condition1Error
 
-__all__ = ["DropRecorder", "check_drops", "check_output", "check_parents"]
+__all__ = ["DropRecorder", "check_drops", "check_output", "check_parents", "grad_leaves"]
 
 _ESCAPES = frozenset({"item", "tolist", "numpy", "__float__", "__int__", "__bool__", "__index__"})
 
@@ -128,7 +128,7 @@ def check_parents(
         )
 
 
-def _leaves(roots: list[Tensor]) -> dict[int, Tensor]:
+def grad_leaves(roots: list[Tensor]) -> dict[int, Tensor]:
     """Leaf tensors requiring grad in the autograd history of ``roots`` (or roots themselves)."""
     found: dict[int, Tensor] = {}
     seen: set[int] = set()
@@ -164,9 +164,9 @@ def check_drops(
     """
     if not drops:
         return
-    reached = _leaves(_tensors(out)) if _needs_grad(out) else {}
+    reached = grad_leaves(_tensors(out)) if _needs_grad(out) else {}
     for op, ins in drops:
-        lost = [t for k, t in _leaves(ins).items() if k not in reached]
+        lost = [t for k, t in grad_leaves(ins).items() if k not in reached]
         if lost:
             what = [names.get(id(t), f"a captured tensor of shape {list(t.shape)}") for t in lost]
             raise Condition1Error(

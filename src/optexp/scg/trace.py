@@ -58,7 +58,8 @@ from torch import Tensor
 from torch.distributions import Distribution
 
 from .baselines import Baseline
-from .errors import NodeSpecError, NonScalarCostError, ReparamError, TraceError
+from .errors import Condition1Error, NodeSpecError, NonScalarCostError, ReparamError, TraceError
+from .gradcheck import grad_leaves
 from .sample import Sample, StochasticRecord
 
 __all__ = ["Tracer", "cost", "provenance", "sample", "trace"]
@@ -68,6 +69,9 @@ _EMPTY: frozenset[str] = frozenset()
 # Provenance written in place into the storage of tracked tensors (storage pointer → names), so
 # that views taken before the write see it too. Owned by the innermost active "auto" tracer.
 _WRITES: dict[int, frozenset[str]] = {}
+# Ops on traced values that took a tensor carrying a gradient and returned none (Condition 1),
+# recorded by the innermost active "auto" tracer; checked when its sample is built.
+_DROPS: list[tuple[str, list[Tensor]]] | None = None
 
 # Torch functions whose result leaves torch (Python numbers, lists, numpy arrays).
 _ESCAPES = frozenset(
@@ -116,6 +120,10 @@ class _Tracked(Tensor):
             out = func(*args, **kwargs)
         if target is not None:
             _record_write(target, prov)
+        if _DROPS is not None and isinstance(out, Tensor) and not out.requires_grad:
+            ins = [a for a in args if isinstance(a, Tensor) and a.requires_grad]
+            if ins and torch.is_grad_enabled() and not _called_from_torch(2):
+                _DROPS.append((name, ins))  # e.g. (x > t): t's gradient stops here
         return _wrap(out, prov)
 
 
@@ -202,9 +210,13 @@ def _record_write(target: Any, prov: frozenset[str]) -> None:
                 _WRITES[key] = _WRITES.get(key, _EMPTY) | prov
 
 
-def _called_from_torch() -> bool:
-    """Whether the torch function being dispatched was called by torch's own Python code."""
-    f = sys._getframe(3)  # 0 this, 1 _check_call, 2 __torch_function__, 3 the caller
+def _called_from_torch(depth: int = 3) -> bool:
+    """Whether the torch function being dispatched was called by torch's own Python code.
+
+    ``depth``: frames between this function and the caller of the torch function (3 from
+    ``_check_call``: this, _check_call, __torch_function__; 2 from __torch_function__).
+    """
+    f: Any = sys._getframe(depth)
     while f is not None and f.f_globals.get("__name__") in _WRAPPER_MODULES:
         f = f.f_back
     if f is None:
@@ -309,6 +321,7 @@ class Tracer:
         self._costs: dict[str, Tensor] = {}
         self.ancestors: dict[str, frozenset[str]] = {}
         self._sample: Sample | None = None
+        self._drops: list[tuple[str, list[Tensor]]] = []
 
     # -------------------------------------------------------------- statements
     def _check_name(self, name: str) -> None:
@@ -458,8 +471,34 @@ class Tracer:
                 baseline_state=rec.baseline_state,
                 shared=shared,
             )
+        self._check_drops(records, costs)
         self._sample = Sample(n=n, stochastic=records, cost_values=costs)
         return self._sample
+
+    def _check_drops(self, records: dict[str, StochasticRecord], costs: dict[str, Tensor]) -> None:
+        """Condition 1 for traces: a parameter whose gradient an op dropped must reach an output.
+
+        The outputs are the costs, the log-probabilities of score-function sites and the values
+        of pathwise sites. A parameter that reaches one of them through a differentiable path
+        passes, as in the explicit graph (see ``gradcheck``).
+        """
+        if not self._drops:
+            return
+        outs = [*costs.values()]
+        for rec in records.values():
+            outs.append(rec.value if rec.reparam else rec.log_prob)  # type: ignore[arg-type]
+        reached = grad_leaves([o for o in outs if o.requires_grad])
+        for op, ins in self._drops:
+            lost = [t for k, t in grad_leaves(ins).items() if k not in reached]
+            if lost:
+                what = [f"a tensor of shape {list(t.shape)}" for t in lost]
+                raise Condition1Error(
+                    f"Condition 1 fails in the trace: torch op {op!r} on a sampled value drops"
+                    f" the gradient of {what}, which reach no cost or log-probability otherwise"
+                    " (a step such as (x > t) on an unblocked path); make the step a sample or"
+                    " differentiable"
+                )
+        self._drops.clear()
 
     @property
     def costs(self) -> Tensor:
@@ -485,9 +524,11 @@ class _TraceContext:
         self.tracer = Tracer(dependencies, replay=replay)
 
     def __enter__(self) -> Tracer:
-        global _WRITES
+        global _WRITES, _DROPS
         self._token = _CURRENT.set(self.tracer)
         self._saved, _WRITES = _WRITES, {}
+        self._saved_drops = _DROPS
+        _DROPS = self.tracer._drops if self.tracer.dependencies == "auto" else None
         self._filtered = self.tracer.dependencies == "auto"
         if self._filtered:
             if _filters_mutated is None:  # no private hook: the public (slower) way
@@ -500,8 +541,9 @@ class _TraceContext:
         return self.tracer
 
     def __exit__(self, tp: Any, exc: Any, tb: Any) -> bool:
-        global _WRITES
+        global _WRITES, _DROPS
         _WRITES = self._saved
+        _DROPS = self._saved_drops
         _CURRENT.reset(self._token)
         if self._filtered:
             if _filters_mutated is None:
