@@ -108,3 +108,33 @@ def test_reward_to_go_and_errors() -> None:
         scg.loaded_dice(c, c, lam=1.5)
     with pytest.raises(scg.NodeSpecError, match=r"one shape \[T, n\]"):
         scg.loaded_dice(c, c[:2])
+
+
+def test_trajectory_of_a_traced_program_feeds_loaded_dice() -> None:
+    # The two-step MDP written with scg.trace(): trajectory() gives the tensors _trajectories
+    # builds by hand, so the Loaded-DiCE HVP of the traced program matches the direct one.
+    th = THETA.clone().requires_grad_(True)
+    base = scg.RunningAverage()
+    base.value = 0.6
+    torch.manual_seed(0)
+    with scg.trace() as t:
+        logits = th
+        a0 = scg.sample("a0", torch.distributions.Categorical(logits=logits[0].expand(32, 2)))
+        scg.cost("c0", R0[a0])
+        a1 = scg.sample("a1", torch.distributions.Categorical(logits=logits[1 + a0]), baseline=base)
+        scg.cost("c1", R1[a0, a1])
+    smp = t.to_sample()
+    lp, cs, b = scg.trajectory(smp, ["a0", "a1"], ["c0", "c1"])
+    assert b is not None
+    torch.testing.assert_close(b[1], torch.full((32,), 0.6, dtype=D))
+    torch.testing.assert_close(b[0], torch.zeros(32, dtype=D))
+    logp = torch.log_softmax(th, -1)
+    lp_ref = torch.stack(
+        [logp[0, a0.as_subclass(torch.Tensor)], logp[1 + a0, a1].as_subclass(torch.Tensor)]
+    )
+    torch.testing.assert_close(lp, lp_ref)
+    torch.testing.assert_close(cs, torch.stack([R0[a0], R1[a0, a1]]).as_subclass(torch.Tensor))
+    with pytest.raises(scg.NodeSpecError, match="one cost per action"):
+        scg.trajectory(smp, ["a0"], ["c0", "c1"])
+    with pytest.raises(scg.NodeSpecError, match="'c0' is not a score-function site"):
+        scg.trajectory(smp, ["c0", "a1"], ["c0", "c1"])

@@ -33,7 +33,7 @@ from .errors import (
 )
 from .exact import enumerate_graph, expectation
 from .graph import Graph, Node, NodeKind, NodeRef
-from .loaded_dice import loaded_dice, reward_to_go
+from .loaded_dice import loaded_dice, reward_to_go, trajectory
 from .sample import Sample, StochasticRecord
 from .surrogate import importance_surrogate, magic_box, mm_bound, surrogate
 from .trace import Tracer, cost, provenance, sample, trace
@@ -79,4 +79,5 @@ __all__ = [
     "sample",
     "surrogate",
     "trace",
+    "trajectory",
 ]

@@ -25,9 +25,10 @@ import torch
 from torch import Tensor
 
 from .errors import NodeSpecError
-from .surrogate import magic_box
+from .sample import Sample
+from .surrogate import baseline_values, magic_box
 
-__all__ = ["loaded_dice", "reward_to_go"]
+__all__ = ["loaded_dice", "reward_to_go", "trajectory"]
 
 
 def reward_to_go(costs: Tensor, gamma: float = 1.0) -> Tensor:
@@ -92,3 +93,46 @@ def loaded_dice(
     if weights is None:
         return per.sum() / n
     return (weights.detach() * per).sum()
+
+
+def trajectory(
+    sample: Sample, actions: list[str], costs: list[str]
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Time-major tensors of a sampled trajectory program, for :func:`loaded_dice`.
+
+    Args:
+        sample: a traced or explicit-graph sample.
+        actions: the score-function sites ``a_0 … a_{T−1}``, in time order.
+        costs: the cost sites ``c_0 … c_{T−1}`` (``c_t`` received after ``a_t``).
+
+    Returns:
+        ``(log_probs [T, n], costs [T, n] detached, baselines [T, n] or None)``; the baselines
+        are the sites' Theorem-2 baselines (computed once per sample, as for ``surrogate()``),
+        ``None`` if no action site has one.
+    """
+    if len(actions) != len(costs) or not actions:
+        raise NodeSpecError(
+            f"trajectory needs one cost per action; got {len(actions)} actions and"
+            f" {len(costs)} costs"
+        )
+    for a in actions:
+        rec = sample.stochastic.get(a)
+        if rec is None or not rec.is_score:
+            raise NodeSpecError(
+                f"trajectory: {a!r} is not a score-function site of the sample; sites:"
+                f" {sorted(k for k, r in sample.stochastic.items() if r.is_score)}"
+            )
+    for c in costs:
+        if c not in sample.cost_values:
+            raise NodeSpecError(
+                f"trajectory: {c!r} is not a cost of the sample; costs:"
+                f" {sorted(sample.cost_values)}"
+            )
+    n = sample.n
+    lp = torch.stack([sample.stochastic[a].log_prob.expand(n) for a in actions])  # type: ignore[union-attr]
+    cs = torch.stack([sample.cost_values[c].detach() for c in costs])
+    b, _ = baseline_values(sample, fit=False)
+    if not any(a in b for a in actions):
+        return lp, cs, None
+    base = torch.stack([b[a] if a in b else torch.zeros_like(cs[0]) for a in actions])
+    return lp, cs, base
