@@ -128,182 +128,227 @@ def _forward(
     weights: Tensor | None,
     enumerate_: bool,
 ) -> Sample:
-    vals: dict[str, Any] = {}
-    batched: dict[str, bool] = {}
-    log_probs: dict[str, Tensor | None] = {}
-    states: dict[str, Tensor] = {}
-    grad_on = torch.is_grad_enabled()
-    # Checks 2 and 3 of gradcheck run on the first sample of each version of the graph.
-    thorough = grad_on and not graph._cache.get("grad_checked", False)
-    stop_fns: list[Any] = []  # grad_fns of earlier node values: reachability stops there
-    input_names = (
-        {id(nd.value): k for k, nd in nodes.items() if nd.kind is NodeKind.INPUT}
-        if thorough
-        else {}
-    )
+    fw = _Forward(graph, nodes, n, fixed, rng_states, enumerate_)
+    for name in order:
+        node = nodes[name]
+        if node.kind is NodeKind.INPUT:
+            fw.input(node)
+        elif node.kind in (NodeKind.DETERMINISTIC, NodeKind.COST):
+            fw.deterministic(node)
+        elif not node.likelihood:
+            fw.likelihood_free(node)
+        else:
+            fw.stochastic(node)
+    if fw.grad_on:
+        graph._cache["grad_checked"] = True
+    return fw.sample(order, weights)
 
-    def call(node: Node, args: list[Any]) -> tuple[Any, list[tuple[str, list[Tensor]]]]:
-        if not thorough:
+
+class _Forward:
+    """State of one forward pass: node values, which are batched, log-probabilities, RNG states.
+
+    One method per node kind. ``n`` grows during an enumeration (each discrete node multiplies
+    the configurations by its support size; earlier values are tiled to match).
+    """
+
+    def __init__(
+        self,
+        graph: Graph,
+        nodes: dict[str, Node],
+        n: int,
+        fixed: dict[str, Tensor],
+        rng_states: dict[str, Tensor],
+        enumerate_: bool,
+    ) -> None:
+        self.graph, self.nodes, self.n = graph, nodes, n
+        self.fixed, self.rng_states, self.enumerate_ = fixed, rng_states, enumerate_
+        self.vals: dict[str, Any] = {}
+        self.batched: dict[str, bool] = {}
+        self.log_probs: dict[str, Tensor | None] = {}
+        self.states: dict[str, Tensor] = {}
+        self.grad_on = torch.is_grad_enabled()
+        # Checks 2 and 3 of gradcheck run on the first sample of each version of the graph.
+        self.thorough = self.grad_on and not graph._cache.get("grad_checked", False)
+        self.stop_fns: list[Any] = []  # grad_fns of earlier node values: reachability stops there
+        self.input_names: dict[int, str] = {}
+        if self.thorough:
+            self.input_names = {
+                id(nd.value): k for k, nd in nodes.items() if nd.kind is NodeKind.INPUT
+            }
+
+    # ------------------------------------------------------------------ helpers
+    def _args(self, node: Node) -> tuple[list[Any], bool]:
+        return [self.vals[p] for p in node.parents], any(self.batched[p] for p in node.parents)
+
+    def call(self, node: Node, args: list[Any]) -> tuple[Any, list[tuple[str, list[Tensor]]]]:
+        """``node.fn(*args)``, recording gradient-dropping ops on a thorough pass."""
+        if not self.thorough:
             return node.fn(*args), []  # type: ignore[misc]
         rec = DropRecorder()
         with rec:
             out = node.fn(*args)  # type: ignore[misc]
         return out, rec.drops
 
-    def thorough_checks(node: Node, args: list[Any], out: Any, drops: list[Any]) -> None:
-        if not thorough or not isinstance(out, Tensor):
+    def _thorough_checks(self, node: Node, args: list[Any], out: Any, drops: list[Any]) -> None:
+        if not self.thorough or not isinstance(out, Tensor):
             return
-        check_parents(node.name, node.parents, args, out, {id(f) for f in stop_fns})
-        check_drops(node.name, drops, out, input_names)
+        check_parents(node.name, node.parents, args, out, {id(f) for f in self.stop_fns})
+        check_drops(node.name, drops, out, self.input_names)
         if out.grad_fn is not None:
-            stop_fns.append(out.grad_fn)
+            self.stop_fns.append(out.grad_fn)
 
-    for name in order:
-        node = nodes[name]
-        args = [vals[p] for p in node.parents]
-        is_b = any(batched[p] for p in node.parents)
-        if node.kind is NodeKind.INPUT:
-            vals[name] = node.value
-            batched[name] = node.batched
-            if node.batched and node.value.shape[0] != n:
-                raise NodeSpecError(
-                    f"input {name!r}: batched value has leading size {node.value.shape[0]}; the"
-                    f" sample has n={n}"
-                )
-            continue
-        if node.kind in (NodeKind.DETERMINISTIC, NodeKind.COST):
-            of = node.extra.get("log_prob_of")
-            out, drops = (log_probs[of], []) if of is not None else call(node, args)
-            if grad_on and of is None:
-                if not node.differentiable:
-                    grad_parents = [
-                        p for p, a in zip(node.parents, args, strict=True) if _needs_grad(a)
-                    ]
-                    if grad_parents:
-                        raise Condition1Error(
-                            f"Condition 1 fails: non-differentiable node {name!r} receives"
-                            f" gradients from {grad_parents}; block the path with a stochastic"
-                            " node"
-                        )
-                else:
-                    check_output(name, node.parents, args, out)  # Condition 1, check 1
-                    thorough_checks(node, args, out, drops)
-            if node.kind is NodeKind.COST:
-                out = _check_cost(name, out, is_b, n)
-                is_b = True
-            elif is_b and (not isinstance(out, Tensor) or out.dim() == 0 or out.shape[0] != n):
-                shape = list(out.shape) if isinstance(out, Tensor) else type(out).__name__
-                raise NodeSpecError(
-                    f"node {name!r} has batched parents but returned {shape}; keep the leading"
-                    f" sample dimension of size {n} (do not reduce over samples)"
-                )
-            vals[name], batched[name] = out, is_b
-            continue
-        # ---- stochastic node
-        if not node.likelihood:
-            if grad_on:
-                grad_parents = [
-                    p for p, a in zip(node.parents, args, strict=True) if _needs_grad(a)
-                ]
+    def _grad_parents(self, node: Node, args: list[Any]) -> list[str]:
+        return [p for p, a in zip(node.parents, args, strict=True) if _needs_grad(a)]
+
+    # ------------------------------------------------------------------ node kinds
+    def input(self, node: Node) -> None:
+        if node.batched and node.value.shape[0] != self.n:
+            raise NodeSpecError(
+                f"input {node.name!r}: batched value has leading size {node.value.shape[0]};"
+                f" the sample has n={self.n}"
+            )
+        self.vals[node.name], self.batched[node.name] = node.value, node.batched
+
+    def deterministic(self, node: Node) -> None:
+        """A deterministic or cost node; Condition 1 checks where parents carry gradients."""
+        name, n = node.name, self.n
+        args, is_b = self._args(node)
+        of = node.extra.get("log_prob_of")
+        out, drops = (self.log_probs[of], []) if of is not None else self.call(node, args)
+        if self.grad_on and of is None:
+            if not node.differentiable:
+                grad_parents = self._grad_parents(node, args)
                 if grad_parents:
                     raise Condition1Error(
-                        f"Condition 1 fails: node {name!r} has no likelihood but its parents"
-                        f" {grad_parents} carry gradients; block the path with a stochastic node"
+                        f"Condition 1 fails: non-differentiable node {name!r} receives"
+                        f" gradients from {grad_parents}; block the path with a stochastic node"
                     )
-            if enumerate_:
-                raise NodeSpecError(f"node {name!r}: likelihood=False nodes cannot be enumerated")
-            if name in fixed:
-                out = fixed[name]
-            elif is_b:
-                out = node.fn(*args)  # type: ignore[misc]
             else:
-                out = torch.stack([torch.as_tensor(node.fn(*args)) for _ in range(n)])  # type: ignore[misc]
-            out = torch.as_tensor(out).detach()
-            if out.dim() == 0 or out.shape[0] != n:
-                raise NodeSpecError(
-                    f"node {name!r}: sampler returned shape {list(out.shape)};"
-                    f" expected [n={n}, ...]"
-                )
-            vals[name], batched[name], log_probs[name] = out, True, None
-            continue
-        dist, drops = _make_dist(node, args, call)
-        shape = torch.Size() if is_b else torch.Size([n])
-        if enumerate_:
-            if node.reparam:
-                raise NodeSpecError(f"node {name!r}: pathwise nodes cannot be enumerated")
-            bshape = dist.batch_shape[1:] if is_b else dist.batch_shape
-            grid = _support_grid(dist, name, bshape)  # [m, *bshape]
-            m = grid.shape[0]
-            k_old = n
-            n = n * m
-            for k in vals:
-                if batched[k]:
-                    vals[k] = _tile(vals[k], m)
-            for k, lp in log_probs.items():
-                log_probs[k] = _tile(lp, m)
-            value = grid.repeat(k_old, *([1] * (grid.dim() - 1)))
-            args = [vals[p] for p in node.parents]
-            dist, drops = _make_dist(node, args, call)
+                check_output(name, node.parents, args, out)  # Condition 1, check 1
+                self._thorough_checks(node, args, out, drops)
+        if node.kind is NodeKind.COST:
+            out = _check_cost(name, out, is_b, n)
             is_b = True
+        elif is_b and (not isinstance(out, Tensor) or out.dim() == 0 or out.shape[0] != n):
+            shape = list(out.shape) if isinstance(out, Tensor) else type(out).__name__
+            raise NodeSpecError(
+                f"node {name!r} has batched parents but returned {shape}; keep the leading"
+                f" sample dimension of size {n} (do not reduce over samples)"
+            )
+        self.vals[name], self.batched[name] = out, is_b
+
+    def likelihood_free(self, node: Node) -> None:
+        """A sampler without a density (simulator dynamics), allowed behind a stochastic node."""
+        name, n = node.name, self.n
+        args, is_b = self._args(node)
+        if self.grad_on:
+            grad_parents = self._grad_parents(node, args)
+            if grad_parents:
+                raise Condition1Error(
+                    f"Condition 1 fails: node {name!r} has no likelihood but its parents"
+                    f" {grad_parents} carry gradients; block the path with a stochastic node"
+                )
+        if self.enumerate_:
+            raise NodeSpecError(f"node {name!r}: likelihood=False nodes cannot be enumerated")
+        if name in self.fixed:
+            out = self.fixed[name]
+        elif is_b:
+            out = node.fn(*args)  # type: ignore[misc]
+        else:
+            out = torch.stack([torch.as_tensor(node.fn(*args)) for _ in range(n)])  # type: ignore[misc]
+        out = torch.as_tensor(out).detach()
+        if out.dim() == 0 or out.shape[0] != n:
+            raise NodeSpecError(
+                f"node {name!r}: sampler returned shape {list(out.shape)}; expected [n={n}, ...]"
+            )
+        self.vals[name], self.batched[name], self.log_probs[name] = out, True, None
+
+    def _enumerate(self, node: Node, dist: Distribution, is_b: bool) -> Tensor:
+        """Every configuration of ``node`` for every earlier one: tiles the earlier values."""
+        if node.reparam:
+            raise NodeSpecError(f"node {node.name!r}: pathwise nodes cannot be enumerated")
+        bshape = dist.batch_shape[1:] if is_b else dist.batch_shape
+        grid = _support_grid(dist, node.name, bshape)  # [m, *bshape]
+        m, k_old = grid.shape[0], self.n
+        self.n = k_old * m
+        for k in self.vals:
+            if self.batched[k]:
+                self.vals[k] = _tile(self.vals[k], m)
+        for k, lp in self.log_probs.items():
+            self.log_probs[k] = _tile(lp, m)
+        return grid.repeat(k_old, *([1] * (grid.dim() - 1)))
+
+    def stochastic(self, node: Node) -> None:
+        """A node with a distribution: sampled, pathwise, replayed or enumerated."""
+        name = node.name
+        args, is_b = self._args(node)
+        dist, drops = _make_dist(node, args, self.call)
+        shape = torch.Size() if is_b else torch.Size([self.n])
+        if self.enumerate_:
+            value = self._enumerate(node, dist, is_b)
+            args, _ = self._args(node)
+            dist, drops = _make_dist(node, args, self.call)
         elif node.reparam:
             if not dist.has_rsample:
                 raise ReparamError(
                     f"node {name!r}: reparam=True but {type(dist).__name__} has no rsample; use"
                     " reparam=False (score function) or a reparameterizable distribution"
                 )
-            if name in rng_states:
-                torch.set_rng_state(rng_states[name])
-            states[name] = torch.get_rng_state()
+            if name in self.rng_states:
+                torch.set_rng_state(self.rng_states[name])
+            self.states[name] = torch.get_rng_state()
             value = dist.rsample(shape)
-        elif name in fixed:
-            value = fixed[name]
+        elif name in self.fixed:
+            value = self.fixed[name]
         else:
             value = dist.sample(shape)
-        lp = _reduce_log_prob(dist.log_prob(value), n, name)
-        if grad_on:
+        lp = _reduce_log_prob(dist.log_prob(value), self.n, name)
+        if self.grad_on:
             # Condition 1: a score node needs d/dθ log p; a pathwise node a differentiable draw.
             out = value if node.reparam else lp
             what = "sample (pathwise)" if node.reparam else "log-probability"
             check_output(name, node.parents, args, out, what)
-            thorough_checks(node, args, out, drops)
-        vals[name], batched[name], log_probs[name] = value, True, lp
-    if grad_on:
-        graph._cache["grad_checked"] = True
-    cost_values = {c: vals[c] for c in graph.names(NodeKind.COST)}
-    ref = next(iter(cost_values.values()))
-    records: dict[str, StochasticRecord] = {}
-    for name in order:
-        node = nodes[name]
-        if node.kind is not NodeKind.STOCHASTIC:
-            continue
-        base = node.baseline
-        records[name] = StochasticRecord(
-            name=name,
-            value=vals[name],
-            log_prob=log_probs[name],
-            reparam=node.reparam,
-            influenced_costs=tuple(graph.q_hat_costs(name)),
-            baseline=base,
-            # Copied now: b may depend only on what is known when the node is sampled.
-            baseline_inputs=tuple(_frozen(vals[i]) for i in base.inputs) if base else (),
-            baseline_state=base.state() if base is not None else None,
+            self._thorough_checks(node, args, out, drops)
+        self.vals[name], self.batched[name], self.log_probs[name] = value, True, lp
+
+    # ------------------------------------------------------------------ result
+    def sample(self, order: list[str], weights: Tensor | None) -> Sample:
+        graph, vals = self.graph, self.vals
+        cost_values = {c: vals[c] for c in graph.names(NodeKind.COST)}
+        records: dict[str, StochasticRecord] = {}
+        for name in order:
+            node = self.nodes[name]
+            if node.kind is not NodeKind.STOCHASTIC:
+                continue
+            base = node.baseline
+            records[name] = StochasticRecord(
+                name=name,
+                value=vals[name],
+                log_prob=self.log_probs[name],
+                reparam=node.reparam,
+                influenced_costs=tuple(graph.q_hat_costs(name)),
+                baseline=base,
+                # Copied now: b may depend only on what is known when the node is sampled.
+                baseline_inputs=tuple(_frozen(vals[i]) for i in base.inputs) if base else (),
+                baseline_state=base.state() if base is not None else None,
+            )
+        if self.enumerate_:  # weights: the probability of each configuration
+            ref = next(iter(cost_values.values()))
+            total = torch.zeros(self.n, dtype=ref.dtype)
+            for lp in self.log_probs.values():
+                if lp is not None:
+                    total = total + lp.detach()
+            weights = total.exp()
+        return Sample(
+            n=self.n,
+            stochastic=records,
+            cost_values=cost_values,
+            weights=weights,
+            graph=graph,
+            values=vals,
+            batched=self.batched,
+            rng_states=self.states,
         )
-    if enumerate_:
-        total = torch.zeros(n, dtype=ref.dtype)
-        for lp in log_probs.values():
-            if lp is not None:
-                total = total + lp.detach()
-        weights = total.exp()
-    return Sample(
-        n=n,
-        stochastic=records,
-        cost_values=cost_values,
-        weights=weights,
-        graph=graph,
-        values=vals,
-        batched=batched,
-        rng_states=states,
-    )
 
 
 def _make_dist(node: Node, args: list[Any], call: Any) -> tuple[Distribution, list[Any]]:
