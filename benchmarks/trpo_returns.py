@@ -68,7 +68,7 @@ def run_optexp(env: str, steps: int, seed: int, out: Path, extra: dict) -> None:
     (out / "final.json").write_text(json.dumps(final, indent=2))
 
 
-def run_sb3(env: str, steps: int, seed: int, out: Path) -> None:
+def run_sb3(env: str, steps: int, seed: int, out: Path, zoo: bool = False) -> None:
     import gymnasium as gym
     import torch
     from sb3_contrib import TRPO
@@ -95,9 +95,32 @@ def run_sb3(env: str, steps: int, seed: int, out: Path) -> None:
             rows.append((float(self.num_timesteps), r, time.perf_counter() - t0))
             self.ended = []
 
-    model = TRPO("MlpPolicy", Monitor(gym.make(env)), seed=seed, verbose=0)
+    if zoo:
+        # rl-baselines3-zoo hyperparams/trpo.yml, "mujoco-defaults" (Ant/Hopper/Walker2d-v4;
+        # Swimmer adds gamma 0.9999): normalize: true (VecNormalize obs + reward), n_envs 2.
+        from stable_baselines3.common.env_util import make_vec_env
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        venv = VecNormalize(make_vec_env(env, n_envs=2, seed=seed))
+        kwargs = dict(
+            batch_size=128,
+            n_steps=1024,
+            gamma=0.9999 if env.startswith("Swimmer") else 0.99,
+            gae_lambda=0.95,
+            sub_sampling_factor=1,
+            cg_max_steps=25,
+            cg_damping=0.1,
+            n_critic_updates=20,
+            learning_rate=1e-3,
+        )
+        model = TRPO("MlpPolicy", venv, seed=seed, verbose=0, **kwargs)
+    else:
+        venv = None
+        model = TRPO("MlpPolicy", Monitor(gym.make(env)), seed=seed, verbose=0)
     model.learn(total_timesteps=steps, callback=Curve())
     _write_curve(out / "curve.csv", rows)
+    if venv is not None:
+        venv.training = False
     evals = {}
     for mode, det in (("stochastic", False), ("deterministic", True)):
         e = gym.make(env)
@@ -106,7 +129,8 @@ def run_sb3(env: str, steps: int, seed: int, out: Path) -> None:
             o, _ = e.reset(seed=10_000 + seed * 100 + k)
             done, ret = False, 0.0
             while not done:
-                a, _ = model.predict(o, deterministic=det)
+                obs_in = venv.normalize_obs(o) if venv is not None else o
+                a, _ = model.predict(obs_in, deterministic=det)
                 o, r, term, trunc, _ = e.step(a)
                 ret += float(r)
                 done = term or trunc
@@ -131,7 +155,8 @@ def summary(plot: str | None) -> None:
     ]
     curves: dict[str, dict[str, list[list[tuple[float, float]]]]] = {}
     for task in tasks:
-        for lib in ("optexp", "sb3"):
+        libs = sorted({d.name.rsplit("-s", 1)[0] for d in task.iterdir() if d.is_dir()})
+        for lib in libs:
             finals = []
             for d in sorted(task.glob(f"{lib}-s*")):
                 if (d / "final.json").is_file():
@@ -193,7 +218,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
-    r.add_argument("--lib", choices=["optexp", "sb3"], required=True)
+    r.add_argument("--lib", choices=["optexp", "sb3", "sb3zoo"], required=True)
     r.add_argument("--env", default="Hopper-v5")
     r.add_argument("--steps", type=int, default=1_000_000)
     r.add_argument("--seed", type=int, default=0)
@@ -217,7 +242,7 @@ def main() -> None:
         extra = dict(kv.split("=", 1) for kv in args.set)
         run_optexp(args.env, args.steps, args.seed, out, extra)
     else:
-        run_sb3(args.env, args.steps, args.seed, out)
+        run_sb3(args.env, args.steps, args.seed, out, zoo=args.lib == "sb3zoo")
     print((out / "final.json").read_text())
 
 

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The 1M-step table of BENCHMARKS.md as one resumable queue: each (library, task, seed) cell is
+# skipped once its final.json exists; an interrupted optexp cell resumes from its checkpoint.
+#   bash benchmarks/queue_1m.sh            (one process; run two copies with QUEUE_PART=0/1 on 2 cores)
+set -u
+cd "$(dirname "$0")/.."
+B="python benchmarks/trpo_returns.py run --steps ${STEPS:-1000000}"
+P2="cg_iters=25 vf_iters=20 vf_batch_size=128"   # the MuJoCo preset that optexp ships (config.py)
+cells=()
+cells+=("optexp -p2 Ant-v5 0 log_std_init=-1")
+for s in 0 1 2 3 4; do cells+=("optexp -p2 Hopper-v5 $s"); done
+for s in 0 1 2 3 4; do cells+=("optexp -p2 Walker2d-v5 $s"); done
+for s in 1 2 3 4; do cells+=("optexp -p2 Ant-v5 $s log_std_init=-1"); done
+for s in 0 1 2 3 4; do cells+=("optexp -p2 Swimmer-v5 $s"); done
+for env in Hopper-v5 Walker2d-v5 Ant-v5 Swimmer-v5; do
+  for s in 0 1 2; do cells+=("sb3zoo '' $env $s"); done
+done
+for env in Walker2d-v5 Ant-v5 Hopper-v5 Swimmer-v5; do
+  for s in 0 1 2 3 4; do cells+=("sb3 '' $env $s"); done
+done
+i=0
+for c in "${cells[@]}"; do
+  i=$((i + 1))
+  if [ -n "${QUEUE_PART:-}" ] && [ $((i % 2)) -ne "$QUEUE_PART" ]; then continue; fi
+  eval set -- $c
+  lib=$1; tag=$2; env=$3; seed=$4; shift 4
+  dir="benchmarks/out/$env/$lib$tag-s$seed"
+  [ -f "$dir/final.json" ] && continue
+  echo "$(date +%T) start $lib$tag $env seed $seed $*"
+  if [ "$lib" = optexp ]; then
+    $B --lib optexp --env "$env" --seed "$seed" --tag "$tag" --set $P2 "$@" > "$dir.log" 2>&1 || echo "failed: $dir"
+  else
+    mkdir -p "$dir"; $B --lib "$lib" --env "$env" --seed "$seed" > "$dir.log" 2>&1 || echo "failed: $dir"
+  fi
+  echo "$(date +%T) done  $lib$tag $env seed $seed"
+done
