@@ -28,7 +28,7 @@ for c in "${cells[@]}"; do
   [ -f "$dir/final.json" ] && continue
   echo "$(date +%T) start $lib$tag $env seed $seed $*"
   if [ "$lib" = optexp ]; then
-    $B --lib optexp --env "$env" --seed "$seed" --tag "$tag" --set $P2 "$@" > "$dir.log" 2>&1 || echo "failed: $dir"
+    $B --lib optexp --env "$env" --seed "$seed" --tag="$tag" --set $P2 "$@" > "$dir.log" 2>&1 || echo "failed: $dir"
   else
     mkdir -p "$dir"; $B --lib "$lib" --env "$env" --seed "$seed" > "$dir.log" 2>&1 || echo "failed: $dir"
   fi
