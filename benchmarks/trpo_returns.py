@@ -150,8 +150,8 @@ def summary(plot: str | None) -> None:
     tasks = sorted(p for p in OUT.iterdir() if p.is_dir()) if OUT.is_dir() else []
     lines = [
         "| task | library | seeds | training return (last 10%) | eval, sampled actions |"
-        " eval, mean action | wall time per run (s) | steps/s |",
-        "|---|---|---|---|---|---|---|---|",
+        " eval, mean action | mean action, every seed | wall time per run (s) | steps/s |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     curves: dict[str, dict[str, list[list[tuple[float, float]]]]] = {}
     for task in tasks:
@@ -171,15 +171,19 @@ def summary(plot: str | None) -> None:
                 continue
 
             def ms(key: str, finals: list[dict] = finals) -> str:
+                """mean ± standard error (sample std / √n) over seeds."""
                 v = [f[key] for f in finals]
-                sd = statistics.stdev(v) if len(v) > 1 else 0.0
-                return f"{statistics.mean(v):.0f} ± {sd:.0f}"
+                se = statistics.stdev(v) / math.sqrt(len(v)) if len(v) > 1 else math.nan
+                return f"{statistics.mean(v):.0f} ± {se:.0f}"
 
+            each = ", ".join(f"{f['eval_deterministic']:.0f}" for f in finals)
             wall = statistics.mean(f["wall_time"] for f in finals)
             rate = statistics.mean(f["env_steps"] / f["wall_time"] for f in finals)
             lines.append(
                 f"| {task.name} | {lib} | {len(finals)} | {ms('train_return_last10pct')}"
-                f" | {ms('eval_stochastic')} | {ms('eval_deterministic')} | {wall:.0f} |"
+                f" | {ms('eval_stochastic')} | {ms('eval_deterministic')}"
+                f" | {each}"
+                f" | {wall:.0f} |"
                 f" {rate:.0f} |"
             )
     print("\n".join(lines))
