@@ -149,11 +149,7 @@ ENV_CASES = [
     (["train", "--env", "no_such_pkg_xyz:Foo-v0"], "cannot import module 'no_such_pkg_xyz'"),
     (["train", "--env", "math:Nope-v0"], "module 'math' registers no environment 'Nope-v0'"),
     (["train", "--env", "Blackjack-v1"], "observation space Tuple("),
-    (["train", "--env", "FrozenLake-v1"], "optexp supports a flat Box observation"),
-    (
-        ["train", "--env", "optexp_test_envs:optexp_test_envs/ImageObs-v0"],
-        "observation space Box(0, 255, (8, 8, 3), uint8) is not supported",
-    ),
+    (["train", "--env", "FrozenLake-v1"], "optexp supports Box observations of any shape"),
     (
         ["train", "--env", "optexp_test_envs:optexp_test_envs/DictActions-v0"],
         "optexp supports Box, Discrete and MultiDiscrete actions",

@@ -162,3 +162,25 @@ def test_vine_refuses_an_environment_that_cannot_restore():
     env = Scripted()
     with pytest.raises(EnvError, match="cannot save and restore its state"):
         check_restorable(env, "Scripted-v0")
+
+
+def _cartpole_2x2():
+    import gymnasium as gym
+
+    return gym.wrappers.ReshapeObservation(gym.make("CartPole-v1"), (2, 2))
+
+
+def test_observations_of_any_shape_train(tmp_path):
+    """A [2, 2] observation space goes through sampling, normalization, policy, V and resume."""
+    import optexp
+
+    kw = {"iters": 2, "steps_per_iter": 512, "num_envs": 2, "progress": False}
+    res = optexp.train(env=_cartpole_2x2, out=str(tmp_path / "a"), **kw)
+    assert len(res.rows) == 2 and res.rows[-1]["step_accepted"] == 1.0
+    from optexp.run.trainer import build
+    from optexp.config import make_config
+
+    c = build(make_config({"env": _cartpole_2x2, **kw}))
+    b = c.algo.source.sampler.collect(c.policy, 64)
+    assert b.obs.shape == (32, 2, 2, 2)
+    c.env.close()

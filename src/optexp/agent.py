@@ -88,22 +88,23 @@ class Agent:
         self.observation_space = observation_space
         self.action_space = action_space
         self.iterations = iterations
-        self.obs_dim = int(observation_space.shape[0])
+        self.obs_shape = tuple(int(d) for d in observation_space.shape)
+        self.obs_dim = int(np.prod(self.obs_shape))
         self.generator = torch.Generator().manual_seed(seed)
 
     def predict(self, obs: Any, deterministic: bool = True) -> np.ndarray:
-        """The action for one observation ``[obs_dim]`` or a batch ``[B, obs_dim]``.
+        """The action for one observation ``[*obs_shape]`` or a batch ``[B, *obs_shape]``.
 
         Returns ``[act_dim]`` / ``[B, act_dim]`` float32 (Box, clipped to its bounds), or an int64
         scalar / ``[B]`` (Discrete), ``[k]`` / ``[B, k]`` (MultiDiscrete). ``deterministic=False``
         samples from the stochastic policy (seeded by ``load(..., seed=)``).
         """
         x = np.asarray(obs)
-        single = x.ndim == 1
-        if x.ndim not in (1, 2) or x.shape[-1] != self.obs_dim:
-            raise ValueError(
-                f"obs must have shape [{self.obs_dim}] or [B, {self.obs_dim}], got {list(x.shape)}"
-            )
+        k = len(self.obs_shape)
+        single = x.shape == self.obs_shape
+        if not single and (x.ndim != k + 1 or tuple(x.shape[1:]) != self.obs_shape):
+            shape = ", ".join(map(str, self.obs_shape))
+            raise ValueError(f"obs must have shape [{shape}] or [B, {shape}], got {list(x.shape)}")
         if not np.issubdtype(x.dtype, np.number):
             raise ValueError(f"obs must be numeric, got dtype {x.dtype}")
         t = torch.from_numpy(np.ascontiguousarray(x[None] if single else x))
@@ -119,7 +120,7 @@ class Agent:
         """Write the deterministic acting network (normalizer and bounds included) as a
         ``torch.export`` program; load it with ``torch.export.load(path).module()``."""
         path = Path(path)
-        example = torch.zeros(2, self.obs_dim, dtype=torch.float32)
+        example = torch.zeros(2, *self.obs_shape, dtype=torch.float32)
         batch = torch.export.Dim("batch", min=1)
         program = torch.export.export(self.net, (example,), dynamic_shapes=({0: batch},))
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -222,10 +222,11 @@ def _extra_for(env_id: str) -> str:
 
 def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> None:
     """Raise :class:`EnvError` unless the spaces are ones optexp's policies support."""
-    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) >= 1):
         raise EnvError(
-            f"{env_id}: observation space {obs_space} is not supported: optexp supports a flat "
-            "Box observation (wrap the env with gymnasium.wrappers.FlattenObservation)"
+            f"{env_id}: observation space {obs_space} is not supported: optexp supports Box "
+            "observations of any shape (the MLPs flatten them; wrap Dict/Tuple spaces with "
+            "gymnasium.wrappers.FlattenObservation)"
         )
     if not isinstance(act_space, gym.spaces.Box | gym.spaces.Discrete | gym.spaces.MultiDiscrete):
         raise EnvError(
