@@ -177,8 +177,8 @@ def test_observations_of_any_shape_train(tmp_path):
     kw = {"iters": 2, "steps_per_iter": 512, "num_envs": 2, "progress": False}
     res = optexp.train(env=_cartpole_2x2, out=str(tmp_path / "a"), **kw)
     assert len(res.rows) == 2 and res.rows[-1]["step_accepted"] == 1.0
-    from optexp.run.trainer import build
     from optexp.config import make_config
+    from optexp.run.trainer import build
 
     c = build(make_config({"env": _cartpole_2x2, **kw}))
     b = c.algo.source.sampler.collect(c.policy, 64)
