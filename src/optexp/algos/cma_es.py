@@ -33,7 +33,7 @@ class CMAES(PopulationAlgorithm):
             import cma
         except ImportError:
             raise ImportError(
-                "the cma algorithm needs the cma package: pip install 'optexp[dfo]'"
+                "the cma algorithm needs the cma package (an optexp dependency): pip install cma"
             ) from None
         self._cma = cma
         self.sigma0 = sigma0
