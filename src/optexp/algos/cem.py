@@ -12,15 +12,12 @@ import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from torch import nn
 
 from optexp.algos.base import register
 from optexp.algos.population import PopulationAlgorithm
-from optexp.normalization import Normalizer
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
-    from optexp.envs.base import VecEnv
 
 
 @register("cem")
@@ -45,20 +42,13 @@ class CrossEntropyMethod(PopulationAlgorithm):
         self.std = np.full(self.evaluator.dim, float(init_std))
 
     @classmethod
-    def build(
-        cls, cfg: TrainConfig, env: VecEnv, policy: nn.Module, normalizer: Normalizer
-    ) -> CrossEntropyMethod:
-        return cls(
-            env=env,
-            policy=policy,
-            normalizer=normalizer,
-            population=cfg.population,
-            seed=cfg.seed + 1,
-            elite_frac=cfg.elite_frac,
-            init_std=cfg.dfo_init_std,
-            extra_var=cfg.cem_extra_var,
-            extra_decay_iters=cfg.cem_extra_decay_iters,
-        )
+    def options(cls, cfg: TrainConfig) -> dict[str, Any]:
+        return {
+            "elite_frac": cfg.elite_frac,
+            "init_std": cfg.dfo_init_std,
+            "extra_var": cfg.cem_extra_var,
+            "extra_decay_iters": cfg.cem_extra_decay_iters,
+        }
 
     def extra_noise(self) -> float:
         """Z_t of [SL06], linear decrease to 0 over ``extra_decay_iters`` iterations."""

@@ -12,15 +12,12 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from torch import nn
 
 from optexp.algos.base import register
 from optexp.algos.population import PopulationAlgorithm
-from optexp.normalization import Normalizer
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
-    from optexp.envs.base import VecEnv
 
 
 @register("cma")
@@ -51,18 +48,8 @@ class CMAES(PopulationAlgorithm):
         np.random.set_state(saved)
 
     @classmethod
-    def build(
-        cls, cfg: TrainConfig, env: VecEnv, policy: nn.Module, normalizer: Normalizer
-    ) -> CMAES:
-        return cls(
-            env=env,
-            policy=policy,
-            normalizer=normalizer,
-            population=cfg.population,
-            seed=cfg.seed + 1,
-            sigma0=cfg.dfo_init_std,
-            cma_seed=cfg.seed + 1,  # cma treats seed 0 as "random"
-        )
+    def options(cls, cfg: TrainConfig) -> dict[str, Any]:
+        return {"sigma0": cfg.dfo_init_std, "cma_seed": cfg.seed + 1}  # cma: seed 0 = "random"
 
     def _ask(self) -> np.ndarray:
         saved = np.random.get_state()

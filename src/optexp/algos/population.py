@@ -140,13 +140,19 @@ class PopulationAlgorithm:
     @classmethod
     def from_config(cls, cfg: TrainConfig, env: VecEnv) -> PopulationAlgorithm:
         policy, normalizer = make_actor(cfg, env)
-        return cls.build(cfg, env, policy, normalizer)
+        return cls(
+            env=env,
+            policy=policy,
+            normalizer=normalizer,
+            population=cfg.population,
+            seed=cfg.seed + 1,
+            **cls.options(cfg),
+        )
 
     @classmethod
-    def build(
-        cls, cfg: TrainConfig, env: VecEnv, policy: nn.Module, normalizer: Normalizer
-    ) -> PopulationAlgorithm:
-        raise NotImplementedError
+    def options(cls, cfg: TrainConfig) -> dict[str, Any]:
+        """The subclass's own constructor arguments from the config."""
+        return {}
 
     def mean(self) -> np.ndarray:
         """The current flat parameter vector of the policy, ``[P]`` float64."""

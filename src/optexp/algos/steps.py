@@ -92,6 +92,14 @@ def _from_result(
     )
 
 
+def _gradient_and_fisher(problem: PolicyGradientProblem) -> tuple[torch.Tensor, Any, float]:
+    """g, the Fisher-vector product, and the seconds spent building the product."""
+    g = problem.gradient()
+    t0 = time.perf_counter()
+    fvp = problem.fisher_product()
+    return g, fvp, time.perf_counter() - t0
+
+
 class _Stateless:
     def state_dict(self) -> dict[str, Any]:
         return {}
@@ -117,11 +125,10 @@ class TrustRegionRule(_Stateless):
         self.max_backtracks = max_backtracks
 
     def step(self, problem: PolicyGradientProblem) -> PolicyStepStats:
-        g = problem.gradient()
+        g, fvp, t_setup = _gradient_and_fisher(problem)
         t0 = time.perf_counter()
-        fvp = problem.fisher_product()
         scale = problem.step_scale()
-        t_setup = time.perf_counter() - t0
+        t_setup += time.perf_counter() - t0
         res = trust_region_step(
             problem.policy,
             problem.evaluate,
@@ -145,10 +152,7 @@ class NaturalGradientRule(_Stateless):
         self.cg_iters = cg_iters
 
     def step(self, problem: PolicyGradientProblem) -> PolicyStepStats:
-        g = problem.gradient()
-        t0 = time.perf_counter()
-        fvp = problem.fisher_product()
-        t_setup = time.perf_counter() - t0
+        g, fvp, t_setup = _gradient_and_fisher(problem)
         res = natural_step(
             problem.policy,
             problem.evaluate,
