@@ -20,6 +20,9 @@ if TYPE_CHECKING:
     from optexp.config import TrainConfig
 
 
+FULL_COVARIANCE_MAX = 1500  # above this many parameters, a diagonal covariance (sep-CMA-ES)
+
+
 @register("cma")
 class CMAES(PopulationAlgorithm):
     """CMA-ES minimizing −R; ``policy`` holds the distribution mean."""
@@ -43,6 +46,8 @@ class CMAES(PopulationAlgorithm):
     def _new_es(self) -> None:
         saved = np.random.get_state()
         opts = {"popsize": self.population, "seed": self.cma_seed, "verbose": -9}
+        if self.x0.size > FULL_COVARIANCE_MAX:
+            opts["CMA_diagonal"] = True  # sep-CMA: O(P) memory and time per sample
         self.es = self._cma.CMAEvolutionStrategy(self.x0, self.sigma0, opts)
         self.np_state = np.random.get_state()
         np.random.set_state(saved)
