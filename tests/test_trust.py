@@ -282,7 +282,7 @@ def test_killed_before_first_checkpoint_resumes_from_zero(tmp_path, capsys):
 
 def test_ctrl_c_prints_folder_and_resume_command(tmp_path):
     d = tmp_path / "r"
-    cmd = [sys.executable, "-m", "optexp.cli", "train", "--out", str(d), "--iters", "500"]
+    cmd = [sys.executable, "-m", "optexp.cli", "train", "--out", str(d), "--iters", "100000"]
     cmd += ["--steps-per-iter", "200", "--num-envs", "2", "--no-progress"]
     proc = subprocess.Popen(
         cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV
