@@ -90,9 +90,11 @@ def _self_contact(model, data):
     )
 
 
-def _hand_terms(env_id, model, qpos_before, data, action):
+def _hand_terms(env_id, model, qpos_before, data, action, units="control"):
     """Each reward term and the termination flag from recorded states, by the thesis's formulas."""
-    u = _torques_by_hand(model, data, action)
+    torque = _torques_by_hand(model, data, action)  # checks gear × clamp against qfrc_actuator
+    lo, hi = model.actuator_ctrlrange.T
+    u = np.clip(action, lo, hi) if units == "control" else torque  # the effort in ‖u‖²
     terms = {"reward_ctrl": -CTRL_W[env_id] * float(u @ u)}
     before, after = _fresh(model, qpos_before), _fresh(model, data.qpos)
     terminated = False
@@ -135,9 +137,10 @@ def _hand_terms(env_id, model, qpos_before, data, action):
 
 
 @needs_mujoco
+@pytest.mark.parametrize("units", ["control", "torque"])
 @pytest.mark.parametrize("env_id", THESIS_ENV_IDS)
-def test_reward_terms_and_termination_by_hand(env_id):
-    env = gym.make(env_id)
+def test_reward_terms_and_termination_by_hand(env_id, units):
+    env = gym.make(env_id, effort_units=units)
     u = env.unwrapped
     model, data = u.model, u.data
     rng = np.random.default_rng(0)
@@ -155,7 +158,7 @@ def test_reward_terms_and_termination_by_hand(env_id):
             qpos_before = data.qpos.copy()
             _, reward, terminated, _, info = env.step(action)
             steps += 1
-            expected, expected_end = _hand_terms(env_id, model, qpos_before, data, action)
+            expected, expected_end = _hand_terms(env_id, model, qpos_before, data, action, units)
             assert terminated == expected_end
             if "reward_impact" in expected and _self_contact(model, data):
                 expected.pop("reward_impact")  # cfrc_ext would count the robot's own contacts

@@ -56,6 +56,26 @@ def joint_torques(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     return model.actuator_gear[:, 0] * data.actuator_force
 
 
+EFFORT_UNITS = ("control", "torque")
+
+
+def effort(model: mujoco.MjModel, data: mujoco.MjData, units: str) -> np.ndarray:
+    """u of the thesis's quadratic effort penalty ‖u‖², ``[nu]``.
+
+    ``control`` (the default): the actuators' input, the policy's action clamped to the control
+    range (``actuator_force`` of these unit-gain motors) — the units in which rllab, the
+    thesis's code base, and Gymnasium charge control cost. ``torque``: gear × that, the joint
+    torque in N·m. With the v5 gears (150-200 on the 2D robots) the torque reading makes the
+    1e-5 penalty of sec. 3.8.1 about 4e4 times larger and dominant: a random swimmer pays ≈ 0.15
+    per step against a forward reward of at most ≈ 0.3 (docs/tasks.md).
+    """
+    if units == "control":
+        return np.array(data.actuator_force, copy=True)
+    if units == "torque":
+        return joint_torques(model, data)
+    raise ValueError(f"effort units {units!r} unknown: use control or torque")
+
+
 def center_of_mass(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     """The whole-body centre of mass ``[3]`` (mass-weighted mean of the bodies' ``xipos``)."""
     return np.einsum("b,bj->j", model.body_mass, data.xipos) / model.body_mass.sum()
@@ -96,7 +116,12 @@ class _ThesisStep:
     dt: float
     render_mode: str | None
 
+    effort_units: str = "control"
+
     # do_simulation, _get_obs and render come from MujocoEnv and the v5 parent
+
+    def _effort(self) -> np.ndarray:
+        return effort(self.model, self.data, self.effort_units)
 
     def _forward_position(self) -> float:
         return float(self.data.qpos[0])
@@ -133,13 +158,18 @@ class ThesisSwimmer(_ThesisStep, SwimmerEnv):
     (Table 2's path length).
     """
 
-    def __init__(self, *, ctrl_cost_weight: float = 1e-5, **kwargs: Any) -> None:
+    def __init__(
+        self, *, effort_units: str = "control", ctrl_cost_weight: float = 1e-5, **kwargs: Any
+    ) -> None:
         kwargs.setdefault("exclude_current_positions_from_observation", False)  # full state
+        if effort_units not in EFFORT_UNITS:
+            raise ValueError(f"effort_units must be control or torque, got {effort_units!r}")
+        self.effort_units = effort_units
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
 
     def _reward_terms(self, v_fwd: float, terminated: bool) -> Info:
-        u = joint_torques(self.model, self.data)
+        u = self._effort()
         # sec. 3.8.1: r(x, u) = v_x − 1e-5‖u‖²
         ctrl = -self.thesis_ctrl_cost_weight * float(u @ u)
         return {"reward_forward": v_fwd, "reward_ctrl": ctrl}
@@ -159,6 +189,7 @@ class ThesisHopper(_ThesisStep, HopperEnv):
     def __init__(
         self,
         *,
+        effort_units: str = "control",
         ctrl_cost_weight: float = 1e-5,
         alive_bonus: float = 1.0,
         min_height: float = 0.7,
@@ -166,6 +197,9 @@ class ThesisHopper(_ThesisStep, HopperEnv):
         **kwargs: Any,
     ) -> None:
         kwargs.setdefault("exclude_current_positions_from_observation", False)  # full state
+        if effort_units not in EFFORT_UNITS:
+            raise ValueError(f"effort_units must be control or torque, got {effort_units!r}")
+        self.effort_units = effort_units
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.alive_bonus = alive_bonus
@@ -178,7 +212,7 @@ class ThesisHopper(_ThesisStep, HopperEnv):
         return not (z > self.min_height and abs(angle) < self.max_abs_angle)
 
     def _reward_terms(self, v_fwd: float, terminated: bool) -> Info:
-        u = joint_torques(self.model, self.data)
+        u = self._effort()
         return {  # sec. 3.8.1: the swimmer's reward plus +1 in a non-terminal state
             "reward_forward": v_fwd,
             "reward_ctrl": -self.thesis_ctrl_cost_weight * float(u @ u),
@@ -203,12 +237,16 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):
     def __init__(
         self,
         *,
+        effort_units: str = "control",
         ctrl_cost_weight: float = 1e-5,
         impact_cost_weight: float = 1e-5,
         alive_bonus: float = 1.0,
         **kwargs: Any,
     ) -> None:
         kwargs.setdefault("exclude_current_positions_from_observation", False)  # full state
+        if effort_units not in EFFORT_UNITS:
+            raise ValueError(f"effort_units must be control or torque, got {effort_units!r}")
+        self.effort_units = effort_units
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
@@ -220,7 +258,7 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):
         return not (0.8 < z < 2.0 and -1.0 < angle < 1.0)
 
     def _reward_terms(self, v_fwd: float, terminated: bool) -> Info:
-        u = joint_torques(self.model, self.data)
+        u = self._effort()
         f = ground_contact_forces(self.model, self.data)[self._feet]
         return {
             "reward_forward": v_fwd,
@@ -259,6 +297,7 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):
     def __init__(
         self,
         *,
+        effort_units: str = "control",
         ctrl_cost_weight: float = 1e-5,
         impact_cost_weight: float = 1e-5,
         alive_bonus: float = 0.2,
@@ -269,6 +308,9 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):
         for key in ("cinert", "cvel", "qfrc_actuator", "cfrc_ext"):
             kwargs.setdefault(f"include_{key}_in_observation", False)
         kwargs.setdefault("exclude_current_positions_from_observation", False)  # full state
+        if effort_units not in EFFORT_UNITS:
+            raise ValueError(f"effort_units must be control or torque, got {effort_units!r}")
+        self.effort_units = effort_units
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
@@ -280,7 +322,7 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):
         return not (center_of_mass(self.model, self.data)[2] >= self.min_com_height)
 
     def _reward_terms(self, v_fwd: float, terminated: bool) -> Info:
-        u = joint_torques(self.model, self.data)
+        u = self._effort()
         f = ground_contact_forces(self.model, self.data)
         return {  # sec. 4.6.2 table, 3D biped locomotion
             "reward_forward": v_fwd,
@@ -305,6 +347,7 @@ class ThesisAnt(_Thesis3D, AntEnv):
     def __init__(
         self,
         *,
+        effort_units: str = "control",
         ctrl_cost_weight: float = 1e-6,
         impact_cost_weight: float = 1e-3,
         alive_bonus: float = 0.05,
@@ -314,6 +357,9 @@ class ThesisAnt(_Thesis3D, AntEnv):
         kwargs.setdefault("frame_skip", 1)
         kwargs.setdefault("include_cfrc_ext_in_observation", False)
         kwargs.setdefault("exclude_current_positions_from_observation", False)  # full state
+        if effort_units not in EFFORT_UNITS:
+            raise ValueError(f"effort_units must be control or torque, got {effort_units!r}")
+        self.effort_units = effort_units
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
@@ -332,7 +378,7 @@ class ThesisAnt(_Thesis3D, AntEnv):
         return not (center_of_mass(self.model, self.data)[2] >= self.min_com_height)
 
     def _reward_terms(self, v_fwd: float, terminated: bool) -> Info:
-        u = joint_torques(self.model, self.data)
+        u = self._effort()
         f = ground_contact_forces(self.model, self.data)
         return {  # sec. 4.6.2 table, quadruped locomotion
             "reward_forward": v_fwd,
@@ -353,18 +399,28 @@ class ThesisHumanoidStandup(_Thesis3D, HumanoidStandupEnv):
 
     SIM_TIMESTEP = 0.005
 
-    def __init__(self, *, ctrl_cost_weight: float = 1e-5, target_height: float = 1.5, **kw: Any):
+    def __init__(
+        self,
+        *,
+        effort_units: str = "control",
+        ctrl_cost_weight: float = 1e-5,
+        target_height: float = 1.5,
+        **kw: Any,
+    ):
         kw.setdefault("frame_skip", 2)
         for key in ("cinert", "cvel", "qfrc_actuator", "cfrc_ext"):
             kw.setdefault(f"include_{key}_in_observation", False)
         kw.setdefault("exclude_current_positions_from_observation", False)  # full state
+        if effort_units not in EFFORT_UNITS:
+            raise ValueError(f"effort_units must be control or torque, got {effort_units!r}")
+        self.effort_units = effort_units
         super().__init__(**kw)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.target_height = target_height
         self._head = self.model.geom("head").id
 
     def _reward_terms(self, v_fwd: float, terminated: bool) -> Info:
-        u = joint_torques(self.model, self.data)
+        u = self._effort()
         h = float(self.data.geom_xpos[self._head, 2])
         return {  # sec. 4.6.2 table, biped getting up
             "reward_height": -((h - self.target_height) ** 2),
