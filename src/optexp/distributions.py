@@ -76,7 +76,9 @@ class DiagGaussian:
         return dm * torch.exp(-2.0 * log_std), 2.0 * ds
 
     def detach(self) -> DiagGaussian:
-        return DiagGaussian(self.mean.detach(), self.log_std.detach())
+        """A snapshot: ``log_std`` is usually the policy's parameter itself, so it is copied
+        (a detached view would follow the parameter when a step rule moves it in place)."""
+        return DiagGaussian(self.mean.detach(), self.log_std.detach().clone())
 
 
 @dataclass(frozen=True)

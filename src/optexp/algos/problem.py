@@ -97,7 +97,9 @@ class PolicyGradientProblem:
         self.params = trainable(policy)
         self.scores = standardize(batch.scores) if normalize_scores else batch.scores
         with torch.no_grad():
-            self.dist_old = policy(batch.obs)
+            # a snapshot (detach copies a parameter-aliased log σ): the step rules move θ in
+            # place, and π_old must not move with it
+            self.dist_old = policy(batch.obs).detach()
             self.logp_old = self.dist_old.log_prob(batch.actions)
 
     def surrogate(self, dist: Distribution) -> Tensor:
