@@ -92,7 +92,8 @@ def test_divergence_is_the_mean_or_the_max_over_states():
             klv = prob.dist_old.kl(dist)
         assert float(klv.max()) > 1.5 * float(klv.mean())  # the two differ here
         expect = klv.mean() if kind == "mean" else klv.max()
-        assert float(prob.divergence(dist)) == float(expect)
+        with torch.no_grad():
+            assert float(prob.divergence(dist)) == float(expect)
 
 
 # Mutant: standardize drops the centering (only divides by the std).
