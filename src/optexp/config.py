@@ -426,6 +426,18 @@ class TrainConfig:
         "initial log std of the Gaussian policy", check=Real(lo=-20.0, hi=5.0), default=0.0
     )
     vf_hidden: tuple[int, ...] = _doc("value-function hidden sizes", check=Sizes(), default=(20,))
+    vf_target: str = _doc(
+        "value-fit targets: td_lambda (V + GAE, sec. 4.5's footnote) or monte_carlo (the "
+        "discounted return, Eq. 32)",
+        check=Choice(options=("td_lambda", "monte_carlo")),
+        default="td_lambda",
+    )
+    baseline: str = _doc(
+        "policy-gradient baseline: value_function (GAE from V, Eq. 26) or time (sec. 4.6.3's "
+        "'No VF': the batch's mean return at each timestep; no value function is fitted)",
+        check=Choice(options=("value_function", "time")),
+        default="value_function",
+    )
     vf_fit: str = _doc(
         "value fitting: trust_region (Eq. 33-34) or adam",
         check=Choice(options=("trust_region", "adam")),
@@ -599,6 +611,26 @@ PRESETS: dict[str, dict[str, Any]] = {
     # (BENCHMARKS.md).
     "Swimmer-v5": {**_MUJOCO, "gamma": 0.9999, "lam": 0.99},
 }
+# The thesis's 3D tasks (sec. 4.6.2): policy and value both tanh 100-50-25 with a linear output,
+# the trust-region value fit (Eq. 33-34), γ = 0.995 and λ = 0.96 (the best λ of Figures 9-10),
+# 50,000 steps per batch for the biped and 200,000 for the quadruped and standing up.
+THESIS_3D_NETWORK: tuple[int, ...] = (100, 50, 25)
+_THESIS_3D = {
+    "policy_hidden": THESIS_3D_NETWORK,
+    "vf_hidden": THESIS_3D_NETWORK,
+    "gamma": 0.995,
+    "lam": 0.96,
+    "vf_fit": "trust_region",
+    "normalize_obs": True,
+    "num_envs": 20,
+}
+PRESETS.update(
+    {
+        "ThesisHumanoid-v0": {**_THESIS_3D, "steps_per_iter": 50_000, "iters": 1000},
+        "ThesisAnt-v0": {**_THESIS_3D, "steps_per_iter": 200_000, "iters": 1000},
+        "ThesisHumanoidStandup-v0": {**_THESIS_3D, "steps_per_iter": 200_000, "iters": 1000},
+    }
+)
 # Any other Gymnasium id: 64-64 networks (the cart-pole's linear policy is no general default).
 GENERIC_PRESET: dict[str, Any] = {
     "pg_lr": 3e-4,

@@ -1,0 +1,142 @@
+"""Chapter 4 through the trainer: value targets and the "No VF" baseline reach the update batch."""
+
+import math
+
+import pytest
+import torch
+
+import optexp
+from optexp.advantages import gae, value_targets
+from optexp.algos.policy_gradient import SinglePathGAE, complete_segments
+from optexp.config import ConfigError, make_config
+from optexp.envs.make import make_env
+from optexp.policies import GaussianPolicy
+from optexp.run.checkpoint import load_latest
+from optexp.sampling.single_path import SinglePathSampler
+from optexp.values import ValueFunction
+
+GAMMA, LAM = 0.9, 0.7
+
+
+class _Spy(SinglePathSampler):
+    """Keeps the last raw batch, so a test can recompute what the update should read."""
+
+    def collect(self, policy, n_steps):
+        self.last = super().collect(policy, n_steps)
+        return self.last
+
+
+def _source(vf_target="td_lambda", baseline="value_function", steps=120, envs=3):
+    torch.manual_seed(0)
+    env = make_env("ContinuousCartPole-v0", envs, seed=3)
+    vf = None if baseline == "time" else ValueFunction(4, (8,))
+    src = SinglePathGAE(
+        sampler=_Spy(env, seed=1),
+        vf=vf,
+        steps=steps,
+        gamma=GAMMA,
+        lam=LAM,
+        vf_target=vf_target,
+        baseline=baseline,
+    )
+    return src, GaussianPolicy(4, 1, (), log_std=0.5)
+
+
+def _vf_inputs(src):
+    b = src.sampler.last
+    T, N = b.rewards.shape
+    with torch.no_grad():
+        v = src.vf(b.flat(b.obs)).view(T, N)
+        nv = src.vf(b.flat(b.next_obs)).view(T, N)
+    return b, v, nv
+
+
+@pytest.mark.parametrize(("flag", "kind"), [("td_lambda", "td_lambda"), ("monte_carlo", "mc")])
+def test_value_target_choice_reaches_the_value_fit(flag, kind):
+    src, pol = _source(vf_target=flag)
+    for _ in range(2):  # the second batch starts inside episodes begun in the first
+        s = src.collect(pol)
+        b, v, nv = _vf_inputs(src)
+        want = value_targets(kind, b.rewards, v, nv, b.terminated, b.truncated, GAMMA, LAM)
+        torch.testing.assert_close(s.value_targets, want.reshape(-1))
+        adv = gae(b.rewards, v, nv, b.terminated, b.truncated, GAMMA, LAM)  # Eq. (26) either way
+        torch.testing.assert_close(s.batch.scores, adv.reshape(-1))
+    other = value_targets(
+        "td_lambda" if kind == "mc" else "mc", b.rewards, v, nv, b.terminated, b.truncated,
+        GAMMA, LAM,
+    )  # fmt: skip
+    assert not torch.allclose(s.value_targets, other.reshape(-1))  # the two choices differ here
+
+
+def _brute_no_vf(b, gamma):
+    """R_t to the episode's end by an explicit sum, kept only where the episode ends in the
+    batch; b(k) the mean of the kept R at within-episode step k; Â = R − b(k)."""
+    T, N = b.rewards.shape
+    done = (b.terminated | b.truncated).tolist()
+    rows = []  # (t, n, R, k)
+    for n in range(N):
+        for t in range(T):
+            end = next((u for u in range(t, T) if done[u][n]), None)
+            if end is None:
+                continue  # cut by the batch's end: no complete return
+            R = sum(gamma ** (u - t) * float(b.rewards[u, n]) for u in range(t, end + 1))
+            rows.append((t, n, R, int(b.timesteps[t, n])))
+    by_k: dict[int, list[float]] = {}
+    for _, _, R, k in rows:
+        by_k.setdefault(k, []).append(R)
+    rows.sort(key=lambda r: (r[0], r[1]))  # the update batch's order: time-major
+    adv = [R - sum(by_k[k]) / len(by_k[k]) for _, _, R, k in rows]
+    return [(t, n) for t, n, _, _ in rows], torch.tensor(adv, dtype=torch.float64)
+
+
+def test_no_vf_scores_are_returns_minus_time_baseline_on_complete_episodes():
+    src, pol = _source(baseline="time", steps=150)
+    for i in range(2):
+        s = src.collect(pol)
+        b = src.sampler.last
+        where, adv = _brute_no_vf(b, GAMMA)
+        if i == 1:
+            assert int(b.timesteps[0].max()) > 0  # an episode carried over from batch 1
+        assert len(where) < b.num_steps  # some segment is cut by the batch end and left out
+        torch.testing.assert_close(s.batch.scores.double(), adv, rtol=1e-5, atol=1e-5)
+        obs = torch.stack([b.obs[t, n] for t, n in where])
+        torch.testing.assert_close(s.batch.obs, obs)
+        assert s.value_obs is None and s.value_targets is None
+
+
+def test_complete_segments_marks_steps_up_to_the_last_episode_end():
+    done = torch.tensor([[0, 1, 0], [1, 0, 0], [0, 0, 0], [1, 0, 1]], dtype=torch.bool)
+    want = torch.tensor([[1, 1, 1], [1, 0, 1], [1, 0, 1], [1, 0, 1]], dtype=torch.bool)
+    assert torch.equal(complete_segments(done), want)
+
+
+def test_no_vf_without_any_episode_end_raises():
+    src, pol = _source(baseline="time", steps=3, envs=1)
+    with torch.no_grad():
+        pol.log_std.fill_(-20.0)  # a still cart-pole: no episode ends in three steps
+    with pytest.raises(ValueError, match="needs episodes that end within a batch"):
+        src.collect(pol)
+
+
+def test_no_vf_fits_nothing_through_the_trainer(tmp_path):
+    res = optexp.train(
+        out=str(tmp_path / "r"), baseline="time", iters=2, steps_per_iter=400, num_envs=4,
+        progress=False,
+    )  # fmt: skip
+    ckpt = load_latest(tmp_path / "r")
+    assert ckpt is not None
+    assert "vf" not in ckpt.state["components"] and "fitter" not in ckpt.state["components"]
+    assert all(math.isnan(r["vf_loss_before"]) for r in res.rows)  # no fit ran
+    with_vf = optexp.train(
+        out=str(tmp_path / "v"), iters=1, steps_per_iter=400, num_envs=4, progress=False
+    )
+    assert math.isfinite(with_vf.rows[0]["vf_loss_before"])
+
+
+def test_bad_choices_are_one_line_errors():
+    with pytest.raises(ConfigError, match="'nope': use one of value_function, time"):
+        make_config({"baseline": "nope"})
+    with pytest.raises(ConfigError, match="'td0': use one of td_lambda, monte_carlo"):
+        make_config({"vf_target": "td0"})
+    with pytest.raises(ValueError, match="vine"):
+        optexp.train(baseline="time", sampling="vine", iters=1, progress=False, out="")
