@@ -140,3 +140,36 @@ def test_bad_choices_are_one_line_errors():
         make_config({"vf_target": "td0"})
     with pytest.raises(ValueError, match="vine"):
         optexp.train(baseline="time", sampling="vine", iters=1, progress=False, out="")
+
+
+def _layers(net):
+    return [m.out_features for m in net.modules() if isinstance(m, torch.nn.Linear)]
+
+
+@pytest.mark.parametrize("env", ["ThesisHumanoid-v0", "ThesisAnt-v0", "ThesisHumanoidStandup-v0"])
+def test_thesis_3d_architecture(env):
+    """Sec. 4.6.2: policy and value both tanh 100-50-25 with a linear output layer."""
+    from optexp.run.trainer import build
+
+    cfg = make_config({"env": env, "num_envs": 1, "steps_per_iter": 1000})
+    c = build(cfg)
+    try:
+        act_dim = c.env.single_action_space.shape[0]
+        assert _layers(c.algo.policy) == [100, 50, 25, act_dim]
+        assert _layers(c.algo.vf) == [100, 50, 25, 1]
+        acts = [type(m) for m in c.algo.vf.net]
+        assert acts[1::2] == [torch.nn.Tanh] * 3 and acts[-1] is torch.nn.Linear
+        assert (cfg.gamma, cfg.lam) == (0.995, 0.96)
+    finally:
+        c.env.close()
+
+
+def test_thesis_cartpole_setup():
+    """Sec. 4.6.2: linear policy, one 20-unit hidden layer for V, 20 × 1000-step trajectories."""
+    from optexp.run.trainer import build
+
+    cfg = make_config({"env": "cartpole"})
+    c = build(cfg)
+    assert _layers(c.algo.policy) == [1] and _layers(c.algo.vf) == [20, 1]
+    assert (cfg.num_envs, cfg.steps_per_iter) == (20, 20_000)
+    assert c.env.max_steps == 1000
