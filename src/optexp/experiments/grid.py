@@ -255,3 +255,56 @@ def plot_panels(
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def value_at(runs: list[dict[str, Any]], index: int, key: str = "return_mean") -> list[float]:
+    """``key`` of progress row ``index`` of each run (NaN where a run has fewer rows)."""
+    return [float(r["rows"][index][key]) if len(r["rows"]) > index else math.nan for r in runs]
+
+
+def plot_heatmap(
+    values: np.ndarray,
+    rows: Sequence[float],
+    cols: Sequence[float],
+    path: str | Path,
+    *,
+    row_label: str,
+    col_label: str,
+    title: str = "",
+    annotate: np.ndarray | None = None,
+) -> Path:
+    """A heat map of ``values [len(rows), len(cols)]`` (NaN cells blank; lighter is higher, as
+    the thesis's Fig. 8), each cell annotated with its value (or ``annotate``'s text)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    values = np.asarray(values, dtype=float)
+    if values.shape != (len(rows), len(cols)):
+        raise ValueError(f"values has shape {values.shape}, expected ({len(rows)}, {len(cols)})")
+    size = (max(5.0, 1.6 + 0.75 * len(cols)), max(3.0, 1.4 + 0.5 * len(rows)))
+    fig, ax = plt.subplots(figsize=size, dpi=100)
+    im = ax.imshow(values, origin="lower", aspect="auto", cmap="gray")
+    ax.set_xticks(range(len(cols)), [f"{c:g}" for c in cols])
+    ax.set_yticks(range(len(rows)), [f"{r:g}" for r in rows])
+    ax.set_xlabel(col_label)
+    ax.set_ylabel(row_label)
+    finite = values[np.isfinite(values)]
+    mid = float(np.mean([finite.min(), finite.max()])) if finite.size else 0.0
+    for i in range(len(rows)):
+        for j in range(len(cols)):
+            v = values[i, j]
+            text = str(annotate[i, j]) if annotate is not None else f"{v:.0f}"
+            if math.isfinite(v):
+                ax.text(j, i, text, ha="center", va="center", fontsize=6,
+                        color="k" if v > mid else "w")  # fmt: skip
+    fig.colorbar(im, ax=ax)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
