@@ -1,4 +1,4 @@
-"""``optexp train | evaluate | plot | presets | export | reproduce``: the command line.
+"""``optexp train | evaluate | plot | presets | export | reproduce | pgvar``: the command line.
 
 The train flags are generated from :class:`TrainConfig` (help text, choices and constraint from
 each field's metadata). Every bad input ends as one line on stderr and exit status 2.
@@ -182,9 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument(
         "out", metavar="FILE.pt2", help="output file; load with torch.export.load(FILE).module()"
     )
-    from optexp.experiments.cli import add_reproduce_parser
+    from optexp.experiments.cli import add_pgvar_parser, add_reproduce_parser
 
     add_reproduce_parser(sub)
+    add_pgvar_parser(sub)
     return parser
 
 
@@ -312,6 +313,12 @@ def _reproduce(args: argparse.Namespace) -> None:
     run_reproduce(args)
 
 
+def _pgvar(args: argparse.Namespace) -> None:
+    from optexp.experiments.cli import run_pgvar
+
+    run_pgvar(args)
+
+
 def main(argv: list[str] | None = None) -> None:
     from optexp.run.checkpoint import CheckpointError
     from optexp.run.guards import NonFiniteError
@@ -325,6 +332,7 @@ def main(argv: list[str] | None = None) -> None:
         "presets": _presets,
         "export": _export,
         "reproduce": _reproduce,
+        "pgvar": _pgvar,
     }
     try:
         commands[args.command](args)

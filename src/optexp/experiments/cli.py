@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
 
 from optexp.config import ConfigError
 
@@ -200,3 +204,146 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             workers=args.workers,
         )
     return paths
+
+
+# ---------------------------------------------------------------------------------------------
+# optexp pgvar: the policy-gradient bias/variance meter (experiments/pgvar.py) on a run's policy.
+
+PGVAR_GAMMAS = (0.9, 0.96, 0.98, 0.99, 0.995, 1.0)
+PGVAR_LAMS = (0.0, 0.5, 0.9, 0.96, 0.99, 1.0)
+
+
+def add_pgvar_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "pgvar",
+        help="measure the bias and variance of the GAE policy gradient over a γ × λ grid "
+        "against a high-sample gradient of the undiscounted return (heat maps)",
+    )
+    p.add_argument(
+        "--run",
+        default=None,
+        metavar="DIR",
+        help="a run folder: its policy, value function and observation normalizer are measured "
+        "(default: train a fresh cart-pole for --train-iters iterations first)",
+    )
+    p.add_argument(
+        "--train-iters",
+        type=_positive,
+        default=5,
+        help="without --run: cart-pole training iterations before measuring (default: 5)",
+    )
+    p.add_argument("--gammas", type=_floats, default=PGVAR_GAMMAS, help="γ values")
+    p.add_argument("--lams", type=_floats, default=PGVAR_LAMS, help="λ values")
+    p.add_argument(
+        "--batches", type=_positive, default=50, help="batches for the GAE estimates (default 50)"
+    )
+    p.add_argument(
+        "--reference-batches",
+        type=_positive,
+        default=200,
+        help="batches for the reference gradient (default 200)",
+    )
+    p.add_argument(
+        "--trajectories",
+        type=_positive,
+        default=20,
+        help="trajectories per batch (default 20, the thesis's cart-pole batch)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the measurement (default 0)")
+    p.add_argument(
+        "--out",
+        default="pgvar.png",
+        help="heat-map PNG; the numbers go to the same name with .json (default: pgvar.png)",
+    )
+
+
+class _OnRawObs(nn.Module):
+    """A network trained on normalized observations, applied to raw ones: ``net(norm(obs))``."""
+
+    def __init__(self, *, net: nn.Module, normalizer: Any) -> None:
+        super().__init__()
+        self.net = net
+        self.normalizer = normalizer
+
+    def forward(self, obs: Tensor) -> Any:
+        z = torch.as_tensor(self.normalizer(obs.detach().cpu().numpy()), dtype=obs.dtype)
+        return self.net(z)
+
+
+def _measure(run: Path, args: argparse.Namespace) -> Any:
+    from optexp.agent import load_run
+    from optexp.envs.make import make_env
+    from optexp.experiments.pgvar import measure_pg_bias_variance
+    from optexp.run.trainer import build
+
+    cfg, loaded = load_run(run, "measure")
+    cfg.num_envs, cfg.steps_per_iter = 1, 1  # the trainer's own env is not used
+    comp = build(cfg)
+    try:
+        comp.load_state_dict(loaded.state["components"])
+    finally:
+        comp.env.close()
+    vf = getattr(comp.algo, "vf", None)
+    if vf is None:
+        raise ConfigError(
+            f"run {str(run)!r} has no value function (algo {cfg.algo}, sampling {cfg.sampling}, "
+            f"baseline {cfg.baseline}): pgvar needs a policy-gradient run with a fitted V"
+        )
+    norm = comp.algo.normalizer
+    env = make_env(cfg.env, args.trajectories, seed=args.seed, **cfg.env_kwargs)
+    try:
+        return measure_pg_bias_variance(
+            policy=_OnRawObs(net=comp.algo.policy, normalizer=norm),
+            value_fn=_OnRawObs(net=vf, normalizer=norm),
+            env=env,
+            gammas=args.gammas,
+            lams=args.lams,
+            num_batches=max(2, args.batches),
+            reference_batches=max(2, args.reference_batches),
+            seed=args.seed,
+        )
+    finally:
+        env.close()
+
+
+def run_pgvar(args: argparse.Namespace) -> None:
+    import json
+    import tempfile
+
+    from optexp.experiments.pgvar import plot_pgvar
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".png":
+        raise ConfigError(f"--out {str(out)!r} must end in .png")
+    if out.is_dir():
+        raise ConfigError(f"--out {str(out)!r} is a folder")
+    if args.run is not None:
+        res = _measure(Path(args.run), args)
+    else:
+        import optexp
+
+        with tempfile.TemporaryDirectory() as tmp:
+            optexp.train(out=str(Path(tmp) / "run"), iters=args.train_iters, progress=False)
+            res = _measure(Path(tmp) / "run", args)
+    plot_pgvar(res, out)
+    data = {
+        "gammas": res.gammas.tolist(),
+        "lams": res.lams.tolist(),
+        "bias": res.bias.tolist(),
+        "bias_noise": res.bias_noise.tolist(),
+        "variance": res.variance.tolist(),
+        "variance_se": res.variance_se.tolist(),
+        "num_batches": res.num_batches,
+        "trajectories_per_batch": res.trajectories_per_batch,
+        "reference_batches": res.reference_batches,
+        "mean_episode_length": res.mean_episode_length,
+    }
+    out.with_suffix(".json").write_text(json.dumps(data, indent=2))
+    print("γ      λ      bias      (noise)   variance")
+    for i, g in enumerate(res.gammas):
+        for j, lm in enumerate(res.lams):
+            print(
+                f"{g:<6g} {lm:<6g} {res.bias[i, j]:<9.4g} ({res.bias_noise[i, j]:<7.3g}) "
+                f"{res.variance[i, j]:.4g}"
+            )
+    print(f"plot: {out}\nnumbers: {out.with_suffix('.json')}")

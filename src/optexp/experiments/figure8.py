@@ -97,11 +97,12 @@ def cells(
     if steps is not None and steps % n_envs:
         raise ValueError(f"steps {steps} per batch cannot be split over {n_envs} environments")
     gs = tuple(sorted({*gammas, CURVE_GAMMA}))
+    # seed-major: a grid stopped part-way has whole heat maps for the seeds it finished
     return [
         Cell(TASK, setting(g, lm), s, cell_config(g, lm, iters=iters, envs=n_envs, steps=steps))
+        for s in range(n_seeds)
         for g in gs
         for lm in lams
-        for s in range(n_seeds)
     ]
 
 
