@@ -174,10 +174,9 @@ class SinglePathGAE:
             )
         r = returns[keep].view(-1, 1)
         b = time_baseline(r, batch.timesteps[keep].view(-1, 1))  # b(k): mean R at step k
+        adv = (r - b).view(-1)  # Â_t = R_t − b(k_t), sec. 4.6.3's "No VF"
         return Sample(
-            batch=UpdateBatch(
-                obs=batch.obs[keep], actions=batch.actions[keep], scores=(r - b).view(-1)
-            ),
+            batch=UpdateBatch(obs=batch.obs[keep], actions=batch.actions[keep], scores=adv),
             env_steps=batch.num_steps,
             episodes=EpisodeStats.of(batch.episode_returns, batch.episode_lengths),
         )
