@@ -15,9 +15,10 @@ at γ = 0.995, with policy and value both tanh 100-50-25 (sec. 4.6.2):
 and standing up), 1000 iterations (the thesis states 1000 for the biped; its quadruped and
 standing plots are taken to span as many), 9 seeds for the biped and 5 for the others: a
 many-core job (the thesis: 2 h per biped trial on 16 cores, 4 h per other trial on 32).
-``--scale small``: 2 × 4000-step batches, 50 iterations (100 for standing up) and 3 seeds, sized
-from measured iteration times (about 5 s) so that each figure finishes in about two hours on one
-worker of this 2-core machine; it shows the start of learning only.
+``--scale small``: 2 × 4000-step batches, 30 iterations (50 for standing up) and 3 seeds, sized
+from measured iteration times (about 10 s per 8000-step iteration on this shared 2-core machine,
+BENCHMARKS.md) so that each figure finishes in about two hours on one worker; it shows the start
+of learning only.
 """
 
 from __future__ import annotations
@@ -46,9 +47,9 @@ ENV_IDS = {
 # (No VF needs complete returns: it leaves out a segment the batch's end cuts).
 SCALES: dict[str, dict[str, dict[str, int]]] = {
     "small": {
-        "biped": {"iters": 50, "steps": 8000, "envs": 2, "seeds": 3},
-        "quadruped": {"iters": 50, "steps": 8000, "envs": 2, "seeds": 3},
-        "standup": {"iters": 100, "steps": 8000, "envs": 2, "seeds": 3},
+        "biped": {"iters": 30, "steps": 8000, "envs": 2, "seeds": 3},
+        "quadruped": {"iters": 30, "steps": 8000, "envs": 2, "seeds": 3},
+        "standup": {"iters": 50, "steps": 8000, "envs": 2, "seeds": 3},
     },
     "thesis": {
         "biped": {"iters": 1000, "steps": 50_000, "envs": 10, "seeds": 9},
