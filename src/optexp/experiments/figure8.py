@@ -166,9 +166,11 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
     ]
     for i, g in enumerate(gammas):
         row = [
-            f"{m[i, j]:.0f} ± {se[i, j]:.0f} ({n[i, j]})" if n[i, j] else "—"
+            "—" if not n[i, j]
+            else f"{m[i, j]:.0f} (1)" if n[i, j] == 1
+            else f"{m[i, j]:.0f} ± {se[i, j]:.0f} ({n[i, j]})"
             for j in range(len(lams))
-        ]
+        ]  # fmt: skip
         lines.append(f"| {g:g} | " + " | ".join(row) + " |")
     if np.isfinite(m).any():
         i, j = np.unravel_index(np.nanargmax(m), m.shape)
