@@ -13,8 +13,8 @@ region of Eq. (33-34) on TD(λ) targets, TRPO with δ = 0.01. Batches are ``num_
 steps: ``--scale thesis`` uses 20 × 1000 (the thesis's "20 trajectories of at most 1000 steps"
 once the pole balances for the whole 1000 steps; our sampler collects a fixed number of steps,
 so early batches hold more, shorter, episodes than the thesis's) and 21 seeds; ``small``, the
-default, 5 × 1000 steps and 5 seeds (about 6 s per run on this machine, so the 72-cell grid × 5
-seeds takes about 40 minutes on one worker).
+default, 5 × 1000 steps and 5 seeds (5.5 s per run on this shared machine: the 72-cell grid × 5
+seeds took 36 minutes on one worker, BENCHMARKS.md).
 """
 
 from __future__ import annotations
