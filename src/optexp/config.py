@@ -507,6 +507,11 @@ class TrainConfig:
                 f"steps_per_iter {self.steps_per_iter} cannot be split evenly over num_envs "
                 f"{self.num_envs}: use a multiple of num_envs, e.g. {alts}"
             )
+        if self.baseline == "time" and self.sampling == "vine":
+            raise ConfigError(
+                "baseline 'time' (No VF, sec. 4.6.3) is for single_path sampling: the vine "
+                "estimates Q by rollouts and uses no baseline"
+            )
         if self.total_steps is not None:
             self.iters = -(-self.total_steps // self.steps_per_iter)
             Int(lo=1, hi=10**8).coerce("iters (from total_steps)", self.iters)
