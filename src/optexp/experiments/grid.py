@@ -246,10 +246,17 @@ def plot_panels(
         ax.set_xlabel(x.replace("_", " "))
         ax.set_ylabel("mean episode return")
         ax.grid(alpha=0.3)
-    axes[-1].legend(fontsize=7, loc="best")
+    handles: dict[str, Any] = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab.rsplit(" (", 1)[0], h)  # one entry per setting
+    fig.legend(
+        list(handles.values()), list(handles), fontsize=7, loc="center right", frameon=False
+    )
+    fig.subplots_adjust(right=0.85)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.86, 1))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
