@@ -8,8 +8,8 @@ B="python benchmarks/trpo_returns.py run --steps ${STEPS:-1000000}"
 P2="cg_iters=25 vf_iters=20 vf_batch_size=128"   # the MuJoCo preset that optexp ships (config.py)
 # tag -p3: after the π_old fix (the line search's KL now includes log σ); -p2 runs predate it
 cells=()
+for s in 1 2 0 3 4; do cells+=("optexp -p3 Hopper-v5 $s"); done  # the -p2 low seeds first
 cells+=("optexp -p3 Ant-v5 0 log_std_init=-1")
-for s in 0 1 2 3 4; do cells+=("optexp -p3 Hopper-v5 $s"); done
 for s in 0 1 2 3 4; do cells+=("optexp -p3 Walker2d-v5 $s"); done
 for s in 1 2 3 4; do cells+=("optexp -p3 Ant-v5 $s log_std_init=-1"); done
 for s in 0 1 2 3 4; do cells+=("optexp -p3 Swimmer-v5 $s"); done
