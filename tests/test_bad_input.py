@@ -491,3 +491,13 @@ def test_nonfinite_observation_names_the_sub_environment(normalize, where, in_tm
     argv = ["train", *SMALL, "--env", "optexp_test_envs:make_bad_second", "--env-kwargs", kw]
     argv += [normalize, "--out", str(in_tmp / "o")]
     _expect_one_line(argv, "non-finite observation " + where, capsys, in_tmp)
+
+
+def test_empirical_fisher_with_enumerated_vine_actions_is_one_line(tmp_path, capsys):
+    argv = ["train", "--env", "CartPole-v1", "--sampling", "vine", "--fisher", "empirical"]
+    argv += ["--iters", "1", "--out", str(tmp_path / "r"), "--no-progress"]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "enumerates them" in err[0]
+    assert not (tmp_path / "r").exists()

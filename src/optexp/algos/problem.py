@@ -82,10 +82,13 @@ class PolicyGradientProblem:
             raise ValueError(f"kl {kl!r} unknown: use mean or max")
         if fisher not in FISHER_KINDS:
             raise ValueError(f"fisher {fisher!r} unknown: use analytic, hessian or empirical")
-        if fisher == "empirical" and batch.estimator == "exact_sum":
+        if fisher == "empirical" and (
+            batch.estimator == "exact_sum" or batch.behavior_log_prob is not None
+        ):
             raise ValueError(
                 "the empirical FIM needs actions sampled from π; the vine's exact sum "
-                "enumerates them: use --fisher analytic or hessian with discrete vine sampling"
+                "enumerates them and its uniform q draws them elsewhere: use --fisher analytic "
+                "or hessian with discrete vine sampling"
             )
         self.policy = policy
         self.batch = batch

@@ -250,9 +250,7 @@ def plot_panels(
     for ax in axes:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab.rsplit(" (", 1)[0], h)  # one entry per setting
-    fig.legend(
-        list(handles.values()), list(handles), fontsize=7, loc="center right", frameon=False
-    )
+    fig.legend(list(handles.values()), list(handles), fontsize=7, loc="center right", frameon=False)
     fig.subplots_adjust(right=0.85)
     if title:
         fig.suptitle(title)

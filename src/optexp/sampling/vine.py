@@ -140,6 +140,14 @@ class VineSampler:
         k = cfg.vine_actions_per_state
         if isinstance(space, gym.spaces.Discrete) and space.n <= cfg.vine_enumerate_max:
             k = int(space.n)
+        if cfg.fisher == "empirical" and not isinstance(space, gym.spaces.Box):
+            from optexp.config import ConfigError
+
+            raise ConfigError(
+                f"fisher 'empirical' needs actions sampled from π, but vine sampling on "
+                f"{cfg.env}'s discrete actions enumerates them or draws them from a uniform q: "
+                "use --fisher analytic or hessian"
+            )
         per_round = max(1, cfg.vine_branch_envs // k)
         branch = check_restorable(make_env(cfg.env, k * per_round, seed=cfg.seed + 3), cfg.env)
         return cls(
