@@ -284,8 +284,15 @@ def test_ctrl_c_prints_folder_and_resume_command(tmp_path):
     d = tmp_path / "r"
     cmd = [sys.executable, "-m", "optexp.cli", "train", "--out", str(d), "--iters", "100000"]
     cmd += ["--steps-per-iter", "200", "--num-envs", "2", "--no-progress"]
+    # a shell that starts jobs in the background (`cmd &`, as CI runners may) makes its children
+    # ignore SIGINT, and Python then installs no KeyboardInterrupt handler: restore the default
     proc = subprocess.Popen(
-        cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV
+        cmd,
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        env=ENV,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.time() + 60
     while time.time() < deadline and len(list_checkpoints(d)) < 1:
