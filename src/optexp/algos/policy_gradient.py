@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -35,15 +36,8 @@ if TYPE_CHECKING:
 
 
 def obs_size(env: VecEnv) -> int:
-    """The number of entries of one observation (observations of any shape are flattened by
-    the MLPs)."""
-    shape = env.single_observation_space.shape
-    if shape is None:
-        raise ValueError(f"observation space {env.single_observation_space} has no shape")
-    n = 1
-    for d in shape:
-        n *= int(d)
-    return n
+    """The number of entries of one observation (the MLPs flatten observations of any shape)."""
+    return int(np.prod(env.single_observation_space.shape))
 
 
 def make_actor(cfg: TrainConfig, env: VecEnv) -> tuple[nn.Module, Normalizer]:

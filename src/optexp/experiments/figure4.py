@@ -203,9 +203,10 @@ def summarize(grid: list[Cell], out: Path, tasks: tuple[str, ...], settings: tup
     )
     # the plot: natural gradient at its best step size per task
     plot_groups = {}
+    best = {t: best_npg(groups, t) for t in tasks}
     for (t, s), runs in groups.items():
         if s.startswith("npg-"):
-            if s == best_npg(groups, t):
+            if s == best.get(t):
                 plot_groups[(t, "npg (best step)")] = runs
         else:
             plot_groups[(t, s)] = runs
