@@ -39,6 +39,8 @@ CTRL_W = {
     "ThesisHumanoidStandup-v0": 1e-5,
 }
 IMPACT_W = {"ThesisWalker2d-v0": 1e-5, "ThesisHumanoid-v0": 1e-5, "ThesisAnt-v0": 1e-3}
+# each force component is clipped to ±1 N (rllab's convention)
+IMPACT_CLIP = {"ThesisWalker2d-v0": 1.0, "ThesisHumanoid-v0": 1.0, "ThesisAnt-v0": 1.0}
 
 
 def test_import_registers_without_mujoco():
@@ -119,6 +121,8 @@ def _hand_terms(env_id, model, qpos_before, data, action, units="control"):
             else list(range(1, model.nbody))
         )
         f = data.cfrc_ext[bodies, 3:]
+        if IMPACT_CLIP[env_id] is not None:
+            f = np.clip(f, -IMPACT_CLIP[env_id], IMPACT_CLIP[env_id])
         terms["reward_impact"] = -IMPACT_W[env_id] * float(np.sum(f**2))
     if env_id == "ThesisHumanoid-v0":
         terminated = after.subtree_com[1][2] < 0.8
@@ -184,7 +188,7 @@ def test_reward_terms_and_termination_by_hand(env_id, units):
 @needs_mujoco
 def test_ground_forces_leave_out_self_contacts():
     """On the humanoid the robot touches itself: those forces are not impacts."""
-    env = gym.make("ThesisHumanoid-v0")
+    env = gym.make("ThesisHumanoid-v0", impact_clip=None)
     u = env.unwrapped
     model, data = u.model, u.data
     from optexp.envs.locomotion_envs import ground_contact_forces
@@ -207,6 +211,59 @@ def test_ground_forces_leave_out_self_contacts():
             if term:
                 break
     assert seen >= 1
+
+
+@needs_mujoco
+@pytest.mark.parametrize("env_id", ["ThesisWalker2d-v0", "ThesisHumanoid-v0", "ThesisAnt-v0"])
+def test_impact_clip_makes_standing_still_pay(env_id):
+    """The thesis's offsets reward long episodes: with the ±1 N clip a robot standing still on the
+    v5 model earns more than it pays; with the raw forces the humanoid's support force outweighs
+    the +0.2 (docs/tasks.md), which is why the clip is the default."""
+    totals = {}
+    for clip in (1.0, None):
+        env = gym.make(env_id, impact_clip=clip)
+        env.reset(seed=0)
+        n = 2 if env_id == "ThesisWalker2d-v0" else env.unwrapped.model.nbody - 1
+        impacts = []
+        for _ in range(30):  # let it settle onto the floor
+            _, _, term, _, info = env.step(np.zeros(env.action_space.shape))
+            impacts.append(info["reward_impact"])
+            assert not term
+        totals[clip] = float(np.mean(impacts[10:]))
+        if clip is not None:  # at most 3 clipped components per body
+            assert -IMPACT_W[env_id] * 3 * n * clip**2 <= totals[clip] < 0
+        env.close()
+    alive = {"ThesisWalker2d-v0": 1.0, "ThesisHumanoid-v0": 0.2, "ThesisAnt-v0": 0.05}[env_id]
+    assert totals[1.0] + alive > 0.9 * alive
+    if env_id == "ThesisHumanoid-v0":
+        assert totals[None] + alive < 0  # unclipped, standing still loses reward
+
+
+@needs_mujoco
+def test_walker_random_policy_is_not_paid_to_fall():
+    """Unclipped, the walker's impact term under random actions outweighs its +1 alive bonus, so
+    ending the episode early pays; clipped, a step of staying up is worth more than falling."""
+    for clip, pays_to_fall in ((1.0, False), (None, True)):
+        env = gym.make("ThesisWalker2d-v0", impact_clip=clip)
+        env.action_space.seed(0)
+        impacts, alive = [], []
+        for ep in range(5):
+            env.reset(seed=ep)
+            while True:
+                _, _, term, trunc, info = env.step(env.action_space.sample())
+                impacts.append(info["reward_impact"])
+                alive.append(info["reward_alive"])
+                if term or trunc:
+                    break
+        assert (np.mean(impacts) + np.mean(alive) < 0) == pays_to_fall
+        env.close()
+
+
+@needs_mujoco
+@pytest.mark.parametrize("clip", [0.0, -1.0, float("nan")])
+def test_impact_clip_rejects_bad_values(clip):
+    with pytest.raises(ValueError, match="impact_clip"):
+        gym.make("ThesisAnt-v0", impact_clip=clip)
 
 
 @needs_mujoco

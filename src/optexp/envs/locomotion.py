@@ -15,8 +15,9 @@ ThesisAnt-v0               v_fwd − 1e-6‖u‖² − 1e-3‖f_impact‖² + 0.
 ThesisHumanoidStandup-v0   −(h_head − 1.5)² − 1e-5‖u‖²                             2000
 =========================  ======================================================  =========
 
-u is the vector of joint torques in N·m (gear × MuJoCo's ``actuator_force``), f the ground's
-contact forces in N on each robot body; every choice where the thesis is silent is listed in
+u is the actuators' input, the action clamped to its control range (``effort_units="torque"``:
+the joint torques, gear × that), f the ground's contact forces in N on each robot body, each
+component clipped to ±1 N (``impact_clip``); every choice where the thesis is silent is listed in
 docs/tasks.md and in each class's docstring.
 """
 

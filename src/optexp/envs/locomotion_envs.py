@@ -8,13 +8,16 @@ distribution. Registered by
 
 Quantities (the same in every class):
 
-* u, the joint torques in N·m: gear × ``data.actuator_force`` (for these motor actuators the
-  control clamped to its range), not the policy's raw action.
+* u, the effort in ‖u‖²: the actuators' input, the policy's action clamped to its control range
+  (``effort_units="control"``, the default, rllab's and Gymnasium's units), or the joint torques
+  in N·m, gear × ``data.actuator_force`` (``effort_units="torque"``).
 * v_fwd, the forward velocity: (x_after − x_before) / dt over one control step, x the root's
   ``qpos[0]`` for the 2D robots and the x of the whole-body centre of mass for the 3D ones.
 * f_impact: the ground's contact forces on the robot, from MuJoCo's contact data
   (``mj_contactForce`` per contact, rotated to the world frame and summed per body);
-  ‖f_impact‖² = Σ_bodies ‖F_b‖². Contacts of the robot with itself are not impacts and are left out.
+  ‖f_impact‖² = Σ_bodies ‖F_b‖², each component first clipped to ±``impact_clip`` N (1 N by
+  default, rllab's convention). Contacts of the robot with itself are not
+  impacts and are left out.
 * the observation is the full state, all generalized positions (the root's x, and y in 3D,
   included) and velocities: sec. 3.8.1 says "the states of the robots are their generalized
   positions and velocities", and its dimensions match only with the root position in (swimmer 10,
@@ -101,6 +104,25 @@ def ground_contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndar
         else:
             out[b1] -= f_world
     return out
+
+
+def impact_penalty(forces: np.ndarray, weight: float, clip: float | None) -> float:
+    """−weight · ‖f_impact‖² (sec. 4.6.2), each force component first clipped to ±``clip`` N.
+
+    forces: [bodies, 3] ground contact forces (N). ``clip=None`` squares the forces as they are.
+    The clip is rllab's (the thesis's code base: ``np.clip(cfrc_ext, -1, 1)`` in its humanoid and
+    ant), and it is what makes the thesis's constant offsets reward long episodes on the v5 robots:
+    unclipped, the static support force alone costs a standing v5 humanoid about 0.85 a step
+    against its +0.2 (docs/tasks.md).
+    """
+    f = forces if clip is None else np.clip(forces, -clip, clip)
+    return -weight * float(np.sum(f * f))
+
+
+def _check_clip(clip: float | None) -> float | None:
+    if clip is not None and not (np.isfinite(clip) and clip > 0):
+        raise ValueError(f"impact_clip must be a positive number of newtons or None, got {clip!r}")
+    return clip
 
 
 class _ThesisStep:
@@ -224,10 +246,12 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):
     """Walker, sec. 3.8.1: the hopper's reward minus a penalty for strong foot impacts.
 
     r = v_x − 1e-5‖u‖² + 1[s' not terminal] − 1e-5 Σ_feet ‖F_foot‖², F_foot the ground's
-    contact force on the foot body (N). The thesis gives neither the impact term's form nor its
-    weight: the quadratic form and the weight 1e-5 are its 3D biped's (sec. 4.6.2), and the base
-    reward is the hopper's (Figure 4's note: standing still scores 1 per step for the hopper and
-    the walker). Ends as Walker2d-v5: torso height outside (0.8, 2.0) or angle outside (−1, 1).
+    contact force on the foot body (N), each component clipped to ±1 N (``impact_clip``, as the
+    3D tasks; ``None`` for the raw forces, under which a random policy pays about 1.9 a step and
+    is paid to fall). The thesis gives neither the impact term's form nor its weight: the
+    quadratic form and the weight 1e-5 are its 3D biped's (sec. 4.6.2), and the base reward is
+    the hopper's (Figure 4's note: standing still scores 1 per step for the hopper and the
+    walker). Ends as Walker2d-v5: torso height outside (0.8, 2.0) or angle outside (−1, 1).
     Walker2d-v5's model (``walker2d_v5.xml``), timestep (0.008 s) and reset; observation the full
     state (18 numbers, velocities clipped to ±10 as in v5); 1000 steps.
     """
@@ -240,6 +264,7 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):
         effort_units: str = "control",
         ctrl_cost_weight: float = 1e-5,
         impact_cost_weight: float = 1e-5,
+        impact_clip: float | None = 1.0,
         alive_bonus: float = 1.0,
         **kwargs: Any,
     ) -> None:
@@ -250,6 +275,7 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
+        self.impact_clip = _check_clip(impact_clip)
         self.alive_bonus = alive_bonus
         self._feet = np.array([self.model.body(name).id for name in self.FEET])
 
@@ -264,7 +290,7 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):
             "reward_forward": v_fwd,
             "reward_ctrl": -self.thesis_ctrl_cost_weight * float(u @ u),
             "reward_alive": 0.0 if terminated else self.alive_bonus,
-            "reward_impact": -self.impact_cost_weight * float(np.sum(f * f)),
+            "reward_impact": impact_penalty(f, self.impact_cost_weight, self.impact_clip),
         }
 
 
@@ -289,7 +315,8 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):
     actuators, not the thesis's 10) at a 0.005 s physics step × 2 = 0.01 s; observation qpos and
     qvel (47 numbers: the state, as in the thesis; v5's cinert/cvel/qfrc_actuator/cfrc_ext terms
     are off); reset uniform ±0.01 around the reference configuration (v5's); 2000 steps. The
-    +0.2 is a constant on every step.
+    +0.2 is a constant on every step. Each contact-force component is clipped to ±1 N before
+    squaring (``impact_clip``, rllab's convention; ``None`` for the raw forces).
     """
 
     SIM_TIMESTEP = 0.005
@@ -300,6 +327,7 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):
         effort_units: str = "control",
         ctrl_cost_weight: float = 1e-5,
         impact_cost_weight: float = 1e-5,
+        impact_clip: float | None = 1.0,
         alive_bonus: float = 0.2,
         min_com_height: float = 0.8,
         **kwargs: Any,
@@ -314,6 +342,7 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
+        self.impact_clip = _check_clip(impact_clip)
         self.alive_bonus = alive_bonus
         self.min_com_height = min_com_height
 
@@ -327,7 +356,7 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):
         return {  # sec. 4.6.2 table, 3D biped locomotion
             "reward_forward": v_fwd,
             "reward_ctrl": -self.thesis_ctrl_cost_weight * float(u @ u),
-            "reward_impact": -self.impact_cost_weight * float(np.sum(f * f)),
+            "reward_impact": impact_penalty(f, self.impact_cost_weight, self.impact_clip),
             "reward_alive": self.alive_bonus,
         }
 
@@ -340,6 +369,8 @@ class ThesisAnt(_Thesis3D, AntEnv):
     control step (0.01 s); observation qpos and qvel (29 numbers, as the thesis's; no cfrc_ext);
     reset uniform ±0.1 around the reference configuration for both qpos and qvel (v5 draws qvel
     from a normal); 2000 steps. v_fwd is the centre of mass's x velocity (v5 uses the torso's).
+    Each contact-force component is clipped to ±1 N before squaring (``impact_clip``, rllab's
+    convention; ``None`` for the raw forces).
     """
 
     SIM_TIMESTEP = 0.01
@@ -350,6 +381,7 @@ class ThesisAnt(_Thesis3D, AntEnv):
         effort_units: str = "control",
         ctrl_cost_weight: float = 1e-6,
         impact_cost_weight: float = 1e-3,
+        impact_clip: float | None = 1.0,
         alive_bonus: float = 0.05,
         min_com_height: float = 0.2,
         **kwargs: Any,
@@ -363,6 +395,7 @@ class ThesisAnt(_Thesis3D, AntEnv):
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
+        self.impact_clip = _check_clip(impact_clip)
         self.alive_bonus = alive_bonus
         self.min_com_height = min_com_height
 
@@ -383,7 +416,7 @@ class ThesisAnt(_Thesis3D, AntEnv):
         return {  # sec. 4.6.2 table, quadruped locomotion
             "reward_forward": v_fwd,
             "reward_ctrl": -self.thesis_ctrl_cost_weight * float(u @ u),
-            "reward_impact": -self.impact_cost_weight * float(np.sum(f * f)),
+            "reward_impact": impact_penalty(f, self.impact_cost_weight, self.impact_clip),
             "reward_alive": self.alive_bonus,
         }
 

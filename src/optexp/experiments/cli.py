@@ -133,6 +133,12 @@ def add_reproduce_parser(sub: argparse._SubParsersAction) -> None:
         default=max(1, min(2, os.cpu_count() or 1)),
         help="parallel worker processes (default: min(2, CPU cores))",
     )
+    r.add_argument(
+        "--retry-failed",
+        action="store_true",
+        help="rerun cells that failed before (their error is in <cell>/failed.txt); by default "
+        "they are skipped",
+    )
 
 
 def run_reproduce(args: argparse.Namespace) -> None:
@@ -174,6 +180,7 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             tasks=_check_subset("task", args.tasks, figure4.TASKS, fig),
             settings=_check_subset("setting", args.algos, figure4.SETTINGS, fig),
             workers=args.workers,
+            retry_failed=args.retry_failed,
         )
     elif fig == "figure8":
         from optexp.experiments import figure8
@@ -188,6 +195,7 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             envs=args.envs,
             steps=args.steps,
             workers=args.workers,
+            retry_failed=args.retry_failed,
         )
     else:
         from optexp.experiments import figure9
@@ -202,6 +210,7 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             iters=args.iters,
             steps=args.steps,
             workers=args.workers,
+            retry_failed=args.retry_failed,
         )
     return paths
 

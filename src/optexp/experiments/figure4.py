@@ -82,6 +82,8 @@ def setting_config(task: str, setting: str, scale: str) -> dict[str, Any]:
     }
     if task != "cartpole":
         base.update(normalize_obs=True, vf_hidden=(64, 64), lam=0.97, fvp_subsample=0.1)
+    if task == "walker":  # recorded in each run's config.json: the reward's impact clip
+        base["env_kwargs"] = {"impact_clip": 1.0}
     algo, _, arg = setting.partition("-")
     if setting == "trpo":
         return {**base, "algo": "trpo"}
@@ -165,6 +167,7 @@ def reproduce(
     tasks: tuple[str, ...] = TASKS,
     settings: tuple[str, ...] = SETTINGS,
     workers: int = 2,
+    retry_failed: bool = False,
     log: Any = print,
 ) -> dict[str, Path]:
     """Run (or continue) the grid, then write ``figure4.png``, ``summary.md`` and
@@ -180,7 +183,7 @@ def reproduce(
         msg = r.get("error") or f"final return {r['final_return']:.1f}"
         log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
 
-    run_grid(grid, out, workers=workers, on_done=done)
+    run_grid(grid, out, workers=workers, retry_failed=retry_failed, on_done=done)
     return summarize(grid, out, tasks, settings)
 
 

@@ -80,6 +80,8 @@ def setting_config(task: str, setting: str, scale: str) -> dict[str, Any]:
         "normalize_obs": True,
         "torch_threads": 1,
     }
+    if task in ("biped", "quadruped"):  # recorded in each run's config.json (docs/tasks.md)
+        base["env_kwargs"] = {"impact_clip": 1.0}
     if setting == "no-vf":
         return {**base, "baseline": "time", "lam": 1.0}
     kind, _, lam = setting.partition("-")
@@ -133,6 +135,7 @@ def reproduce(
     iters: int | None = None,
     steps: int | None = None,
     workers: int = 1,
+    retry_failed: bool = False,
     log: Any = print,
 ) -> dict[str, Path]:
     """Run (or continue) the grid, then write ``<figure>.png``, ``summary.md`` and
@@ -150,7 +153,7 @@ def reproduce(
         msg = r.get("error") or f"final return {r['final_return']:.1f}"
         log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
 
-    run_grid(grid, out, workers=workers, on_done=done)
+    run_grid(grid, out, workers=workers, retry_failed=retry_failed, on_done=done)
     shown = tuple(dict.fromkeys(c.task for c in grid))
     groups = collect(grid, out)
     (out / "summary.md").write_text(summary_table(groups, shown, settings) + "\n")

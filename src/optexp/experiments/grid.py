@@ -13,6 +13,7 @@ only build the list of cells and summarize it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import multiprocessing as mp
@@ -49,6 +50,56 @@ class Cell:
 
     def folder(self, out: Path) -> Path:
         return Path(out) / self.task / self.setting / f"s{self.seed}"
+
+
+class StaleCellError(ValueError):
+    """A cell's folder holds a run made with other settings than the cell asks for."""
+
+
+def _jsonable(key: str, v: Any) -> Any:
+    """``v`` as ``config.json`` stores field ``key``: aliases resolved, tuples as lists."""
+    from optexp.config import constraint
+
+    with contextlib.suppress(Exception):  # not a field or a bad value: the run reports it
+        v = constraint(key).coerce(key, v)
+    return json.loads(json.dumps(v, default=str))
+
+
+def stale_keys(cell: Cell, out: Path) -> list[str]:
+    """The config keys whose value in the cell's stored ``run/config.json`` differs from
+    ``cell.config`` (``[]`` when it agrees or no run was started). ``iters`` may grow on a run
+    that has not finished (it resumes to the new count)."""
+    path = cell.folder(out) / "run" / "config.json"
+    if not path.is_file():
+        return []
+    stored = json.loads(path.read_text())
+    done = (cell.folder(out) / DONE).is_file()
+    bad = []
+    for key, want in cell.config.items():
+        if key == "iters" and not done:
+            continue
+        if key not in stored or _jsonable(key, want) != stored[key]:
+            bad.append(key)
+    return bad
+
+
+def check_not_stale(cells: Sequence[Cell], out: Path) -> None:
+    """Raise :class:`StaleCellError` naming the first cell whose stored run disagrees with it.
+
+    A grid reuses finished cells; one finished under other settings (an edited figure driver,
+    another ``--iters``, another scale into the same ``--out``) would otherwise enter the figure
+    silently."""
+    for c in cells:
+        bad = stale_keys(c, out)
+        if bad:
+            stored = json.loads((c.folder(out) / "run" / "config.json").read_text())
+            diff = ", ".join(
+                f"{k} {stored.get(k, '<unset>')!r} → {_jsonable(k, c.config[k])!r}" for k in bad[:3]
+            )
+            raise StaleCellError(
+                f"{c.folder(out)} was run with other settings ({diff}): use another --out, or "
+                "delete that folder to rerun it"
+            )
 
 
 def cell_status(cell: Cell, out: Path) -> str:
@@ -120,9 +171,11 @@ def run_grid(
     """Run every unfinished cell, ``workers`` processes at a time; return their summaries.
 
     Finished cells are skipped; cells with a checkpoint resume; failed cells are skipped unless
-    ``retry_failed`` (their error is in ``failed.txt``).
+    ``retry_failed`` (their error is in ``failed.txt``). Raises :class:`StaleCellError` before
+    running anything if a cell's folder holds a run made with other settings.
     """
     out = Path(out)
+    check_not_stale(cells, out)
     todo = []
     for c in cells:
         st = cell_status(c, out)
