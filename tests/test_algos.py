@@ -201,7 +201,23 @@ def test_trust_region_full_step_lands_on_the_constraint_it_names(kl):
     s = torch.linalg.solve(A, g)
     step = flat_params(pol) - theta0
     cos = float(step @ s / (step.norm() * s.norm()))
-    assert cos == pytest.approx(1.0, abs=1e-8)
+    if kl == "mean":
+        assert cos == pytest.approx(1.0, abs=1e-8)
+    else:  # Eq. (13): the best step under every state's constraint, not the mean direction
+        assert cos < 0.999
+        from scipy.optimize import minimize
+
+        from optexp.optim.fisher import per_state_kl_matrices
+
+        an = per_state_kl_matrices(pol, b.obs).numpy()
+        gn = g.numpy()
+        cons = [{"type": "ineq", "fun": lambda x, m=m: 0.01 - 0.5 * x @ m @ x} for m in an]
+        ref = minimize(lambda x: -gn @ x, 1e-4 * gn, constraints=cons, method="SLSQP",
+                       options={"ftol": 1e-14, "maxiter": 1000})  # fmt: skip
+        assert ref.success
+        np.testing.assert_allclose(step.numpy(), ref.x, rtol=1e-3, atol=1e-5)
+        mean_step = s * math.sqrt(2 * 0.01 / float(max(s @ m @ s for m in torch.tensor(an))))
+        assert float(g @ step) > float(g @ mean_step)  # the mean direction, scaled, gains less
     assert torch.equal(pol.log_std.detach(), log_std0)  # frozen parameters never move
 
 

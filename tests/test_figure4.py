@@ -42,6 +42,8 @@ def test_max_kl_is_cart_pole_only_and_settings_are_checked():
     assert "max-kl" not in figure4.expand_settings(figure4.SETTINGS, "hopper")
     with pytest.raises(ValueError, match="unknown Figure 4 task"):
         figure4.cells(tasks=("pong",))
+    with pytest.raises(ValueError, match="max-kl runs on the cart-pole only"):
+        figure4.cells(tasks=("hopper",), settings=("max-kl",))
     cfg = figure4.setting_config("hopper", "vine", "thesis")
     assert cfg["vine_rollout_len"] == 100 and cfg["vine_q_values"] == 2500
     assert cfg["policy_hidden"] == (50,) and cfg["num_envs"] == 16

@@ -323,7 +323,7 @@ class TrainConfig:
     gamma: float = _doc("discount γ", check=Real(lo=0.0, hi=1.0), default=0.99)
     lam: float = _doc("GAE λ (Eq. 26)", check=Real(lo=0.0, hi=1.0), default=0.97)
     max_kl: float = _doc(
-        "trust region δ on the mean KL (Eq. 14)",
+        "trust region δ on the KL that --kl names (the mean, Eq. 14, or the max, Eq. 13)",
         check=Real(lo=0.0, hi=10.0, lo_open=True),
         default=0.01,
     )

@@ -9,6 +9,7 @@ empirical-FIM variant only in ``fisher``.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import Literal
 
@@ -23,14 +24,21 @@ from optexp.optim.fisher import (
     empirical_fvp,
     kl_hessian_fvp,
     per_state_kl_curvature,
+    per_state_kl_matrices,
     subsample_indices,
 )
+from optexp.optim.max_kl import MaxKLSolution, max_kl_direction
 from optexp.sampling.batch import UpdateBatch
 
 FisherKind = Literal["analytic", "hessian", "empirical"]
 KLKind = Literal["mean", "max"]
 FISHER_KINDS: tuple[str, ...] = ("analytic", "hessian", "empirical")
 KL_KINDS: tuple[str, ...] = ("mean", "max")
+# The exact max-KL step (Eq. 13, optexp.optim.max_kl) holds all N per-state P×P matrices: it runs
+# for policies of at most this many parameters and N·P² at most this many entries (the
+# cart-pole's linear policy: P = 6, N·P² = 180,000 at a 5,000-state batch).
+MAX_KL_EXACT_PARAMS = 64
+MAX_KL_EXACT_ENTRIES = 20_000_000
 
 
 def surrogate_loss(
@@ -99,6 +107,28 @@ class PolicyGradientProblem:
         self.generator = generator
         self.params = trainable(policy)
         self.scores = standardize(batch.scores) if normalize_scores else batch.scores
+        n_params = sum(p.numel() for p in self.params)
+        self.max_kl_exact = kl == "max" and (
+            n_params <= MAX_KL_EXACT_PARAMS and batch.size * n_params**2 <= MAX_KL_EXACT_ENTRIES
+        )
+        if kl == "max" and fisher == "empirical":
+            raise ValueError(
+                "--kl max constrains every state's own KL, whose Hessian is the analytic one: "
+                "use --fisher analytic (or hessian) with --kl max"
+            )
+        if kl == "max" and not self.max_kl_exact:
+            warnings.warn(
+                f"--kl max on a policy of {n_params} parameters over {batch.size} states: the "
+                f"exact Eq. (13) step needs N·P² = {batch.size * n_params**2:,} per-state "
+                f"matrix entries (limit {MAX_KL_EXACT_ENTRIES:,}, P ≤ {MAX_KL_EXACT_PARAMS}); "
+                "taking the mean-KL direction scaled to max KL = δ instead",
+                stacklevel=2,
+            )
+        # CG on the explicit P×P matrix of the exact max-KL step is exact after P iterations
+        self.min_cg_iters = n_params if self.max_kl_exact else 0
+        self._grad: Tensor | None = None
+        self._state_matrices: Tensor | None = None
+        self.max_kl_solution: MaxKLSolution | None = None
         with torch.no_grad():
             # a snapshot (detach copies a parameter-aliased log σ): the step rules move θ in
             # place, and π_old must not move with it
@@ -136,11 +166,28 @@ class PolicyGradientProblem:
 
     def gradient(self) -> Tensor:
         """g = ∇_θ L(θ) at θ_old, flat ``[P]``."""
-        return flat_grad(self.surrogate(self.policy(self.batch.obs)), self.params)
+        self._grad = flat_grad(self.surrogate(self.policy(self.batch.obs)), self.params)
+        return self._grad
 
     def fisher_product(self) -> FVP:
-        """v -> A v + damping·v on a random ``fvp_subsample`` of the batch (sec. 3.12.1)."""
+        """v -> A v + damping·v on a random ``fvp_subsample`` of the batch (sec. 3.12.1).
+
+        With the exact max-KL step, A is instead M_w = Σ_n w_n A_n over the whole batch, w the
+        dual weights of Eq. (13)'s per-state constraints (:func:`max_kl_direction`), so that
+        the solve A⁻¹g gives the max-KL direction.
+        """
         b = self.batch
+        if self.max_kl_exact:
+            g = self._grad if self._grad is not None else self.gradient()
+            self._state_matrices = per_state_kl_matrices(self.policy, b.obs)
+            sol = max_kl_direction(self._state_matrices, g, damping=self.damping)
+            self.max_kl_solution = sol
+            m = sol.matrix
+
+            def fvp(v: Tensor) -> Tensor:
+                return (m @ v.to(m.dtype)).to(v.dtype)
+
+            return fvp
         idx = subsample_indices(b.size, self.fvp_subsample, self.generator)
         obs = b.obs if idx is None else b.obs[idx]
         if self.fisher_kind == "analytic":
@@ -155,5 +202,16 @@ class PolicyGradientProblem:
         that the maximal step β s reaches max KL ≈ δ rather than mean KL ≈ δ. None for mean."""
         if self.kl_kind == "mean":
             return None
+        if self.max_kl_exact:  # max_n sᵀ(A_n + dI)s from the matrices the direction used
+            if self._state_matrices is None:
+                self.fisher_product()
+            a, d = self._state_matrices, self.damping
+            assert a is not None
+
+            def exact(s: Tensor) -> float:
+                s = s.to(a.dtype)
+                return float(torch.einsum("p,npq,q->n", s, a, s).max() + d * (s @ s))
+
+            return exact
         quad = per_state_kl_curvature(self.policy, self.batch.obs)
         return lambda s: float(quad(s).max())

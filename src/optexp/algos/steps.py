@@ -135,7 +135,7 @@ class TrustRegionRule(_Stateless):
             g,
             fvp,
             self.max_kl,
-            self.cg_iters,
+            max(self.cg_iters, problem.min_cg_iters),
             self.backtrack_ratio,
             self.max_backtracks,
             params=problem.params,

@@ -143,6 +143,12 @@ def cells(
         for s in expand_settings(settings, t):
             cfg = setting_config(t, s, scale)
             out += [Cell(t, s, seed, cfg) for seed in range(seeds)]
+    if not out:  # e.g. --tasks hopper --algos max-kl
+        raise ValueError(
+            f"no Figure 4 runs for tasks {', '.join(tasks)} and settings {', '.join(settings)}: "
+            "max-kl runs on the cart-pole only (sec. 3.8.1; the exact Eq. (13) step needs every "
+            "state's P×P Fisher matrix)"
+        )
     return out
 
 

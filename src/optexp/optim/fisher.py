@@ -104,6 +104,35 @@ def _jacobian_products(
     return jv, jtv
 
 
+def per_state_kl_matrices(policy: nn.Module, obs: Tensor) -> Tensor:
+    """``[N, P, P]``: every state's A_n = J_nᵀ M_n J_n (Eq. 21 per state), explicitly.
+
+    Built from P Jacobian-vector products (one per basis vector), so it costs P times one
+    analytic Fisher-vector product and N·P² numbers of memory: for small policies only (the
+    exact max-KL step of Eq. 13, :mod:`optexp.optim.max_kl`).
+    """
+    params = trainable(policy)
+    n_params = sum(p.numel() for p in params)
+    dist = policy(obs)
+    with torch.no_grad():
+        dist_old = dist.detach()
+    jv, _ = _jacobian_products(dist.params, params)
+    eye = torch.eye(n_params, dtype=params[0].dtype)
+    cols_j: list[list[Tensor]] = []
+    cols_mj: list[list[Tensor]] = []
+    for p in range(n_params):
+        j = jv(eye[p])  # per-state J_n e_p, one tensor per distribution parameter
+        mj = dist_old.fisher_product(j)
+        cols_j.append([t.reshape(t.shape[0], -1).detach() for t in j])
+        cols_mj.append([t.reshape(t.shape[0], -1).detach() for t in mj])
+    out = torch.zeros(obs.shape[0], n_params, n_params, dtype=params[0].dtype)
+    for i in range(len(cols_j[0])):
+        jm = torch.stack([c[i] for c in cols_j], -1)  # [N, d_i, P]
+        mjm = torch.stack([c[i] for c in cols_mj], -1)
+        out += torch.einsum("ndp,ndq->npq", jm, mjm)
+    return 0.5 * (out + out.transpose(1, 2))
+
+
 def kl_hessian_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
     """``v -> ∇²_θ mean KL(π_old ‖ π_θ) v + damping·v`` by double backprop (sec. 3.12.1)."""
     params = trainable(policy)
