@@ -25,6 +25,7 @@ def test_figure4_grid_resumes_and_writes_plot_and_table(tmp_path, tiny):
     table = paths["table"].read_text()
     for s in names:
         assert f"| cartpole | {s} | 2 |" in table
+    assert "cartpole: best natural-gradient step" in table
     assert paths["plot"].stat().st_size > 10_000
     # a second run skips every finished cell; a removed cell alone runs again
     before = [(c.folder(tmp_path) / DONE).stat().st_mtime_ns for c in grid]

@@ -30,7 +30,7 @@ from optexp.experiments.grid import Cell, collect, plot_panels, run_grid, summar
 
 TASKS = ("cartpole", "swimmer", "hopper", "walker")
 SETTINGS = ("trpo", "vine", "npg", "empirical", "max-kl", "cem", "cma")
-NPG_STEPS = (0.1, 0.3, 1.0, 3.0)  # factors of three (sec. 3.8.1)
+NPG_STEPS = (0.1, 0.3, 1.0, 3.0, 9.0, 27.0)  # factors of three (sec. 3.8.1)
 ENV_IDS = {
     "cartpole": "ContinuousCartPole-v0",
     "swimmer": "ThesisSwimmer-v0",
@@ -203,6 +203,24 @@ def summarize(grid: list[Cell], out: Path, tasks: tuple[str, ...], settings: tup
             if s not in all_settings:
                 all_settings.append(s)
     table = summary_table(groups, tasks, all_settings)
+    notes = []
+    for t in tasks:
+        b = best_npg(groups, t)
+        if b is not None:
+            edge = b in (f"npg-{NPG_STEPS[0]:g}", f"npg-{NPG_STEPS[-1]:g}")
+            notes.append(
+                f"- {t}: best natural-gradient step {b[4:]}"
+                + (
+                    " — at the end of the swept range, so the sweep may not contain the best"
+                    if edge
+                    else ""
+                )
+            )
+    if notes:
+        table += (
+            "\n\nNatural gradient (sec. 3.8.1: the best step of a sweep in factors of three):\n"
+        )
+        table += "\n".join(notes)
     (out / "summary.md").write_text(table + "\n")
     (out / "summary.json").write_text(
         json.dumps(
