@@ -95,3 +95,39 @@ def test_algorithm3_never_decreases_eta_and_respects_the_bound(seed):
         z = np.log(best) + 0.05 * rng.normal(size=best.shape)
         q = np.exp(z) / np.exp(z).sum(1, keepdims=True)
         assert m(best) >= m(q) - 1e-9
+
+
+# The checker must catch a broken step: each test below breaks one guarantee of Algorithm 3 and
+# expects the matching BoundViolationError (deleting that check in theory.py makes it fail).
+
+
+@pytest.mark.parametrize("seed", [0, 3, 4, 5])
+def test_algorithm3_checker_catches_a_zero_penalty(seed, monkeypatch):
+    """With C = 0 the step maximizes L alone (a policy-iteration step): η still rises, but L
+    overestimates it and Eq. (11)'s bound η ≥ L − C·D_KL^max = L fails at some iteration."""
+    import optexp.theory as th
+    from optexp.theory import BoundViolationError
+
+    monkeypatch.setattr(th, "penalty", lambda mdp, eps: 0.0)
+    mdp = FiniteMDP.random(5, 3, 0.6, seed=seed)
+    pi0 = _random_policy(5, 3, np.random.default_rng(seed))
+    with pytest.raises(BoundViolationError, match=r"η = .* < bound"):
+        approximate_policy_iteration(mdp, pi0, iters=8)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_algorithm3_checker_catches_an_update_that_lowers_eta(seed, monkeypatch):
+    """An update toward the worst actions (π̃ ∝ π·exp(−A)) lowers η while the bound with the
+    true C stays below it, so it is the monotonic-improvement check that must fire."""
+    import optexp.theory as th
+    from optexp.theory import BoundViolationError
+
+    def worse(ev, pi, C):
+        q = pi * np.exp(-ev.A)  # the opposite of an improvement step
+        return q / q.sum(1, keepdims=True)
+
+    monkeypatch.setattr(th, "maximize_penalized", worse)
+    mdp = FiniteMDP.random(5, 3, 0.6, seed=seed)
+    pi0 = _random_policy(5, 3, np.random.default_rng(seed))
+    with pytest.raises(BoundViolationError, match="η fell"):
+        approximate_policy_iteration(mdp, pi0, iters=8)
