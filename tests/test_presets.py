@@ -24,3 +24,33 @@ def test_table2_values(name, hidden, H, q):
     assert vine.sampling == "vine" and vine.vine_rollout_len == H and vine.vine_q_values == q
     assert vine.vine_actions_per_state == 4 and vine.num_envs == 16
     assert vine.vine_trunk_len == 1000
+
+
+THESIS_AND_SMALL = [
+    f"{scale}-{task}{v}"
+    for scale in ("thesis", "small")
+    for task in ("hopper", "swimmer", "walker")
+    for v in ("", "-vine")
+] + ["thesis-cartpole"]
+
+
+def test_presets_command_prints_each_file_path(capsys, tmp_path):
+    """``optexp presets`` shows where each preset file is, so an installed user can copy it; the
+    copy, edited, is a config file like any other."""
+    import json
+    from pathlib import Path
+
+    from optexp.cli import main
+
+    main(["presets"])
+    lines = capsys.readouterr().out.splitlines()
+    named = lines[next(i for i, line in enumerate(lines) if line.startswith("Named presets")) :]
+    paths = {Path(line.strip()).stem: Path(line.strip()) for line in named if ".toml" in line}
+    for name in THESIS_AND_SMALL:
+        assert name in paths, name
+        assert paths[name].is_absolute() and paths[name].is_file(), paths[name]
+    copy = tmp_path / "mine.toml"
+    copy.write_text(paths["small-hopper"].read_text().replace("iters = 25", "iters = 3"))
+    main(["train", "--config", str(copy), "--print-config"])
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["env"] == "ThesisHopper-v0" and cfg["iters"] == 3

@@ -280,11 +280,12 @@ def _presets(args: argparse.Namespace) -> None:
         keys = " ".join(f"{k}={_short(v)}" for k, v in p.items()) or "(field defaults)"
         print(f"  {env:<28} {keys}")
     named = named_presets()
-    print("\nNamed presets (optexp train --config NAME):")
+    print("\nNamed presets (optexp train --config NAME; copy a file to edit it):")
     if not named:
         print("  (none)")
-    for name, (_, desc) in named.items():
+    for name, (path, desc) in named.items():
         print(f"  {name:<28} {desc}")
+        print(f"  {'':<28} {path.resolve()}")
 
 
 def _short(v: Any) -> str:
