@@ -97,9 +97,26 @@ class ImageObs(Drift):
         self.observation_space = gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)
 
 
+class ShapedObs(Drift):
+    """A Drift whose observation is ``[2, 3]`` (the position, repeated): obs of any shape."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2, 3), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        obs, info = super().reset(seed=seed, options=options)
+        return np.repeat(obs[:, None], 3, 1), info
+
+    def step(self, action):
+        obs, *rest = super().step(action)
+        return (np.repeat(obs[:, None], 3, 1), *rest)
+
+
 gym.register("optexp_test_envs/Drift-v0", entry_point=Drift, max_episode_steps=50)
 gym.register("optexp_test_envs/DictActions-v0", entry_point=DictActions)
 gym.register("optexp_test_envs/ImageObs-v0", entry_point=ImageObs)
+gym.register("optexp_test_envs/ShapedObs-v0", entry_point=ShapedObs, max_episode_steps=50)
 
 
 def make_opaque() -> gym.Env:

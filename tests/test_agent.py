@@ -78,6 +78,26 @@ def test_export_gives_identical_actions(run, request, tmp_path):
     assert np.array_equal(one, agent.predict(obs[0]))
 
 
+def test_export_message_and_network_keep_the_observation_shape(tmp_path, capsys):
+    """A ``[2, 3]`` observation: the export says ``obs [B, 2, 3]`` (not the flat size) and the
+    exported network takes that shape."""
+    d = tmp_path / "shaped"
+    optexp.train(
+        env="optexp_test_envs:optexp_test_envs/ShapedObs-v0",
+        out=str(d),
+        iters=1,
+        steps_per_iter=100,
+        num_envs=2,
+        progress=False,
+    )
+    main(["export", str(d), str(tmp_path / "s.pt2")])
+    assert "obs [B, 2, 3] float32" in capsys.readouterr().out
+    module = torch.export.load(str(tmp_path / "s.pt2")).module()
+    obs = np.random.default_rng(0).normal(size=(5, 2, 3)).astype(np.float32)
+    with torch.no_grad():
+        assert np.array_equal(module(torch.from_numpy(obs)).numpy(), optexp.load(d).predict(obs))
+
+
 def test_export_through_cli(cartpole_run, tmp_path, capsys):
     main(["export", str(cartpole_run), str(tmp_path / "a.pt2")])
     assert "exported" in capsys.readouterr().out and (tmp_path / "a.pt2").stat().st_size > 0

@@ -230,6 +230,29 @@ def test_first_order_sgd_step_is_lr_times_policy_gradient():
     torch.testing.assert_close(flat_params(pol) - theta0, 0.1 * ghat)
 
 
+@pytest.mark.parametrize("rule", ["trust_region", "natural", "sgd", "adam"])
+def test_expected_gain_is_g_dot_delta_theta_for_every_rule(rule):
+    """``expected_gain`` is the linear model's gᵀΔθ (g = ∇L(θ_old)) whichever rule stepped, so
+    the column means the same for trpo, npg and vpg; for one SGD step it is ε‖g‖²."""
+    pol = _linear_gaussian()
+    b = _batch(pol, n=40)
+    theta0 = flat_params(pol)
+    prob = PolicyGradientProblem(policy=pol, batch=b, normalize_scores=False)
+    g = prob.gradient()
+    step = {
+        "trust_region": lambda: TrustRegionRule(max_kl=0.01),
+        "natural": lambda: NaturalGradientRule(step_size=0.3),
+        "sgd": lambda: FirstOrderRule(params=trainable(pol), optimizer="sgd", lr=0.1),
+        "adam": lambda: FirstOrderRule(params=trainable(pol), optimizer="adam", lr=0.01, steps=3),
+    }[rule]()
+    stats = step.step(prob)
+    delta = flat_params(pol) - theta0
+    assert stats.step_accepted == 1.0 and float(delta.abs().max()) > 0
+    assert stats.expected_gain == pytest.approx(float(g @ delta), rel=1e-9)
+    if rule == "sgd":
+        assert stats.expected_gain == pytest.approx(0.1 * float(g @ g), rel=1e-9)
+
+
 def test_trpo_update_with_frozen_parameters_does_not_crash_any_fisher():
     """requires_grad=False parameters are left out of every Fisher product and the step."""
     torch.manual_seed(0)

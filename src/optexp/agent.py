@@ -1,7 +1,7 @@
 """A trained policy for your own code: ``agent = optexp.load(run_dir)``.
 
 ``agent.predict(obs)`` applies the run's (frozen) observation normalizer, the policy and the
-action-space bounds, for one observation ``[obs_dim]`` or a batch ``[B, obs_dim]``.
+action-space bounds, for one observation ``[*obs_shape]`` or a batch ``[B, *obs_shape]``.
 ``agent.export(path)`` writes the deterministic acting network, normalizer included, as a
 ``torch.export`` program (``.pt2``) that gives the same actions as ``predict``.
 """
@@ -23,7 +23,7 @@ from optexp.run.checkpoint import CheckpointError, Loaded, load_latest
 
 
 class ActingNetwork(nn.Module):
-    """``obs [B, obs_dim] -> action``: normalizer, policy, mode, clipping to the action bounds.
+    """``obs [B, *obs_shape] -> action``: normalizer, policy, mode, clipping to the action bounds.
 
     Computes the normalizer in float64 exactly as :class:`~optexp.normalization.RunningNormalizer`
     does, so the actions equal :meth:`Agent.predict`'s bit for bit.
@@ -54,7 +54,7 @@ class ActingNetwork(nn.Module):
             self.register_buffer("high", torch.as_tensor(action_space.high, dtype=torch.float32))
 
     def normalized(self, obs: Tensor) -> Tensor:
-        """``[B, obs_dim]`` -> normalized float32 ``[B, obs_dim]``."""
+        """``[B, *obs_shape]`` -> normalized float32 ``[B, *obs_shape]``."""
         if not self.normalize:
             return obs.to(torch.float32)
         z = (obs.to(torch.float64) - self.obs_mean) * self.obs_inv_std
@@ -66,7 +66,7 @@ class ActingNetwork(nn.Module):
         return action
 
     def forward(self, obs: Tensor) -> Tensor:
-        """The deterministic action (mean, or most likely category) for ``obs [B, obs_dim]``."""
+        """The deterministic action (mean, or most likely category) for ``obs [B, *obs_shape]``."""
         return self.bound(self.policy(self.normalized(obs)).mode())
 
 

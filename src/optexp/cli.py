@@ -305,7 +305,8 @@ def _export(args: argparse.Namespace) -> None:
         path = agent.export(out)
     except OSError as e:
         raise ConfigError(f"cannot write {str(out)!r}: {e.strerror}") from None
-    print(f"exported: {path} (obs [B, {agent.obs_dim}] float32 -> deterministic action)")
+    shape = ", ".join(["B", *map(str, agent.obs_shape)])  # [B, *obs_shape]
+    print(f"exported: {path} (obs [{shape}] float32 -> deterministic action)")
 
 
 def _reproduce(args: argparse.Namespace) -> None:

@@ -19,6 +19,7 @@ from typing import Any, Literal, Protocol
 import torch
 
 from optexp.algos.problem import PolicyGradientProblem
+from optexp.networks import flat_params
 from optexp.optim.trust_region import TrustRegionResult, natural_step, trust_region_step
 
 
@@ -31,7 +32,8 @@ class PolicyStepStats:
         kl_max: the maximum over states of the same KL.
         entropy: mean entropy of π_new.
         surrogate_gain: L(θ_new) − L(θ_old).
-        expected_gain: the linear model's gᵀΔθ.
+        expected_gain: the linear model's gᵀΔθ, g = ∇L(θ_old) and Δθ = θ_new − θ_old (every
+            rule logs the same quantity; 0 when the step is rejected).
         line_search_steps: candidate steps evaluated (1 for fixed steps).
         step_accepted: 1 if θ moved.
         step_fraction: accepted fraction of the maximal step.
@@ -187,7 +189,8 @@ class FirstOrderRule:
     def step(self, problem: PolicyGradientProblem) -> PolicyStepStats:
         with torch.no_grad():
             l_old = float(problem.evaluate()[0])
-        g_norm = 0.0
+        theta_old = flat_params(problem.policy, problem.params)
+        g_old: torch.Tensor | None = None  # g = ∇L(θ_old), the first step's gradient
         for _ in range(self.steps):
             loss = -problem.surrogate(problem.policy(problem.batch.obs))
             self.optimizer.zero_grad(set_to_none=True)
@@ -195,17 +198,26 @@ class FirstOrderRule:
             grads = [p.grad for p in problem.params if p.grad is not None]
             if not all(bool(torch.isfinite(gr).all()) for gr in grads):
                 raise FloatingPointError("the policy gradient has non-finite entries")
-            g_norm = math.sqrt(sum(float(gr.pow(2).sum()) for gr in grads))
+            if g_old is None:
+                g_old = -torch.cat(
+                    [
+                        (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
+                        for p in problem.params
+                    ]
+                )
             self.optimizer.step()
         with torch.no_grad():
             l_new = float(problem.evaluate()[0])
+        assert g_old is not None  # steps >= 1
+        delta = flat_params(problem.policy, problem.params) - theta_old
+        expected = float(g_old @ delta)  # the linear model's gᵀΔθ, as the other rules log
         kl, kl_max, ent = _after(problem)
         return PolicyStepStats(
             kl=kl,
             kl_max=kl_max,
             entropy=ent,
             surrogate_gain=l_new - l_old,
-            expected_gain=g_norm,
+            expected_gain=expected,
             line_search_steps=float(self.steps),
             step_accepted=1.0,
             step_fraction=1.0,
