@@ -184,3 +184,70 @@ def test_observations_of_any_shape_train(tmp_path):
     b = c.algo.source.sampler.collect(c.policy, 64)
     assert b.obs.shape == (32, 2, 2, 2)
     c.env.close()
+
+
+# --- the SampleSource protocol (sampling/protocol.py) -----------------------------------------
+TINY = {
+    "env": "ContinuousCartPole-v0",
+    "steps_per_iter": 100,
+    "num_envs": 2,
+    "vine_trunk_len": 50,
+    "vine_q_values": 20,
+    "vine_rollout_len": 10,
+    "vine_branch_envs": 4,
+    "progress": False,
+}
+
+
+def test_both_sources_satisfy_the_sampler_protocol_and_restore_exactly():
+    """SinglePathGAE and VineSampler are SampleSources: collect(policy) -> Sample (one argument),
+    and set_state(get_state()) makes the next collect repeat bit for bit."""
+    import inspect
+
+    from optexp.algos import get_algorithm
+    from optexp.algos.policy_gradient import Sample, SinglePathGAE
+    from optexp.sampling import SampleSource, check_source
+    from optexp.sampling.batch import UpdateBatch
+    from optexp.sampling.vine import VineSampler
+
+    for sampling, kind in (("single_path", SinglePathGAE), ("vine", VineSampler)):
+        cfg = make_config({**TINY, "sampling": sampling})
+        algo = get_algorithm("trpo").from_config(cfg, make_env(cfg.env, cfg.num_envs, seed=0))
+        src = algo.source
+        assert type(src) is kind
+        assert isinstance(src, SampleSource) and check_source(src) is src
+        assert list(inspect.signature(src.collect).parameters) == ["policy"]
+        assert src.normalizer is algo.normalizer
+        state = copy.deepcopy(src.get_state())
+        first = src.collect(algo.policy)
+        assert isinstance(first, Sample) and isinstance(first.batch, UpdateBatch)
+        assert first.batch.obs.shape[1:] == (4,) and first.env_steps > 0
+        src.set_state(state)
+        again = src.collect(algo.policy)
+        for name in ("obs", "actions", "scores"):
+            assert torch.equal(getattr(first.batch, name), getattr(again.batch, name)), name
+        assert first.env_steps == again.env_steps
+
+
+def test_a_raw_sampler_is_refused_as_a_source_with_one_line():
+    """SinglePathSampler has collect(policy, n_steps) -> Batch: the same member names, but not
+    a SampleSource; the algorithm refuses it (and an object missing a member) at construction."""
+    import pytest
+
+    from optexp.sampling import check_source
+
+    raw = SinglePathSampler(make_env("cartpole", 2, seed=0), seed=0)
+    with pytest.raises(TypeError, match=r"collect must take exactly the policy.*n_steps"):
+        check_source(raw)
+
+    class NoRestore:
+        normalizer = None
+
+        def collect(self, policy):
+            return None
+
+        def get_state(self):
+            return {}
+
+    with pytest.raises(TypeError, match="NoRestore is not a SampleSource: it has no 'set_state'"):
+        check_source(NoRestore())

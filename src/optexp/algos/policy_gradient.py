@@ -1,8 +1,9 @@
 """The policy-gradient family on one loop (sec. 4.6.1): sample → estimate → policy step → V fit.
 
 :class:`PolicyGradientAlgorithm` holds what TRPO, natural gradient and vanilla policy gradient
-share: a policy, a sampler that yields an :class:`~optexp.sampling.batch.UpdateBatch` (single
-path with GAE, or vine), a value function where the sampler needs one, and a step rule. A
+share: a policy, a sampler (a :class:`~optexp.sampling.protocol.SampleSource`) that yields an
+:class:`~optexp.sampling.batch.UpdateBatch` (single path with GAE, or vine), a value function
+where the sampler needs one, and a step rule. A
 subclass only says which step rule (:meth:`make_rule`).
 
 Order within an iteration (sec. 4.6.1): advantages use V_φi; the policy steps to θ_i+1; only then
@@ -27,6 +28,7 @@ from optexp.normalization import Identity, Normalizer, RunningNormalizer
 from optexp.policies import make_policy
 from optexp.run.guards import check_batch_finite
 from optexp.sampling.batch import Batch, UpdateBatch
+from optexp.sampling.protocol import SampleSource, check_source
 from optexp.sampling.single_path import SinglePathSampler
 from optexp.values import ValueFitter, ValueFunction
 
@@ -198,7 +200,7 @@ class PolicyGradientAlgorithm:
         self,
         *,
         policy: nn.Module,
-        source: Any,
+        source: SampleSource,
         rule: StepRule,
         vf: ValueFunction | None,
         fitter: ValueFitter | None,
@@ -210,7 +212,7 @@ class PolicyGradientAlgorithm:
         seed: int = 0,
     ) -> None:
         self.policy = policy
-        self.source = source
+        self.source = check_source(source)
         self.rule = rule
         self.vf = vf
         self.fitter = fitter
@@ -240,7 +242,7 @@ class PolicyGradientAlgorithm:
         if not vine and not no_vf:
             vf = ValueFunction(obs_size(env), cfg.vf_hidden)
         reward_gamma = cfg.gamma if cfg.normalize_rewards else None
-        source: Any
+        source: SampleSource
         if vine:
             from optexp.sampling.vine import VineSampler
 

@@ -1,6 +1,16 @@
-"""Samplers: ``collect(policy, n_steps) -> Batch`` (sec. 3.5)."""
+"""Samplers (sec. 3.5).
+
+* :class:`SampleSource` — the protocol the policy-gradient loop reads: ``collect(policy) ->
+  Sample`` (an :class:`~optexp.sampling.batch.UpdateBatch` plus step and episode counts),
+  ``get_state``/``set_state`` and ``normalizer``. Satisfied by
+  :class:`~optexp.algos.policy_gradient.SinglePathGAE` (sec. 3.5.1 with GAE) and
+  :class:`~optexp.sampling.vine.VineSampler` (sec. 3.5.2).
+* :class:`SinglePathSampler` — the raw single-path simulator under ``SinglePathGAE``:
+  ``collect(policy, n_steps) -> Batch``, time-major ``[T, N]`` steps.
+"""
 
 from optexp.sampling.batch import Batch
+from optexp.sampling.protocol import SampleSource, check_source
 from optexp.sampling.single_path import SinglePathSampler
 
-__all__ = ["Batch", "SinglePathSampler"]
+__all__ = ["Batch", "SampleSource", "SinglePathSampler", "check_source"]
