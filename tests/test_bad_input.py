@@ -134,6 +134,28 @@ FLAG_CASES = [
         "unknown fisher 'exact': use one of analytic, hessian, empirical",
     ),
     (["train", "--vf-fit", "sgd"], "unknown vf_fit 'sgd'"),
+    # flags the chosen algorithm does not read: an explicit non-default value is refused
+    (
+        ["train", "--algo", "npg", "--kl", "max"],
+        "--kl 'max' has no effect with --algo npg (only trpo's line search",
+    ),
+    (["train", "--algo", "vpg", "--kl", "max"], "leave --kl at 'mean', or use --algo trpo"),
+    (
+        ["train", "--algo", "vpg", "--fisher", "empirical"],
+        "--fisher 'empirical' has no effect with --algo vpg",
+    ),
+    (
+        ["train", "--algo", "cem", "--sampling", "vine"],
+        "--sampling 'vine' has no effect with --algo cem (population methods",
+    ),
+    (["train", "--algo", "cma", "--fisher", "hessian"], "--fisher 'hessian' has no effect"),
+    (["train", "--algo", "cem", "--baseline", "time"], "leave --baseline at 'value_function'"),
+    (
+        ["train", "--algo", "cma", "--vf-target", "monte_carlo"],
+        "--vf-target 'monte_carlo' has no effect with --algo cma",
+    ),
+    (["train", "--algo", "cem", "--kl", "max"], "or use --algo trpo, npg or vpg"),
+    (["train", "--algo", "cem", "--vf-fit", "adam"], "--vf-fit 'adam' has no effect"),
     (["train", "--env-kwargs", "{bad json"], "env_kwargs must be a JSON object"),
     (["train", "--env-kwargs", "[1, 2]"], "env_kwargs must be a JSON object"),
     (["train", "--env-kwargs", '{"x": NaN}'], "env_kwargs must hold only finite JSON values"),
@@ -166,6 +188,11 @@ except ImportError:
     ENV_CASES.append((["train", "--env", "LunarLander-v3"], "pip install 'optexp[box2d]'"))
 
 CONFIG_CASES = [
+    (
+        ["train", "--config", "c.toml", "--algo", "cem"],
+        "--sampling 'vine' has no effect with --algo cem",
+        _write("c.toml", 'sampling = "vine"\n'),  # the user's own file is explicit
+    ),
     (
         ["train", "--config", "c.json"],
         "unknown config key 'max_kll' in 'c.json' (did you mean",
@@ -314,6 +341,30 @@ def test_bad_config_file(args, needle, setup, in_tmp, capsys):
     if setup is not None:
         setup(in_tmp, in_tmp)
     _expect_one_line(_train_argv(args), needle, capsys, in_tmp)
+
+
+def test_inert_flags_set_by_defaults_or_presets_are_not_errors(tmp_path):
+    """Only an explicit non-default value of a flag the algorithm ignores is refused: field
+    defaults, an environment's preset (Hopper-v5's vf_fit adam), a named preset file
+    (thesis-hopper-vine's sampling vine), every Figure 4 cell, and saved run folders (resume,
+    evaluate and plot read config.json as saved) all pass."""
+    from optexp.config import config_from_dict, make_config
+    from optexp.experiments.figure4 import SETTINGS, TASKS, expand_settings, setting_config
+    from optexp.run.resume import apply_resume_overrides
+
+    assert make_config({"algo": "cem"}, "thesis-hopper-vine").sampling == "vine"
+    assert make_config({"algo": "cma", "env": "Hopper-v5"}).vf_fit == "adam"
+    assert make_config({"algo": "npg", "kl": "mean", "fisher": "hessian"}).kl == "mean"
+    for task in TASKS:
+        for setting in expand_settings(SETTINGS, task):
+            make_config(setting_config(task, setting, "small"))
+    saved = {**TrainConfig().to_dict(), "algo": "cem", "baseline": "time", "kl": "max"}
+    cfg = config_from_dict(saved, "config.json")
+    assert (cfg.algo, cfg.baseline, cfg.kl) == ("cem", "time", "max")
+    resumed, _ = apply_resume_overrides(tmp_path, cfg, {"iters": 80}, log=False)
+    assert resumed.iters == 80 and resumed.kl == "max"
+    with pytest.raises(optexp.ConfigError, match="--kl 'max' has no effect with --algo cem"):
+        TrainConfig(**{k: v for k, v in saved.items() if k != "baseline"}).validate()
 
 
 PLOT_SKIPS = ("ckpt", "config-edited", "config-env", "config-size")  # plot reads no checkpoint

@@ -494,9 +494,18 @@ class TrainConfig:
         "show the progress bar and per-iteration table", check=Flag(), default=True
     )
 
-    def validate(self) -> TrainConfig:
+    def validate(
+        self, *, inherited: dict[str, Any] | None = None, check_inert: bool = True
+    ) -> TrainConfig:
         """Check and convert every field (one loop over the declared constraints), then the
-        relations between fields; raise :class:`ConfigError` naming the first bad value."""
+        relations between fields; raise :class:`ConfigError` naming the first bad value.
+
+        With ``check_inert`` a flag that the chosen algorithm does not read (:data:`INERT`) is
+        refused when set to a value other than its field default, the environment's preset or
+        ``inherited`` (the values of a named preset file): such a value is an explicit choice
+        that would silently do nothing. Saved run folders are read with ``check_inert=False``
+        (they were validated when they were made).
+        """
         for f in fields(self):
             setattr(self, f.name, constraint(f.name).coerce(f.name, getattr(self, f.name)))
         if self.steps_per_iter % self.num_envs:
@@ -507,6 +516,8 @@ class TrainConfig:
                 f"steps_per_iter {self.steps_per_iter} cannot be split evenly over num_envs "
                 f"{self.num_envs}: use a multiple of num_envs, e.g. {alts}"
             )
+        if check_inert:
+            self._check_inert(inherited or {})
         if self.baseline == "time" and self.sampling == "vine":
             raise ConfigError(
                 "baseline 'time' (No VF, sec. 4.6.3) is for single_path sampling: the vine "
@@ -517,9 +528,48 @@ class TrainConfig:
             Int(lo=1, hi=10**8).coerce("iters (from total_steps)", self.iters)
         return self
 
+    def _check_inert(self, inherited: dict[str, Any]) -> None:
+        """One-line :class:`ConfigError` for an explicit value of a flag ``algo`` ignores."""
+        preset = preset_for(self.env)
+        for algos, names, why, users in INERT:
+            if self.algo not in algos:
+                continue
+            for name in names:
+                value = getattr(self, name)
+                quiet = [_default(name), preset.get(name, _default(name))]
+                if name in inherited:
+                    quiet.append(_coerce(name, inherited[name]))
+                if value in quiet:
+                    continue
+                flag = "--" + name.replace("_", "-")
+                raise ConfigError(
+                    f"{flag} {value!r} has no effect with --algo {self.algo} ({why}): leave "
+                    f"{flag} at {quiet[1]!r}, or use --algo {users}"
+                )
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+
+# Flags an algorithm does not read: (algorithms, fields, why, the algorithms that read them).
+# An explicit non-default value of one of these with such an algorithm is a ConfigError.
+INERT: tuple[tuple[tuple[str, ...], tuple[str, ...], str, str], ...] = (
+    (
+        ("npg", "vpg"),
+        ("kl",),
+        "only trpo's line search and step length read the divergence; npg and vpg only log "
+        "the mean and the max KL",
+        "trpo",
+    ),
+    (("vpg",), ("fisher",), "vpg takes plain gradient steps, no Fisher products", "trpo or npg"),
+    (
+        ("cem", "cma"),
+        ("sampling", "kl", "fisher", "baseline", "vf_target", "vf_fit"),
+        "population methods run one episode per candidate: no sampler, divergence, Fisher "
+        "product, baseline or value function",
+        "trpo, npg or vpg",
+    ),
+)
 
 FIELD_NAMES = tuple(f.name for f in fields(TrainConfig))
 _FIELDS = {f.name: f for f in fields(TrainConfig)}
@@ -770,11 +820,12 @@ def make_config(
             values[k] = _coerce(k, v)
     if values.get("total_steps") is not None and "iters" not in explicit:
         values.pop("iters", None)
-    return TrainConfig(**values).validate()
+    named = config_file is not None and resolve_config_file(config_file).parent == PRESET_DIR
+    return TrainConfig(**values).validate(inherited=file_values if named else None)
 
 
 def config_from_dict(data: dict[str, Any], where: str) -> TrainConfig:
     """A config from a saved ``config.json`` (no presets: every value is as saved)."""
     data = _renamed(data)
     _check_keys(data, f" in {where}")
-    return TrainConfig(**{k: _coerce(k, v) for k, v in data.items()}).validate()
+    return TrainConfig(**{k: _coerce(k, v) for k, v in data.items()}).validate(check_inert=False)

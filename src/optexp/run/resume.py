@@ -90,7 +90,8 @@ def apply_resume_overrides(
         )
     if "iters" in overrides and new["iters"] != cfg.iters:
         new["total_steps"] = None  # an explicit iteration count replaces a step budget
-    out = TrainConfig(**{k: _coerce(k, v) for k, v in new.items()}).validate()
+    # the saved config was checked when the run was made; flags it ignores stay as saved
+    out = TrainConfig(**{k: _coerce(k, v) for k, v in new.items()}).validate(check_inert=False)
     if changes and log:
         stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
         with (run_dir / "changes.log").open("a") as f:
