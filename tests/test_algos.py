@@ -339,6 +339,62 @@ def test_a_new_algorithm_trains_without_touching_the_trainer(tmp_path):
         del REGISTRY["test-random-search"]
 
 
+@pytest.mark.parametrize("algo", ["cem", "cma", "trpo", "vpg"])
+def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
+    """CEM and CMA-ES report PopulationStats, the gradient methods PolicyGradientCounters (not
+    an untyped dict); the row flattens them under the progress.csv columns of before, so old
+    files read and a resumed run writes the same numbers as an uninterrupted one."""
+    import dataclasses
+
+    import optexp
+    from optexp.algos import PolicyGradientCounters, PopulationStats, get_algorithm
+    from optexp.config import make_config
+    from optexp.envs.make import make_env
+    from optexp.run.logger import COLUMNS
+
+    small = {"steps_per_iter": 100, "num_envs": 2, "population": 4, "progress": False}
+    cfg = make_config({"algo": algo, **small})
+    stats = get_algorithm(algo).from_config(cfg, make_env(cfg.env, 2, seed=0)).iteration()
+    row = stats.row()
+    assert stats.extra == {}
+    part: PopulationStats | PolicyGradientCounters | None
+    if algo in ("cem", "cma"):
+        part, kind = stats.population, PopulationStats
+        assert stats.counters is None and stats.policy is None
+        assert row["population_best"] >= row["return_mean"] > 0
+        assert math.isnan(row["elite_return_mean"]) == (algo == "cma")
+    else:
+        part, kind = stats.counters, PolicyGradientCounters
+        assert stats.population is None
+        assert row["rejected_steps_total"] == float(1 - stats.policy.step_accepted)
+    assert isinstance(part, kind)
+    for f in dataclasses.fields(kind):
+        assert f.name in COLUMNS, f.name  # a renamed field would be a new CSV column
+        want = float(getattr(part, f.name))
+        assert type(row[f.name]) is float
+        assert row[f.name] == want or (math.isnan(want) and math.isnan(row[f.name]))
+    full = optexp.train(algo=algo, out=str(tmp_path / "full"), iters=2, **small)
+    optexp.train(algo=algo, out=str(tmp_path / "part"), iters=1, **small)
+    resumed = optexp.train(resume=tmp_path / "part", iters=2, progress=False)
+    keep = ("population_best", "search_std_mean", "elite_return_mean", "rejected_steps_total")
+    for a, b in zip(full.rows, resumed.rows, strict=True):
+        for k in keep:
+            assert (math.isnan(a[k]) and math.isnan(b[k])) or a[k] == b[k], k
+    header = (tmp_path / "part" / "progress.csv").read_text().splitlines()[0]
+    assert header == ",".join(COLUMNS)
+
+
+def test_extra_statistics_may_not_overwrite_a_typed_column():
+    from optexp.algos import PopulationStats
+
+    stats = IterationStats(
+        env_steps=1, episodes=EpisodeStats(), time_sampling=0.0, time_policy=0.0,
+        population=PopulationStats(1.0, 0.5), extra={"population_best": 2.0},
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="population_best"):
+        stats.row()
+
+
 def test_episode_stats_empty_is_nan():
     e = EpisodeStats.of([], [])
     assert math.isnan(e.return_mean) and e.episodes == 0.0

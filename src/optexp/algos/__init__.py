@@ -5,7 +5,15 @@ Each algorithm is a short file over the shared core (:mod:`optexp.algos.problem`
 Fisher product), ``npg``, ``vpg``, ``cem``, ``cma``.
 """
 
-from optexp.algos.base import REGISTRY, Algorithm, IterationStats, get_algorithm, register
+from optexp.algos.base import (
+    REGISTRY,
+    Algorithm,
+    IterationStats,
+    PolicyGradientCounters,
+    PopulationStats,
+    get_algorithm,
+    register,
+)
 from optexp.algos.cem import CrossEntropyMethod
 from optexp.algos.cma_es import CMAES
 from optexp.algos.npg import NaturalPolicyGradient
@@ -25,7 +33,9 @@ __all__ = [
     "CrossEntropyMethod",
     "IterationStats",
     "NaturalPolicyGradient",
+    "PolicyGradientCounters",
     "PolicyGradientProblem",
+    "PopulationStats",
     "VanillaPolicyGradient",
     "get_algorithm",
     "register",

@@ -49,6 +49,42 @@ class EpisodeStats:
 
 
 @dataclass(frozen=True)
+class PopulationStats:
+    """What every population method (CEM, CMA-ES; sec. 2.5) reports per iteration.
+
+    Attributes:
+        population_best: the best candidate's episode return this iteration.
+        search_std_mean: the mean standard deviation of the search distribution after the
+            update (CEM: the refit σ with [SL06]'s extra noise; CMA-ES: σ·sqrt(diag C)).
+        elite_return_mean: the mean return of CEM's elite set (NaN for methods without one).
+    """
+
+    population_best: float
+    search_std_mean: float
+    elite_return_mean: float = math.nan
+
+    @classmethod
+    def of(
+        cls, returns: np.ndarray, *, search_std_mean: float, elite_return_mean: float = math.nan
+    ) -> PopulationStats:
+        """From the population's returns ``[C]`` and the updated search distribution."""
+        return cls(float(np.max(returns)), float(search_std_mean), float(elite_return_mean))
+
+
+@dataclass(frozen=True)
+class PolicyGradientCounters:
+    """Run totals every policy-gradient algorithm reports (they survive resumes).
+
+    Attributes:
+        rejected_steps_total: policy steps that left θ unchanged (line search failed).
+        cg_nonpositive_total: iterations whose conjugate gradient met pᵀAp ≤ 0 and stopped.
+    """
+
+    rejected_steps_total: int
+    cg_nonpositive_total: int
+
+
+@dataclass(frozen=True)
 class IterationStats:
     """What one iteration of any algorithm reports; :meth:`row` flattens it for progress.csv.
 
@@ -59,7 +95,10 @@ class IterationStats:
         time_sampling, time_policy, time_value: seconds in each stage.
         policy: the policy step, for policy-gradient methods.
         value: the value fit, where there is a value function.
-        extra: algorithm-specific figures (e.g. a population's elite return).
+        counters: the policy-gradient run totals.
+        population: the population methods' shared statistics.
+        extra: figures of one algorithm only (e.g. a custom algorithm's); they become
+            progress.csv columns only if :data:`optexp.run.logger.COLUMNS` lists them.
     """
 
     env_steps: int
@@ -69,14 +108,20 @@ class IterationStats:
     time_value: float = 0.0
     policy: PolicyStepStats | None = None
     value: ValueFitStats | None = None
+    counters: PolicyGradientCounters | None = None
+    population: PopulationStats | None = None
     extra: dict[str, float] = field(default_factory=dict)
 
     def row(self) -> dict[str, float]:
+        """The flat progress.csv row: each typed part's fields are its columns (names
+        unchanged from the untyped rows, so old progress.csv files and resumes agree)."""
         out: dict[str, float] = {**asdict(self.episodes)}
-        if self.policy is not None:
-            out.update(asdict(self.policy))
-        if self.value is not None:
-            out.update(asdict(self.value))
+        for part in (self.policy, self.value, self.counters, self.population):
+            if part is not None:
+                out.update({k: float(v) for k, v in asdict(part).items()})
+        clash = sorted(set(self.extra) & set(out))
+        if clash:
+            raise ValueError(f"extra statistics {clash} would overwrite typed columns")
         out.update(self.extra)
         out.update(
             time_sampling=self.time_sampling,

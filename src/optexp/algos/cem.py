@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from optexp.algos.base import register
+from optexp.algos.base import PopulationStats, register
 from optexp.algos.population import PopulationAlgorithm
 
 if TYPE_CHECKING:
@@ -59,14 +59,16 @@ class CrossEntropyMethod(PopulationAlgorithm):
         z = self.rng.standard_normal((self.population, mu.size))
         return mu + z * self.std  # θ_i ~ N(μ, diag(σ²)), Algorithm 1
 
-    def learn(self, thetas: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+    def learn(self, thetas: np.ndarray, returns: np.ndarray) -> PopulationStats:
         elite = thetas[np.argsort(-returns, kind="stable")[: self.n_elite]]  # top p%
         mu = elite.mean(0)
         var = elite.var(0) + self.extra_noise()  # refit + [SL06] extra variance
         self.std = np.sqrt(var)
         self.set_mean(mu)
         top = np.sort(returns)[::-1][: self.n_elite]
-        return {"elite_return_mean": float(top.mean()), "search_std_mean": float(self.std.mean())}
+        return PopulationStats.of(
+            returns, search_std_mean=float(self.std.mean()), elite_return_mean=float(top.mean())
+        )
 
     def state_dict(self) -> dict[str, Any]:
         s = super().state_dict()

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from optexp.algos.base import register
+from optexp.algos.base import PopulationStats, register
 from optexp.algos.population import PopulationAlgorithm
 
 if TYPE_CHECKING:
@@ -70,11 +70,12 @@ class CMAES(PopulationAlgorithm):
         self._pending = self._ask()
         return self._pending
 
-    def learn(self, thetas: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+    def learn(self, thetas: np.ndarray, returns: np.ndarray) -> PopulationStats:
         self.es.tell(list(thetas), list(-returns))  # cma minimizes
         self.history.append(np.asarray(returns, dtype=np.float64).copy())
         self.set_mean(np.asarray(self.es.mean))
-        return {"search_std_mean": float(self.es.sigma * np.mean(np.sqrt(self.es.sm.variances)))}
+        std = float(self.es.sigma * np.mean(np.sqrt(self.es.sm.variances)))
+        return PopulationStats.of(returns, search_std_mean=std)
 
     def state_dict(self) -> dict[str, Any]:
         s = super().state_dict()

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from optexp.advantages import discounted_returns, gae, time_baseline, time_dependent_baseline
-from optexp.algos.base import EpisodeStats, IterationStats
+from optexp.algos.base import EpisodeStats, IterationStats, PolicyGradientCounters
 from optexp.algos.problem import PolicyGradientProblem
 from optexp.algos.steps import StepRule
 from optexp.normalization import Identity, Normalizer, RunningNormalizer
@@ -318,10 +318,10 @@ class PolicyGradientAlgorithm:
             time_value=t3 - t2,
             policy=pstats,
             value=vstats,
-            extra={
-                "rejected_steps_total": float(self.rejected_total),
-                "cg_nonpositive_total": float(self.nonpositive_total),
-            },
+            counters=PolicyGradientCounters(
+                rejected_steps_total=self.rejected_total,
+                cg_nonpositive_total=self.nonpositive_total,
+            ),
         )
 
     @property

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 from torch.func import functional_call, vmap
 
-from optexp.algos.base import EpisodeStats, IterationStats
+from optexp.algos.base import EpisodeStats, IterationStats, PopulationStats
 from optexp.algos.policy_gradient import make_actor
 from optexp.networks import flat_params, set_flat_params
 from optexp.normalization import Normalizer
@@ -162,8 +162,9 @@ class PopulationAlgorithm:
         """Candidates ``[C, P]``."""
         raise NotImplementedError
 
-    def learn(self, thetas: np.ndarray, returns: np.ndarray) -> dict[str, float]:
-        """Update the search distribution (and the policy's mean); returns extra statistics."""
+    def learn(self, thetas: np.ndarray, returns: np.ndarray) -> PopulationStats:
+        """Update the search distribution (and the policy's mean) from the candidates
+        ``[C, P]`` and their returns ``[C]``; report it (:meth:`PopulationStats.of`)."""
         raise NotImplementedError
 
     def iteration(self) -> IterationStats:
@@ -171,16 +172,15 @@ class PopulationAlgorithm:
         thetas = self.propose()
         returns, lengths, steps = self.evaluator.evaluate(thetas, self.rng)
         t1 = time.perf_counter()
-        extra = self.learn(thetas, returns)
+        stats = self.learn(thetas, returns)
         self.iter += 1
         t2 = time.perf_counter()
-        extra.update(population_best=float(returns.max()))
         return IterationStats(
             env_steps=steps,
             episodes=EpisodeStats.of(returns.tolist(), lengths.tolist()),
             time_sampling=t1 - t0,
             time_policy=t2 - t1,
-            extra=extra,
+            population=stats,
         )
 
     def set_mean(self, theta: np.ndarray) -> None:
