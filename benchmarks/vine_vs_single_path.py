@@ -57,13 +57,15 @@ def timing(env: str, q: int, H: int, trunk_envs: int, trunk_len: int, iters: int
 
 def gradient_variance(q: int, reps: int) -> dict:
     torch.manual_seed(0)
-    pol = GaussianPolicy(4, 1, (), log_std=0.5)
+    pol = GaussianPolicy(obs_dim=4, act_dim=1, hidden=(), log_std=0.5)
     with torch.no_grad():
         pol.mean_net[0].weight.copy_(torch.tensor([[0.5, 1.0, 3.0, 1.0]]))
     gamma, K = 0.99, 4
 
     def sp(seed: int) -> torch.Tensor:
-        s = SinglePathSampler(make_env("cartpole", 4, seed=seed), Identity(), seed=seed)
+        s = SinglePathSampler(
+            env=make_env("cartpole", 4, seed=seed), normalizer=Identity(), seed=seed
+        )
         for _ in range(3):  # leave the reset distribution
             s.collect(pol, 400)
         b = s.collect(pol, q)

@@ -33,10 +33,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.manual_seed(args.seed)
-    policy = GaussianPolicy(4, 1, hidden=(), log_std=math.log(6.0))
+    policy = GaussianPolicy(obs_dim=4, act_dim=1, hidden=(), log_std=math.log(6.0))
     with torch.no_grad():  # force = K·(x, ẋ, θ, θ̇) + N(0, 6²): balances, fails ~20% of episodes
         policy.mean_net[0].weight.copy_(torch.tensor([[1.0, 2.0, 30.0, 5.0]]))
-    env = ContinuousCartPole(20, max_steps=args.max_steps)  # thesis: 20 trajectories per batch
+    env = ContinuousCartPole(
+        num_envs=20, max_steps=args.max_steps
+    )  # thesis: 20 trajectories per batch
     env.reset(seed=args.seed + 1000)
     gen = torch.Generator().manual_seed(args.seed + 1000)
     obs, targets = [], []

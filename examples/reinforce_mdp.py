@@ -134,7 +134,7 @@ def main() -> None:
     os.makedirs(args.out, exist_ok=True)
     mdp = make_mdp()
     torch.manual_seed(0)
-    policy = CategoricalPolicy(S, A, hidden=(32,))
+    policy = CategoricalPolicy(obs_dim=S, n=A, hidden=(32,))
     params = list(policy.parameters())
     res: dict[str, object] = {}
 
@@ -183,7 +183,7 @@ def main() -> None:
     curves = {}
     for use_b in (False, True):
         torch.manual_seed(0)
-        pol = CategoricalPolicy(S, A, hidden=(32,))
+        pol = CategoricalPolicy(obs_dim=S, n=A, hidden=(32,))
         bnet = nn.Sequential(nn.Linear(S + 1, 32), nn.Tanh(), nn.Linear(32, 1)) if use_b else None
         ps = list(pol.parameters()) + (list(bnet.parameters()) if bnet else [])
         opt = torch.optim.Adam(ps, lr=3e-3)

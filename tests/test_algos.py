@@ -20,7 +20,7 @@ from optexp.sampling.batch import UpdateBatch
 def _linear_gaussian(obs_dim=3, act_dim=2, log_std=-0.5, seed=0):
     """π(a|s) = N(Ws + b, σ²) with a *frozen* log σ: the KL is exactly quadratic in θ."""
     torch.manual_seed(seed)
-    pol = GaussianPolicy(obs_dim, act_dim, (), log_std=log_std).double()
+    pol = GaussianPolicy(obs_dim=obs_dim, act_dim=act_dim, hidden=(), log_std=log_std).double()
     with torch.no_grad():
         for p in pol.mean_net.parameters():
             p.copy_(0.5 * torch.randn_like(p))
@@ -75,7 +75,7 @@ def test_exact_sum_gradient_is_softmax_closed_form():
     """L_n = Σ_a π_θ(a|s_n) Q̂(s_n, a): ∂L/∂logits_a = π_a (Q̂_a − Σ_b π_b Q̂_b) / N_states."""
     torch.manual_seed(0)
     n_states, K = 5, 3
-    pol = CategoricalPolicy(2, K, ()).double()
+    pol = CategoricalPolicy(obs_dim=2, n=K, hidden=()).double()
     with torch.no_grad():
         for p in pol.parameters():
             p.copy_(torch.randn_like(p))
@@ -127,7 +127,7 @@ def test_self_normalized_gradient_is_centered_score_form():
 # --- Fisher products ----------------------------------------------------------------------
 def test_empirical_fvp_is_mean_outer_product_of_score_gradients():
     torch.manual_seed(0)
-    pol = GaussianPolicy(3, 2, (4,), log_std=-0.2).double()
+    pol = GaussianPolicy(obs_dim=3, act_dim=2, hidden=(4,), log_std=-0.2).double()
     b = _batch(pol, n=9)
     params = trainable(pol)
     rows = []
@@ -256,7 +256,7 @@ def test_expected_gain_is_g_dot_delta_theta_for_every_rule(rule):
 def test_trpo_update_with_frozen_parameters_does_not_crash_any_fisher():
     """requires_grad=False parameters are left out of every Fisher product and the step."""
     torch.manual_seed(0)
-    pol = GaussianPolicy(3, 2, (8,)).double()
+    pol = GaussianPolicy(obs_dim=3, act_dim=2, hidden=(8,)).double()
     pol.mean_net[0].weight.requires_grad_(False)
     frozen = pol.mean_net[0].weight.detach().clone()
     b = _batch(pol, n=50)
@@ -268,7 +268,7 @@ def test_trpo_update_with_frozen_parameters_does_not_crash_any_fisher():
 
 
 def test_empirical_fisher_refuses_enumerated_actions():
-    pol = CategoricalPolicy(2, 3, ()).double()
+    pol = CategoricalPolicy(obs_dim=2, n=3, hidden=()).double()
     obs = torch.randn(6, 2, dtype=torch.float64)
     b = UpdateBatch(
         obs=obs,
@@ -388,9 +388,13 @@ def test_extra_statistics_may_not_overwrite_a_typed_column():
     from optexp.algos import PopulationStats
 
     stats = IterationStats(
-        env_steps=1, episodes=EpisodeStats(), time_sampling=0.0, time_policy=0.0,
-        population=PopulationStats(1.0, 0.5), extra={"population_best": 2.0},
-    )  # fmt: skip
+        env_steps=1,
+        episodes=EpisodeStats(),
+        time_sampling=0.0,
+        time_policy=0.0,
+        population=PopulationStats(population_best=1.0, search_std_mean=0.5),
+        extra={"population_best": 2.0},
+    )
     with pytest.raises(ValueError, match="population_best"):
         stats.row()
 

@@ -29,7 +29,7 @@ from optexp.sampling.vine import VineSampler
 
 def _gaussian(seed=0, hidden=(), log_std=-0.5, obs_dim=3, act_dim=2):
     torch.manual_seed(seed)
-    pol = GaussianPolicy(obs_dim, act_dim, hidden, log_std=log_std).double()
+    pol = GaussianPolicy(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std=log_std).double()
     with torch.no_grad():
         for p in pol.parameters():
             p.add_(0.3 * torch.randn_like(p))
@@ -52,7 +52,7 @@ def test_self_normalized_ratio_uses_the_behavior_distribution_q():
     (q cancels); dividing by π_old instead would give w_k = 1/K."""
     torch.manual_seed(0)
     n_states, K, n_act = 5, 4, 30
-    pol = CategoricalPolicy(2, n_act, ()).double()
+    pol = CategoricalPolicy(obs_dim=2, n=n_act, hidden=()).double()
     with torch.no_grad():
         for p in pol.parameters():
             p.copy_(1.5 * torch.randn_like(p))
@@ -214,7 +214,7 @@ def test_population_returns_stop_at_episode_end_and_normalizer_is_frozen():
     every observation acted on, but only after the whole population has run."""
     env = make_env("cartpole", 4, seed=0)
     torch.manual_seed(0)
-    pol = GaussianPolicy(4, 1, ())
+    pol = GaussianPolicy(obs_dim=4, act_dim=1, hidden=())
     norm = RunningNormalizer(4)
     norm.update(np.random.default_rng(0).normal(size=(10, 4)))
     ev = PopulationEvaluator(env=env, policy=pol, normalizer=norm)
@@ -244,7 +244,9 @@ def test_population_returns_stop_at_episode_end_and_normalizer_is_frozen():
 def _population_algo(cls, **kw):
     env = make_env("cartpole", 2, seed=0)
     torch.manual_seed(0)
-    pol = GaussianPolicy(4, 1, ())  # 5 searched parameters (W, b); log σ is not searched
+    pol = GaussianPolicy(
+        obs_dim=4, act_dim=1, hidden=()
+    )  # 5 searched parameters (W, b); log σ is not searched
     return cls(env=env, policy=pol, normalizer=Identity(), seed=0, **kw)
 
 
@@ -290,7 +292,7 @@ def test_cma_maximizes_the_return_and_keeps_numpy_global_state():
 # --- vine.py and the environments' state restore ------------------------------------------
 def _balancing_policy():
     torch.manual_seed(0)
-    pol = GaussianPolicy(4, 1, (), log_std=0.5)
+    pol = GaussianPolicy(obs_dim=4, act_dim=1, hidden=(), log_std=0.5)
     with torch.no_grad():
         pol.mean_net[0].weight.copy_(torch.tensor([[0.5, 1.0, 3.0, 1.0]]))
     return pol

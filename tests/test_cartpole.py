@@ -22,7 +22,7 @@ def _reference_step(s, f):
 
 
 def test_physics_matches_scalar_reference():
-    env = ContinuousCartPole(3)
+    env = ContinuousCartPole(num_envs=3)
     env.reset(seed=0)
     rng = np.random.default_rng(1)
     for _ in range(20):
@@ -38,7 +38,7 @@ def test_physics_matches_scalar_reference():
 
 
 def test_failure_conditions_and_reward():
-    env = ContinuousCartPole(2)
+    env = ContinuousCartPole(num_envs=2)
     env.reset(seed=0)
     env.state[0] = [2.39, 1.0, 0.0, 0.0]  # crosses x = 2.4 this step
     env.state[1] = [0.0, 0.0, 0.2, 1.0]  # crosses 12° = 0.2094 rad this step
@@ -50,7 +50,7 @@ def test_failure_conditions_and_reward():
 
 
 def test_time_limit_truncates():
-    env = ContinuousCartPole(1, max_steps=5)
+    env = ContinuousCartPole(num_envs=1, max_steps=5)
     env.reset(seed=0)
     env.state[:] = 0.0
     flags = []

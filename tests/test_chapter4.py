@@ -29,9 +29,9 @@ class _Spy(SinglePathSampler):
 def _source(vf_target="td_lambda", baseline="value_function", steps=120, envs=3):
     torch.manual_seed(0)
     env = make_env("ContinuousCartPole-v0", envs, seed=3)
-    vf = None if baseline == "time" else ValueFunction(4, (8,))
+    vf = None if baseline == "time" else ValueFunction(4, hidden=(8,))
     src = SinglePathGAE(
-        sampler=_Spy(env, seed=1),
+        sampler=_Spy(env=env, seed=1),
         vf=vf,
         steps=steps,
         gamma=GAMMA,
@@ -39,7 +39,7 @@ def _source(vf_target="td_lambda", baseline="value_function", steps=120, envs=3)
         vf_target=vf_target,
         baseline=baseline,
     )
-    return src, GaussianPolicy(4, 1, (), log_std=0.5)
+    return src, GaussianPolicy(obs_dim=4, act_dim=1, hidden=(), log_std=0.5)
 
 
 def _vf_inputs(src):

@@ -31,9 +31,9 @@ def _explicit_kl_hessian(policy, obs):
 @pytest.mark.parametrize(
     "make",
     [
-        lambda: GaussianPolicy(3, 2, (5,), log_std=-0.3),
-        lambda: CategoricalPolicy(3, 4, (5,)),
-        lambda: FactoredCategoricalPolicy(3, (3, 3, 2), (4,)),
+        lambda: GaussianPolicy(obs_dim=3, act_dim=2, hidden=(5,), log_std=-0.3),
+        lambda: CategoricalPolicy(obs_dim=3, n=4, hidden=(5,)),
+        lambda: FactoredCategoricalPolicy(obs_dim=3, sizes=(3, 3, 2), hidden=(4,)),
     ],
 )
 @pytest.mark.parametrize("kind", ["analytic", "hessian"])

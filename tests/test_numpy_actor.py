@@ -16,7 +16,7 @@ def _perturb(policy):
 
 def test_gaussian_log_probs_and_moments():
     torch.manual_seed(0)
-    policy = _perturb(GaussianPolicy(5, 2, (16, 16), log_std=-0.5))
+    policy = _perturb(GaussianPolicy(obs_dim=5, act_dim=2, hidden=(16, 16), log_std=-0.5))
     actor = NumpyActor.from_policy(policy)
     obs = np.random.default_rng(0).standard_normal((4, 5)).astype(np.float32)
     a, logp = actor.act(obs, np.random.default_rng(1))
@@ -34,7 +34,7 @@ def test_gaussian_log_probs_and_moments():
 
 def test_categorical_log_probs_and_frequencies():
     torch.manual_seed(0)
-    policy = _perturb(CategoricalPolicy(3, 4, (8,)))
+    policy = _perturb(CategoricalPolicy(obs_dim=3, n=4, hidden=(8,)))
     actor = NumpyActor.from_policy(policy)
     obs = np.random.default_rng(0).standard_normal((1, 3)).astype(np.float32)
     rep = np.repeat(obs, 40000, 0)
@@ -50,4 +50,7 @@ def test_categorical_log_probs_and_frequencies():
 
 
 def test_unsupported_policy_falls_back():
-    assert NumpyActor.from_policy(FactoredCategoricalPolicy(3, (3, 2), (4,))) is None
+    assert (
+        NumpyActor.from_policy(FactoredCategoricalPolicy(obs_dim=3, sizes=(3, 2), hidden=(4,)))
+        is None
+    )

@@ -74,7 +74,7 @@ class SumChain:
 
 
 def _policy(w0=0.3, w1=-0.5, b=0.2, sigma=0.7):
-    pi = GaussianPolicy(2, 1, hidden=())
+    pi = GaussianPolicy(obs_dim=2, act_dim=1, hidden=())
     with torch.no_grad():
         pi.mean_net[0].weight.copy_(torch.tensor([[w0, w1]]))
         pi.mean_net[0].bias.fill_(b)
@@ -156,11 +156,11 @@ def test_variance_matches_closed_form_one_step():
 
 def test_cartpole_runs_and_plots(tmp_path):
     torch.manual_seed(0)
-    pi = GaussianPolicy(4, 1, hidden=(), log_std=0.0)
+    pi = GaussianPolicy(obs_dim=4, act_dim=1, hidden=(), log_std=0.0)
     res = measure_pg_bias_variance(
         policy=pi,
         value_fn=lambda obs: torch.zeros(obs.shape[0]),
-        env=ContinuousCartPole(5, max_steps=50),
+        env=ContinuousCartPole(num_envs=5, max_steps=50),
         gammas=[0.9, 0.99],
         lams=[0.5, 1.0],
         num_batches=4,
@@ -190,13 +190,13 @@ def test_batch_gradient_equals_per_trajectory_sum():
     from optexp.experiments.pgvar import _surrogate_gradients, _values, sample_episodes
 
     torch.manual_seed(3)
-    pi = GaussianPolicy(4, 1, hidden=(), log_std=1.5)
+    pi = GaussianPolicy(obs_dim=4, act_dim=1, hidden=(), log_std=1.5)
     w = torch.tensor([0.5, -1.0, 2.0, 0.3])
 
     def vf(obs):
         return 3.0 + obs @ w
 
-    env = ContinuousCartPole(6, max_steps=40)
+    env = ContinuousCartPole(num_envs=6, max_steps=40)
     env.reset(seed=5)
     traj = sample_episodes(env, pi, torch.Generator().manual_seed(0), 100)
     lengths = traj.alive.sum(0)
@@ -227,7 +227,7 @@ def test_batch_gradient_equals_per_trajectory_sum():
     np.testing.assert_allclose(got, want.numpy(), rtol=1e-4, atol=1e-5)
     # next_obs is the state each step reached (the bootstrap state at a time-limit cut), not the
     # reset state: replay every step from the recorded state on a restored cart-pole
-    one = ContinuousCartPole(1, max_steps=10**6)
+    one = ContinuousCartPole(num_envs=1, max_steps=10**6)
     for n in range(M):
         for t in range(int(lengths[n])):
             one.set_state(

@@ -53,7 +53,7 @@ def test_networks_see_normalized_observations():
     """The meter feeds raw observations; the run's networks were trained on normalized ones."""
     norm = RunningNormalizer(3)
     norm.update(np.array([[1.0, 2.0, 3.0], [3.0, -2.0, 5.0]]))
-    pol = GaussianPolicy(3, 1, ())
+    pol = GaussianPolicy(obs_dim=3, act_dim=1, hidden=())
     wrapped = _OnRawObs(net=pol, normalizer=norm)
     x = torch.tensor([[2.0, 0.5, 4.5]])
     z = torch.tensor([[0.0, 0.25, 0.5]])  # (x − mean) / std by hand: mean (2, 0, 4), std (1, 2, 1)

@@ -62,10 +62,12 @@ class Scripted:
 
 def test_single_path_sampler_on_scripted_episodes():
     env = Scripted()
-    sampler = SinglePathSampler(env, None, seed=0)
+    sampler = SinglePathSampler(env=env, normalizer=None, seed=0)
     from optexp.policies import GaussianPolicy
 
-    b = sampler.collect(GaussianPolicy(2, 1, ()), 14)  # T = 7 steps of 2 envs
+    b = sampler.collect(
+        GaussianPolicy(obs_dim=2, act_dim=1, hidden=()), 14
+    )  # T = 7 steps of 2 envs
     assert b.obs.shape == (7, 2, 2)
     term, trunc = b.terminated.numpy(), b.truncated.numpy()
     # env 0 terminates at its 3rd and 6th step, env 1 is cut at its 4th
@@ -85,7 +87,7 @@ def test_single_path_sampler_on_scripted_episodes():
     np.testing.assert_array_equal(b.rewards[:, 1].numpy(), [11, 12, 13, 14, 11, 12, 13])
     assert b.episode_returns == [6.0, 50.0, 6.0] and b.episode_lengths == [3, 4, 3]
     # the next batch continues the open episodes
-    b2 = sampler.collect(GaussianPolicy(2, 1, ()), 2)
+    b2 = sampler.collect(GaussianPolicy(obs_dim=2, act_dim=1, hidden=()), 2)
     assert int(b2.timesteps[0, 0]) == 1 and int(b2.timesteps[0, 1]) == 3
 
 
@@ -236,7 +238,7 @@ def test_a_raw_sampler_is_refused_as_a_source_with_one_line():
 
     from optexp.sampling import check_source
 
-    raw = SinglePathSampler(make_env("cartpole", 2, seed=0), seed=0)
+    raw = SinglePathSampler(env=make_env("cartpole", 2, seed=0), seed=0)
     with pytest.raises(TypeError, match=r"collect must take exactly the policy.*n_steps"):
         check_source(raw)
 

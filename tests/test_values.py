@@ -24,7 +24,7 @@ def test_gauss_newton_product_is_jtj():
     """The fitter's own product is (JᵀJ/N + damping·I)/σ² (Eq. 34, damping scaled by 1/σ²),
     against an explicit Jacobian."""
     torch.manual_seed(1)
-    vf = ValueFunction(3, (4,)).double()
+    vf = ValueFunction(3, hidden=(4,)).double()
     obs, _ = _data(1, 30)
     obs = obs.double()
     J = _jacobian(vf, obs)
@@ -42,14 +42,14 @@ def test_trust_region_fit_uses_most_of_epsilon_at_any_return_scale(scale):
     """One solve from φ_old: D(φ_old, φ_new) of Eq. (33), measured here from the predictions,
     is ≤ ε and uses most of it whether returns are O(1) or O(1000)."""
     torch.manual_seed(0)
-    vf = ValueFunction(3, (16,))
+    vf = ValueFunction(3, hidden=(16,))
     obs, y = _data()
     y = scale * y
     with torch.no_grad():
         v0 = vf(obs)
     sigma2 = float((v0 - y).pow(2).mean())
     eps = 0.05
-    stats = ValueFitter(vf, "trust_region", max_kl=eps, cg_iters=10).fit(obs, y)
+    stats = ValueFitter(vf, method="trust_region", max_kl=eps, cg_iters=10).fit(obs, y)
     with torch.no_grad():
         d = float((vf(obs) - v0).pow(2).mean() / (2 * sigma2))  # Eq. (33), from scratch
     assert stats.vf_loss_after < stats.vf_loss_before
@@ -60,12 +60,12 @@ def test_trust_region_fit_uses_most_of_epsilon_at_any_return_scale(scale):
 def test_trust_region_fit_is_one_solve_from_phi_old():
     """vf_iters does not multiply the trust region: the divergence from φ_old stays ≤ ε."""
     torch.manual_seed(0)
-    vf = ValueFunction(3, (16,))
+    vf = ValueFunction(3, hidden=(16,))
     obs, y = _data()
     with torch.no_grad():
         v0 = vf(obs)
     sigma2 = float((v0 - y).pow(2).mean())
-    ValueFitter(vf, "trust_region", max_kl=0.05, iters=5).fit(obs, y)
+    ValueFitter(vf, method="trust_region", max_kl=0.05, iters=5).fit(obs, y)
     with torch.no_grad():
         d = float((vf(obs) - v0).pow(2).mean() / (2 * sigma2))
     assert d <= 0.05 * (1 + 1e-6)
@@ -73,9 +73,9 @@ def test_trust_region_fit_is_one_solve_from_phi_old():
 
 def test_adam_fit_learns():
     torch.manual_seed(0)
-    vf = ValueFunction(3, (32,))
+    vf = ValueFunction(3, hidden=(32,))
     obs, y = _data()
-    fitter = ValueFitter(vf, "adam", iters=150, lr=3e-3, batch_size=50)
+    fitter = ValueFitter(vf, method="adam", iters=150, lr=3e-3, batch_size=50)
     fitter.fit(obs, y)
     with torch.no_grad():
         assert explained_variance(vf(obs), y) > 0.8
@@ -89,15 +89,15 @@ def test_explained_variance():
 
 def test_unknown_method():
     with pytest.raises(ValueError, match="trust_region or adam"):
-        ValueFitter(ValueFunction(2), "lbfgs")
+        ValueFitter(ValueFunction(2), method="lbfgs")
 
 
 def test_fit_is_deterministic():
     outs = []
     for _ in range(2):
         torch.manual_seed(0)
-        vf = ValueFunction(3, (8,))
+        vf = ValueFunction(3, hidden=(8,))
         obs, y = _data()
-        ValueFitter(vf, "adam", iters=2, seed=4).fit(obs, y)
+        ValueFitter(vf, method="adam", iters=2, seed=4).fit(obs, y)
         outs.append(flat_params(vf))
     assert torch.equal(*outs)

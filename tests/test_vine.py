@@ -20,7 +20,9 @@ H = 150  # γ^H ≈ 1e-7: the branch rollouts see (almost) the whole discounted 
 
 def _policy():
     torch.manual_seed(0)
-    pol = GaussianPolicy(4, 1, (), log_std=0.5)  # balances for ≈ 100-step episodes
+    pol = GaussianPolicy(
+        obs_dim=4, act_dim=1, hidden=(), log_std=0.5
+    )  # balances for ≈ 100-step episodes
     with torch.no_grad():
         pol.mean_net[0].weight.copy_(torch.tensor([[0.5, 1.0, 3.0, 1.0]]))
     return pol
@@ -46,7 +48,9 @@ def _single_path_gradient(pol, seed, envs=10, T=400, drop=100, baseline=8.0):
     (unbiased; it only lowers the variance), leaving out the last ``drop`` steps of each
     environment, whose returns the batch cuts short. The states kept are those of the first
     T − drop steps, the vine's trunk length, so both see the same state distribution."""
-    s = SinglePathSampler(make_env("cartpole", envs, seed=seed), Identity(), seed=seed)
+    s = SinglePathSampler(
+        env=make_env("cartpole", envs, seed=seed), normalizer=Identity(), seed=seed
+    )
     b = s.collect(pol, envs * T)
     R = discounted_returns(b.rewards, torch.zeros_like(b.rewards), b.terminated, b.truncated, GAMMA)
     keep = slice(0, T - drop)
@@ -103,7 +107,7 @@ def test_vine_on_discrete_actions_enumerates_every_action():
     from optexp.policies import CategoricalPolicy
 
     torch.manual_seed(0)
-    pol = CategoricalPolicy(4, 2, ())
+    pol = CategoricalPolicy(obs_dim=4, n=2, hidden=())
     v = VineSampler(
         env=env, branch_env=branch, normalizer=Identity(), n_states=10, actions_per_state=4,
         rollout_len=20, trunk_len=50, gamma=0.99, seed=0,

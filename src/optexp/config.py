@@ -274,7 +274,7 @@ def _algorithms() -> tuple[str, ...]:
     return (*ALGORITHMS, *(n for n in REGISTRY if n not in ALGORITHMS))
 
 
-@dataclass
+@dataclass(kw_only=True)
 class TrainConfig:
     """Everything one training run depends on."""
 

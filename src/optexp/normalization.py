@@ -16,7 +16,9 @@ class RunningNormalizer:
     reductions per update, cheap enough to run on every vector step).
     """
 
-    def __init__(self, dim: int | tuple[int, ...], clip: float = 10.0, eps: float = 1e-8) -> None:
+    def __init__(
+        self, dim: int | tuple[int, ...], *, clip: float = 10.0, eps: float = 1e-8
+    ) -> None:
         self.sum = np.zeros(dim)
         self.sumsq = np.zeros(dim)
         self.count = 0.0

@@ -20,7 +20,12 @@ class GaussianPolicy(nn.Module):
     """
 
     def __init__(
-        self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (64, 64), log_std: float = 0.0
+        self,
+        *,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int] = (64, 64),
+        log_std: float = 0.0,
     ) -> None:
         super().__init__()
         self.mean_net = mlp(obs_dim, act_dim, hidden, out_gain=0.01)
@@ -34,7 +39,7 @@ class GaussianPolicy(nn.Module):
 class CategoricalPolicy(nn.Module):
     """π(a|s) = softmax(NeuralNet(s)) over ``n`` discrete actions."""
 
-    def __init__(self, obs_dim: int, n: int, hidden: Sequence[int] = (64, 64)) -> None:
+    def __init__(self, *, obs_dim: int, n: int, hidden: Sequence[int] = (64, 64)) -> None:
         super().__init__()
         self.logits_net = mlp(obs_dim, n, hidden, out_gain=0.01)
 
@@ -45,7 +50,9 @@ class CategoricalPolicy(nn.Module):
 class FactoredCategoricalPolicy(nn.Module):
     """Independent categorical factors (e.g. Atari's 3 + 3 + 2 = 8 outputs, sec. 3.13)."""
 
-    def __init__(self, obs_dim: int, sizes: Sequence[int], hidden: Sequence[int] = (64, 64)):
+    def __init__(
+        self, *, obs_dim: int, sizes: Sequence[int], hidden: Sequence[int] = (64, 64)
+    ) -> None:
         super().__init__()
         self.sizes = tuple(int(s) for s in sizes)
         self.logits_net = mlp(obs_dim, sum(self.sizes), hidden, out_gain=0.01)
@@ -68,11 +75,13 @@ def make_policy(
         )
     obs_dim = int(np.prod(observation_space.shape))
     if isinstance(action_space, gym.spaces.Box):
-        return GaussianPolicy(obs_dim, int(np.prod(action_space.shape)), hidden, log_std)
+        act_dim = int(np.prod(action_space.shape))
+        return GaussianPolicy(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std=log_std)
     if isinstance(action_space, gym.spaces.Discrete):
-        return CategoricalPolicy(obs_dim, int(action_space.n), hidden)
+        return CategoricalPolicy(obs_dim=obs_dim, n=int(action_space.n), hidden=hidden)
     if isinstance(action_space, gym.spaces.MultiDiscrete):
-        return FactoredCategoricalPolicy(obs_dim, [int(n) for n in action_space.nvec], hidden)
+        sizes = [int(n) for n in action_space.nvec]
+        return FactoredCategoricalPolicy(obs_dim=obs_dim, sizes=sizes, hidden=hidden)
     raise ValueError(
         f"action space {action_space} is not supported: use Box, Discrete or MultiDiscrete"
     )

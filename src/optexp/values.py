@@ -30,7 +30,7 @@ class ValueFunction(nn.Module):
     """V_φ: ``[B, *obs_shape] -> [B]``, a tanh MLP with a linear scalar output (observations
     of more than one dimension are flattened)."""
 
-    def __init__(self, obs_dim: int, hidden: Sequence[int] = (64, 64)) -> None:
+    def __init__(self, obs_dim: int, *, hidden: Sequence[int] = (64, 64)) -> None:
         super().__init__()
         self.net = mlp(obs_dim, 1, hidden, out_gain=1.0)
 
@@ -102,6 +102,7 @@ class ValueFitter:
     def __init__(
         self,
         vf: ValueFunction,
+        *,
         method: str = "trust_region",
         max_kl: float = 0.1,
         iters: int = 5,

@@ -125,6 +125,6 @@ def test_bad_baseline_specs() -> None:
     with pytest.raises(scg.BaselineError, match="baseline 'mean' is not known"):
         shifted_cost_graph("mean")
     with pytest.raises(scg.BaselineError, match=r"decay=1\.5"):
-        scg.RunningAverage(1.5)
+        scg.RunningAverage(decay=1.5)
     with pytest.raises(scg.BaselineError, match=r"not a torch\.nn\.Module"):
         scg.LearnedBaseline(lambda u: u)  # type: ignore[arg-type]

@@ -41,7 +41,7 @@ def test_reinforce_mdp_gradient_equals_rl_policy_gradient() -> None:
     from optexp.policies import CategoricalPolicy
 
     torch.manual_seed(0)
-    policy = CategoricalPolicy(6, 3, hidden=(16,))
+    policy = CategoricalPolicy(obs_dim=6, n=3, hidden=(16,))
     params = list(policy.parameters())
     s = build_graph(policy, make_mdp(), seed=0).sample(n=256, seed=0)
     scg_grad = torch.autograd.grad(s.surrogate(), params)

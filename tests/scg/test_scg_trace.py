@@ -73,7 +73,7 @@ def test_trace_baselines_and_reparam_equal_the_explicit_graph() -> None:
     # iterations, same draws; gradients and baseline states must agree exactly.
     th_t = torch.tensor(0.3, dtype=D, requires_grad=True)
     th_g = torch.tensor(0.3, dtype=D, requires_grad=True)
-    rb_t, rb_g = scg.RunningAverage(0.5), scg.RunningAverage(0.5)
+    rb_t, rb_g = scg.RunningAverage(decay=0.5), scg.RunningAverage(decay=0.5)
     g = scg.Graph()
     t = g.input("theta", th_g)
     x = g.stochastic("x", lambda t: Normal(t, 1.0), t, baseline=rb_g)

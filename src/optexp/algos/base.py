@@ -48,7 +48,7 @@ class EpisodeStats:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PopulationStats:
     """What every population method (CEM, CMA-ES; sec. 2.5) reports per iteration.
 
@@ -68,10 +68,14 @@ class PopulationStats:
         cls, returns: np.ndarray, *, search_std_mean: float, elite_return_mean: float = math.nan
     ) -> PopulationStats:
         """From the population's returns ``[C]`` and the updated search distribution."""
-        return cls(float(np.max(returns)), float(search_std_mean), float(elite_return_mean))
+        return cls(
+            population_best=float(np.max(returns)),
+            search_std_mean=float(search_std_mean),
+            elite_return_mean=float(elite_return_mean),
+        )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PolicyGradientCounters:
     """Run totals every policy-gradient algorithm reports (they survive resumes).
 

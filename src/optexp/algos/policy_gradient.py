@@ -240,7 +240,7 @@ class PolicyGradientAlgorithm:
         if vine and no_vf:
             raise ValueError("baseline 'time' is for single_path sampling; vine uses no baseline")
         if not vine and not no_vf:
-            vf = ValueFunction(obs_size(env), cfg.vf_hidden)
+            vf = ValueFunction(obs_size(env), hidden=cfg.vf_hidden)
         reward_gamma = cfg.gamma if cfg.normalize_rewards else None
         source: SampleSource
         if vine:
@@ -249,7 +249,7 @@ class PolicyGradientAlgorithm:
             source = VineSampler.from_config(cfg, env, normalizer)
         else:
             sampler = SinglePathSampler(
-                env, normalizer, seed=cfg.seed, reward_scale_gamma=reward_gamma
+                env=env, normalizer=normalizer, seed=cfg.seed, reward_scale_gamma=reward_gamma
             )
             source = SinglePathGAE(
                 sampler=sampler,
@@ -264,11 +264,11 @@ class PolicyGradientAlgorithm:
         if vf is not None:
             fitter = ValueFitter(
                 vf,
-                cfg.vf_fit,
-                cfg.vf_max_kl,
-                cfg.vf_iters,
-                cfg.vf_lr,
-                cfg.vf_batch_size,
+                method=cfg.vf_fit,
+                max_kl=cfg.vf_max_kl,
+                iters=cfg.vf_iters,
+                lr=cfg.vf_lr,
+                batch_size=cfg.vf_batch_size,
                 cg_iters=cfg.vf_cg_iters,
                 damping=cfg.vf_damping,
                 seed=cfg.seed + 2,

@@ -31,7 +31,9 @@ THETA_LIMIT = 12.0 * math.pi / 180.0
 class ContinuousCartPole:
     """``N`` independent continuous cart-poles, stepped together with same-step autoreset."""
 
-    def __init__(self, num_envs: int = 1, max_steps: int = 1000, hide_velocities: bool = False):
+    def __init__(
+        self, *, num_envs: int = 1, max_steps: int = 1000, hide_velocities: bool = False
+    ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = num_envs

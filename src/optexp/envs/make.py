@@ -28,7 +28,7 @@ class GymVecEnv:
     faster or distributed sampler replaces this class, not the algorithms.)
     """
 
-    def __init__(self, make: Callable[[], gym.Env], num_envs: int) -> None:
+    def __init__(self, *, make: Callable[[], gym.Env], num_envs: int) -> None:
         self.env = gym.vector.SyncVectorEnv(
             [make for _ in range(num_envs)],
             autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
@@ -253,7 +253,7 @@ def make_env(env_id: str, num_envs: int = 1, seed: int | None = None, **opts: An
     env: VecEnv
     if canonical == "ContinuousCartPole-v0":
         try:
-            env = ContinuousCartPole(num_envs, **opts)
+            env = ContinuousCartPole(num_envs=num_envs, **opts)
         except TypeError as e:
             raise EnvError(f"bad option for ContinuousCartPole-v0: {e}") from None
     else:
@@ -269,7 +269,7 @@ def make_env(env_id: str, num_envs: int = 1, seed: int | None = None, **opts: An
         else:
             make = lambda: gym.make(name, **opts)
         try:
-            env = GymVecEnv(make, num_envs)
+            env = GymVecEnv(make=make, num_envs=num_envs)
         except gym.error.DependencyNotInstalled as e:
             msg = str(e).splitlines()[0]
             raise EnvError(

@@ -98,6 +98,7 @@ class RunLogger:
 
     def __init__(
         self,
+        *,
         run_dir: Path,
         total_iters: int,
         start_iter: int = 0,

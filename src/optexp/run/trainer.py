@@ -223,7 +223,13 @@ def _loop(
 ) -> RunResult:
     """Iterations ``start_iter .. iters-1``: one progress row and (every k) one checkpoint each."""
     cfg = c.config
-    logger = RunLogger(run_dir, cfg.iters, start_iter, show=cfg.progress, start_step=env_steps)
+    logger = RunLogger(
+        run_dir=run_dir,
+        total_iters=cfg.iters,
+        start_iter=start_iter,
+        show=cfg.progress,
+        start_step=env_steps,
+    )
     status = "completed"
     last_saved = start_iter if not new_run else None
     it = start_iter

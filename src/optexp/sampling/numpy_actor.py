@@ -43,7 +43,7 @@ def _layers(seq: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray, bool]] | N
 class NumpyActor:
     """Samples actions and their log-probabilities for ``obs [N, obs_dim]`` in numpy."""
 
-    def __init__(self, layers, kind: str, log_std: np.ndarray | None = None) -> None:
+    def __init__(self, *, layers, kind: str, log_std: np.ndarray | None = None) -> None:
         self.layers = layers
         self.kind = kind
         self.log_std = log_std
@@ -57,10 +57,10 @@ class NumpyActor:
         if isinstance(policy, GaussianPolicy):
             layers = _layers(policy.mean_net)
             log_std = policy.log_std.detach().numpy().astype(np.float64)
-            return None if layers is None else cls(layers, "gaussian", log_std)
+            return None if layers is None else cls(layers=layers, kind="gaussian", log_std=log_std)
         if isinstance(policy, CategoricalPolicy):
             layers = _layers(policy.logits_net)
-            return None if layers is None else cls(layers, "categorical")
+            return None if layers is None else cls(layers=layers, kind="categorical")
         return None
 
     def _net(self, obs: np.ndarray) -> np.ndarray:

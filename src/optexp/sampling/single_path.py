@@ -36,6 +36,7 @@ class SinglePathSampler:
 
     def __init__(
         self,
+        *,
         env: VecEnv,
         normalizer: Normalizer | None = None,
         seed: int = 0,

@@ -81,7 +81,7 @@ class RunningAverage(Baseline):
         decay: weight of the old average; ``b ← decay·b + (1 − decay)·mean(Q̂_v)``.
     """
 
-    def __init__(self, decay: float = 0.9) -> None:
+    def __init__(self, *, decay: float = 0.9) -> None:
         if not 0.0 <= decay < 1.0:
             raise BaselineError(
                 f"RunningAverage decay={decay!r} is not allowed; use 0 <= decay < 1"
@@ -149,7 +149,7 @@ class LearnedBaseline(Baseline):
             raise BaselineError(f"LearnedBaseline module {module!r} is not a torch.nn.Module")
         self.module = module
         self.inputs = tuple(i if isinstance(i, str) else i.name for i in inputs)
-        self.center = RunningAverage(decay) if center else None
+        self.center = RunningAverage(decay=decay) if center else None
 
     def _raw(self, inputs: tuple[Tensor, ...], n: int) -> Tensor:
         out = self.module(*[x.detach() for x in inputs])
