@@ -352,7 +352,9 @@ def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
     from optexp.envs.make import make_env
     from optexp.run.logger import COLUMNS
 
-    small = {"steps_per_iter": 100, "num_envs": 2, "population": 4, "progress": False}
+    small = {"steps_per_iter": 100, "num_envs": 2, "progress": False}
+    if algo in ("cem", "cma"):
+        small["population"] = 4
     cfg = make_config({"algo": algo, **small})
     stats = get_algorithm(algo).from_config(cfg, make_env(cfg.env, 2, seed=0)).iteration()
     row = stats.row()

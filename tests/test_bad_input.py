@@ -367,6 +367,63 @@ def test_inert_flags_set_by_defaults_or_presets_are_not_errors(tmp_path):
         TrainConfig(**{k: v for k, v in saved.items() if k != "baseline"}).validate()
 
 
+def _other_value(name: str):
+    """A valid value of field ``name`` other than its default."""
+    from optexp.config import Choice, Flag, Int, _default
+
+    c, d = constraint(name), _default(name)
+    if isinstance(c, Choice):
+        return next(o for o in c.choices() if o != d)
+    if isinstance(c, Flag):
+        return not d
+    if isinstance(c, Int):
+        return d + 1 if d + 1 <= c.hi else d - 1
+    return c.coerce(name, d * 0.5)
+
+
+INERT_CASES = [
+    (algo, name)
+    for row in __import__("optexp.config", fromlist=["INERT"]).INERT
+    for algo in row.algos
+    for name in row.fields
+]
+
+
+@pytest.mark.parametrize(("algo", "name"), INERT_CASES, ids=lambda x: str(x))
+def test_every_inert_flag_is_refused_and_really_does_nothing(algo, name):
+    """Each entry of ``optexp.config.INERT``: an explicit non-default value is one ConfigError
+    naming the flag and the value; the default passes; and the table is true — with the check
+    off, the value leaves one iteration's policy (and V) bit for bit unchanged."""
+    import dataclasses
+
+    import torch
+
+    from optexp.algos import get_algorithm
+    from optexp.config import make_config
+    from optexp.envs.make import make_env
+
+    base: dict = {"algo": algo, "steps_per_iter": 60, "num_envs": 2}
+    if algo in ("cem", "cma"):
+        base["population"] = 3  # small; population is no inert field for them
+    value = _other_value(name)
+    flag = "--" + name.replace("_", "-")
+    with pytest.raises(optexp.ConfigError, match=f"^{flag} {value!r} has no effect with --"):
+        make_config({**base, name: value})
+    ref_cfg = make_config(base)
+
+    def after_one_iteration(cfg):
+        torch.manual_seed(0)
+        a = get_algorithm(algo).from_config(cfg, make_env(cfg.env, cfg.num_envs, seed=cfg.seed))
+        a.iteration()
+        return {k: v for k, v in a.state_dict().items() if k in ("policy", "vf")}
+
+    changed = dataclasses.replace(ref_cfg, **{name: value}).validate(check_inert=False)
+    ref, got = after_one_iteration(ref_cfg), after_one_iteration(changed)
+    for part in ref:
+        for k in ref[part]:
+            assert torch.equal(ref[part][k], got[part][k]), (part, k)
+
+
 PLOT_SKIPS = ("ckpt", "config-edited", "config-env", "config-size")  # plot reads no checkpoint
 RUN_CASES = [
     (m, c)

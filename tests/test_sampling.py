@@ -189,15 +189,12 @@ def test_observations_of_any_shape_train(tmp_path):
 
 
 # --- the SampleSource protocol (sampling/protocol.py) -----------------------------------------
-TINY = {
-    "env": "ContinuousCartPole-v0",
-    "steps_per_iter": 100,
-    "num_envs": 2,
+TINY = {"env": "ContinuousCartPole-v0", "steps_per_iter": 100, "num_envs": 2, "progress": False}
+TINY_VINE = {
     "vine_trunk_len": 50,
     "vine_q_values": 20,
     "vine_rollout_len": 10,
     "vine_branch_envs": 4,
-    "progress": False,
 }
 
 
@@ -213,7 +210,8 @@ def test_both_sources_satisfy_the_sampler_protocol_and_restore_exactly():
     from optexp.sampling.vine import VineSampler
 
     for sampling, kind in (("single_path", SinglePathGAE), ("vine", VineSampler)):
-        cfg = make_config({**TINY, "sampling": sampling})
+        vine = TINY_VINE if sampling == "vine" else {}
+        cfg = make_config({**TINY, **vine, "sampling": sampling})
         algo = get_algorithm("trpo").from_config(cfg, make_env(cfg.env, cfg.num_envs, seed=0))
         src = algo.source
         assert type(src) is kind

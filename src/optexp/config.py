@@ -528,13 +528,16 @@ class TrainConfig:
             Int(lo=1, hi=10**8).coerce("iters (from total_steps)", self.iters)
         return self
 
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
     def _check_inert(self, inherited: dict[str, Any]) -> None:
-        """One-line :class:`ConfigError` for an explicit value of a flag ``algo`` ignores."""
+        """One-line :class:`ConfigError` for an explicit value of a flag this run ignores."""
         preset = preset_for(self.env)
-        for algos, names, why, users in INERT:
-            if self.algo not in algos:
+        for row in INERT:
+            if self.algo not in row.algos or (row.unless_vine and self.sampling == "vine"):
                 continue
-            for name in names:
+            for name in row.fields:
                 value = getattr(self, name)
                 quiet = [_default(name), preset.get(name, _default(name))]
                 if name in inherited:
@@ -542,34 +545,88 @@ class TrainConfig:
                 if value in quiet:
                     continue
                 flag = "--" + name.replace("_", "-")
+                where = "--sampling single_path" if row.unless_vine else f"--algo {self.algo}"
                 raise ConfigError(
-                    f"{flag} {value!r} has no effect with --algo {self.algo} ({why}): leave "
-                    f"{flag} at {quiet[1]!r}, or use --algo {users}"
+                    f"{flag} {value!r} has no effect with {where} ({row.why}): leave {flag} at "
+                    f"{quiet[1]!r}, or use {row.instead}"
                 )
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+
+@dataclass(frozen=True, kw_only=True)
+class Inert:
+    """Fields that the built-in ``algos`` do not read (with ``unless_vine``: unless
+    ``sampling`` is vine), why, and what would read them."""
+
+    algos: tuple[str, ...]
+    fields: tuple[str, ...]
+    why: str
+    instead: str
+    unless_vine: bool = False
 
 
-# Flags an algorithm does not read: (algorithms, fields, why, the algorithms that read them).
-# An explicit non-default value of one of these with such an algorithm is a ConfigError.
-INERT: tuple[tuple[tuple[str, ...], tuple[str, ...], str, str], ...] = (
-    (
-        ("npg", "vpg"),
-        ("kl",),
-        "only trpo's line search and step length read the divergence; npg and vpg only log "
-        "the mean and the max KL",
-        "trpo",
+_PG = ("trpo", "npg", "vpg")
+_POP = ("cem", "cma")
+_LINE_SEARCH = ("kl", "max_kl", "backtrack_ratio", "max_backtracks")
+_FISHER = ("fisher", "cg_iters", "cg_damping")
+_CEM_ONLY = ("elite_frac", "cem_extra_var", "cem_extra_decay_iters")
+_VINE = tuple(f"vine_{k}" for k in ("rollout_len", "actions_per_state", "q_values", "trunk_len"))
+# An explicit non-default value of one of these in its context is a ConfigError (it would do
+# nothing). Left out on purpose: the value-function fields with cem/cma or vine and
+# steps_per_iter with vine (Figure 4's cells carry them for every curve alike).
+INERT: tuple[Inert, ...] = (
+    Inert(
+        algos=("npg", "vpg"),
+        fields=_LINE_SEARCH,
+        why="only trpo's line search and step length read the trust region; npg and vpg only "
+        "log the mean and the max KL",
+        instead="--algo trpo",
     ),
-    (("vpg",), ("fisher",), "vpg takes plain gradient steps, no Fisher products", "trpo or npg"),
-    (
-        ("cem", "cma"),
-        ("sampling", "kl", "fisher", "baseline", "vf_target", "vf_fit"),
-        "population methods run one episode per candidate: no sampler, divergence, Fisher "
-        "product, baseline or value function",
-        "trpo, npg or vpg",
+    Inert(
+        algos=("vpg",),
+        fields=(*_FISHER, "fvp_subsample"),
+        why="vpg takes plain gradient steps: no Fisher products, no conjugate gradient",
+        instead="--algo trpo or npg",
+    ),
+    Inert(
+        algos=("trpo", "vpg", *_POP),
+        fields=("npg_step_size",),
+        why="only npg takes a fixed natural-gradient step",
+        instead="--algo npg",
+    ),
+    Inert(
+        algos=("trpo", "npg", *_POP),
+        fields=("pg_optimizer", "pg_lr", "pg_steps"),
+        why="only vpg takes first-order steps",
+        instead="--algo vpg",
+    ),
+    Inert(
+        algos=_POP,
+        fields=("sampling", *_LINE_SEARCH, *_FISHER, "baseline", "vf_target", "vf_fit"),
+        why="population methods run one episode per candidate: no sampler, trust region, "
+        "Fisher product, baseline or value function",
+        instead="--algo trpo, npg or vpg",
+    ),
+    Inert(
+        algos=_PG,
+        fields=("population", "dfo_init_std", *_CEM_ONLY),
+        why="only the population methods evaluate candidates",
+        instead="--algo cem or cma",
+    ),
+    Inert(
+        algos=("cma",),
+        fields=_CEM_ONLY,
+        why="CMA-ES adapts its own covariance: no elite fraction or extra variance",
+        instead="--algo cem",
+    ),
+    Inert(
+        algos=_PG,
+        fields=(*_VINE, "vine_branch_envs", "vine_enumerate_max", "vine_crn"),
+        why="the vine flags configure sec. 3.5.2's rollouts only",
+        instead="--sampling vine",
+        unless_vine=True,
     ),
 )
+
 
 FIELD_NAMES = tuple(f.name for f in fields(TrainConfig))
 _FIELDS = {f.name: f for f in fields(TrainConfig)}
