@@ -20,7 +20,7 @@ from optexp.sampling.batch import UpdateBatch
 def _linear_gaussian(obs_dim=3, act_dim=2, log_std=-0.5, seed=0):
     """π(a|s) = N(Ws + b, σ²) with a *frozen* log σ: the KL is exactly quadratic in θ."""
     torch.manual_seed(seed)
-    pol = GaussianPolicy(obs_dim, act_dim, (), log_std=log_std).double()
+    pol = GaussianPolicy(obs_dim=obs_dim, act_dim=act_dim, hidden=(), log_std=log_std).double()
     with torch.no_grad():
         for p in pol.mean_net.parameters():
             p.copy_(0.5 * torch.randn_like(p))
@@ -75,7 +75,7 @@ def test_exact_sum_gradient_is_softmax_closed_form():
     """L_n = Σ_a π_θ(a|s_n) Q̂(s_n, a): ∂L/∂logits_a = π_a (Q̂_a − Σ_b π_b Q̂_b) / N_states."""
     torch.manual_seed(0)
     n_states, K = 5, 3
-    pol = CategoricalPolicy(2, K, ()).double()
+    pol = CategoricalPolicy(obs_dim=2, n=K, hidden=()).double()
     with torch.no_grad():
         for p in pol.parameters():
             p.copy_(torch.randn_like(p))
@@ -127,7 +127,7 @@ def test_self_normalized_gradient_is_centered_score_form():
 # --- Fisher products ----------------------------------------------------------------------
 def test_empirical_fvp_is_mean_outer_product_of_score_gradients():
     torch.manual_seed(0)
-    pol = GaussianPolicy(3, 2, (4,), log_std=-0.2).double()
+    pol = GaussianPolicy(obs_dim=3, act_dim=2, hidden=(4,), log_std=-0.2).double()
     b = _batch(pol, n=9)
     params = trainable(pol)
     rows = []
@@ -246,10 +246,33 @@ def test_first_order_sgd_step_is_lr_times_policy_gradient():
     torch.testing.assert_close(flat_params(pol) - theta0, 0.1 * ghat)
 
 
+@pytest.mark.parametrize("rule", ["trust_region", "natural", "sgd", "adam"])
+def test_expected_gain_is_g_dot_delta_theta_for_every_rule(rule):
+    """``expected_gain`` is the linear model's gᵀΔθ (g = ∇L(θ_old)) whichever rule stepped, so
+    the column means the same for trpo, npg and vpg; for one SGD step it is ε‖g‖²."""
+    pol = _linear_gaussian()
+    b = _batch(pol, n=40)
+    theta0 = flat_params(pol)
+    prob = PolicyGradientProblem(policy=pol, batch=b, normalize_scores=False)
+    g = prob.gradient()
+    step = {
+        "trust_region": lambda: TrustRegionRule(max_kl=0.01),
+        "natural": lambda: NaturalGradientRule(step_size=0.3),
+        "sgd": lambda: FirstOrderRule(params=trainable(pol), optimizer="sgd", lr=0.1),
+        "adam": lambda: FirstOrderRule(params=trainable(pol), optimizer="adam", lr=0.01, steps=3),
+    }[rule]()
+    stats = step.step(prob)
+    delta = flat_params(pol) - theta0
+    assert stats.step_accepted == 1.0 and float(delta.abs().max()) > 0
+    assert stats.expected_gain == pytest.approx(float(g @ delta), rel=1e-9)
+    if rule == "sgd":
+        assert stats.expected_gain == pytest.approx(0.1 * float(g @ g), rel=1e-9)
+
+
 def test_trpo_update_with_frozen_parameters_does_not_crash_any_fisher():
     """requires_grad=False parameters are left out of every Fisher product and the step."""
     torch.manual_seed(0)
-    pol = GaussianPolicy(3, 2, (8,)).double()
+    pol = GaussianPolicy(obs_dim=3, act_dim=2, hidden=(8,)).double()
     pol.mean_net[0].weight.requires_grad_(False)
     frozen = pol.mean_net[0].weight.detach().clone()
     b = _batch(pol, n=50)
@@ -261,7 +284,7 @@ def test_trpo_update_with_frozen_parameters_does_not_crash_any_fisher():
 
 
 def test_empirical_fisher_refuses_enumerated_actions():
-    pol = CategoricalPolicy(2, 3, ()).double()
+    pol = CategoricalPolicy(obs_dim=2, n=3, hidden=()).double()
     obs = torch.randn(6, 2, dtype=torch.float64)
     b = UpdateBatch(
         obs=obs,
@@ -330,6 +353,68 @@ def test_a_new_algorithm_trains_without_touching_the_trainer(tmp_path):
         assert res.rows[-1]["env_steps"] == 30
     finally:
         del REGISTRY["test-random-search"]
+
+
+@pytest.mark.parametrize("algo", ["cem", "cma", "trpo", "vpg"])
+def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
+    """CEM and CMA-ES report PopulationStats, the gradient methods PolicyGradientCounters (not
+    an untyped dict); the row flattens them under the progress.csv columns of before, so old
+    files read and a resumed run writes the same numbers as an uninterrupted one."""
+    import dataclasses
+
+    import optexp
+    from optexp.algos import PolicyGradientCounters, PopulationStats, get_algorithm
+    from optexp.config import make_config
+    from optexp.envs.make import make_env
+    from optexp.run.logger import COLUMNS
+
+    small = {"steps_per_iter": 100, "num_envs": 2, "progress": False}
+    if algo in ("cem", "cma"):
+        small["population"] = 4
+    cfg = make_config({"algo": algo, **small})
+    stats = get_algorithm(algo).from_config(cfg, make_env(cfg.env, 2, seed=0)).iteration()
+    row = stats.row()
+    assert stats.extra == {}
+    part: PopulationStats | PolicyGradientCounters | None
+    if algo in ("cem", "cma"):
+        part, kind = stats.population, PopulationStats
+        assert stats.counters is None and stats.policy is None
+        assert row["population_best"] >= row["return_mean"] > 0
+        assert math.isnan(row["elite_return_mean"]) == (algo == "cma")
+    else:
+        part, kind = stats.counters, PolicyGradientCounters
+        assert stats.population is None
+        assert row["rejected_steps_total"] == float(1 - stats.policy.step_accepted)
+    assert isinstance(part, kind)
+    for f in dataclasses.fields(kind):
+        assert f.name in COLUMNS, f.name  # a renamed field would be a new CSV column
+        want = float(getattr(part, f.name))
+        assert type(row[f.name]) is float
+        assert row[f.name] == want or (math.isnan(want) and math.isnan(row[f.name]))
+    full = optexp.train(algo=algo, out=str(tmp_path / "full"), iters=2, **small)
+    optexp.train(algo=algo, out=str(tmp_path / "part"), iters=1, **small)
+    resumed = optexp.train(resume=tmp_path / "part", iters=2, progress=False)
+    keep = ("population_best", "search_std_mean", "elite_return_mean", "rejected_steps_total")
+    for a, b in zip(full.rows, resumed.rows, strict=True):
+        for k in keep:
+            assert (math.isnan(a[k]) and math.isnan(b[k])) or a[k] == b[k], k
+    header = (tmp_path / "part" / "progress.csv").read_text().splitlines()[0]
+    assert header == ",".join(COLUMNS)
+
+
+def test_extra_statistics_may_not_overwrite_a_typed_column():
+    from optexp.algos import PopulationStats
+
+    stats = IterationStats(
+        env_steps=1,
+        episodes=EpisodeStats(),
+        time_sampling=0.0,
+        time_policy=0.0,
+        population=PopulationStats(population_best=1.0, search_std_mean=0.5),
+        extra={"population_best": 2.0},
+    )
+    with pytest.raises(ValueError, match="population_best"):
+        stats.row()
 
 
 def test_episode_stats_empty_is_nan():

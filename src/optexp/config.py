@@ -274,7 +274,7 @@ def _algorithms() -> tuple[str, ...]:
     return (*ALGORITHMS, *(n for n in REGISTRY if n not in ALGORITHMS))
 
 
-@dataclass
+@dataclass(kw_only=True)
 class TrainConfig:
     """Everything one training run depends on."""
 
@@ -494,9 +494,18 @@ class TrainConfig:
         "show the progress bar and per-iteration table", check=Flag(), default=True
     )
 
-    def validate(self) -> TrainConfig:
+    def validate(
+        self, *, inherited: dict[str, Any] | None = None, check_inert: bool = True
+    ) -> TrainConfig:
         """Check and convert every field (one loop over the declared constraints), then the
-        relations between fields; raise :class:`ConfigError` naming the first bad value."""
+        relations between fields; raise :class:`ConfigError` naming the first bad value.
+
+        With ``check_inert`` a flag that the chosen algorithm does not read (:data:`INERT`) is
+        refused when set to a value other than its field default, the environment's preset or
+        ``inherited`` (the values of a named preset file): such a value is an explicit choice
+        that would silently do nothing. Saved run folders are read with ``check_inert=False``
+        (they were validated when they were made).
+        """
         for f in fields(self):
             setattr(self, f.name, constraint(f.name).coerce(f.name, getattr(self, f.name)))
         if self.steps_per_iter % self.num_envs:
@@ -507,6 +516,8 @@ class TrainConfig:
                 f"steps_per_iter {self.steps_per_iter} cannot be split evenly over num_envs "
                 f"{self.num_envs}: use a multiple of num_envs, e.g. {alts}"
             )
+        if check_inert:
+            self._check_inert(inherited or {})
         if self.baseline == "time" and self.sampling == "vine":
             raise ConfigError(
                 "baseline 'time' (No VF, sec. 4.6.3) is for single_path sampling: the vine "
@@ -519,6 +530,102 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def _check_inert(self, inherited: dict[str, Any]) -> None:
+        """One-line :class:`ConfigError` for an explicit value of a flag this run ignores."""
+        preset = preset_for(self.env)
+        for row in INERT:
+            if self.algo not in row.algos or (row.unless_vine and self.sampling == "vine"):
+                continue
+            for name in row.fields:
+                value = getattr(self, name)
+                quiet = [_default(name), preset.get(name, _default(name))]
+                if name in inherited:
+                    quiet.append(_coerce(name, inherited[name]))
+                if value in quiet:
+                    continue
+                flag = "--" + name.replace("_", "-")
+                where = "--sampling single_path" if row.unless_vine else f"--algo {self.algo}"
+                raise ConfigError(
+                    f"{flag} {value!r} has no effect with {where} ({row.why}): leave {flag} at "
+                    f"{quiet[1]!r}, or use {row.instead}"
+                )
+
+
+@dataclass(frozen=True, kw_only=True)
+class Inert:
+    """Fields that the built-in ``algos`` do not read (with ``unless_vine``: unless
+    ``sampling`` is vine), why, and what would read them."""
+
+    algos: tuple[str, ...]
+    fields: tuple[str, ...]
+    why: str
+    instead: str
+    unless_vine: bool = False
+
+
+_PG = ("trpo", "npg", "vpg")
+_POP = ("cem", "cma")
+_LINE_SEARCH = ("kl", "max_kl", "backtrack_ratio", "max_backtracks")
+_FISHER = ("fisher", "cg_iters", "cg_damping")
+_CEM_ONLY = ("elite_frac", "cem_extra_var", "cem_extra_decay_iters")
+_VINE = tuple(f"vine_{k}" for k in ("rollout_len", "actions_per_state", "q_values", "trunk_len"))
+# An explicit non-default value of one of these in its context is a ConfigError (it would do
+# nothing). Left out on purpose: the value-function fields with cem/cma or vine and
+# steps_per_iter with vine (Figure 4's cells carry them for every curve alike).
+INERT: tuple[Inert, ...] = (
+    Inert(
+        algos=("npg", "vpg"),
+        fields=_LINE_SEARCH,
+        why="only trpo's line search and step length read the trust region; npg and vpg only "
+        "log the mean and the max KL",
+        instead="--algo trpo",
+    ),
+    Inert(
+        algos=("vpg",),
+        fields=(*_FISHER, "fvp_subsample"),
+        why="vpg takes plain gradient steps: no Fisher products, no conjugate gradient",
+        instead="--algo trpo or npg",
+    ),
+    Inert(
+        algos=("trpo", "vpg", *_POP),
+        fields=("npg_step_size",),
+        why="only npg takes a fixed natural-gradient step",
+        instead="--algo npg",
+    ),
+    Inert(
+        algos=("trpo", "npg", *_POP),
+        fields=("pg_optimizer", "pg_lr", "pg_steps"),
+        why="only vpg takes first-order steps",
+        instead="--algo vpg",
+    ),
+    Inert(
+        algos=_POP,
+        fields=("sampling", *_LINE_SEARCH, *_FISHER, "baseline", "vf_target", "vf_fit"),
+        why="population methods run one episode per candidate: no sampler, trust region, "
+        "Fisher product, baseline or value function",
+        instead="--algo trpo, npg or vpg",
+    ),
+    Inert(
+        algos=_PG,
+        fields=("population", "dfo_init_std", *_CEM_ONLY),
+        why="only the population methods evaluate candidates",
+        instead="--algo cem or cma",
+    ),
+    Inert(
+        algos=("cma",),
+        fields=_CEM_ONLY,
+        why="CMA-ES adapts its own covariance: no elite fraction or extra variance",
+        instead="--algo cem",
+    ),
+    Inert(
+        algos=_PG,
+        fields=(*_VINE, "vine_branch_envs", "vine_enumerate_max", "vine_crn"),
+        why="the vine flags configure sec. 3.5.2's rollouts only",
+        instead="--sampling vine",
+        unless_vine=True,
+    ),
+)
 
 
 FIELD_NAMES = tuple(f.name for f in fields(TrainConfig))
@@ -770,11 +877,12 @@ def make_config(
             values[k] = _coerce(k, v)
     if values.get("total_steps") is not None and "iters" not in explicit:
         values.pop("iters", None)
-    return TrainConfig(**values).validate()
+    named = config_file is not None and resolve_config_file(config_file).parent == PRESET_DIR
+    return TrainConfig(**values).validate(inherited=file_values if named else None)
 
 
 def config_from_dict(data: dict[str, Any], where: str) -> TrainConfig:
     """A config from a saved ``config.json`` (no presets: every value is as saved)."""
     data = _renamed(data)
     _check_keys(data, f" in {where}")
-    return TrainConfig(**{k: _coerce(k, v) for k, v in data.items()}).validate()
+    return TrainConfig(**{k: _coerce(k, v) for k, v in data.items()}).validate(check_inert=False)

@@ -1,8 +1,9 @@
 """The policy-gradient family on one loop (sec. 4.6.1): sample → estimate → policy step → V fit.
 
 :class:`PolicyGradientAlgorithm` holds what TRPO, natural gradient and vanilla policy gradient
-share: a policy, a sampler that yields an :class:`~optexp.sampling.batch.UpdateBatch` (single
-path with GAE, or vine), a value function where the sampler needs one, and a step rule. A
+share: a policy, a sampler (a :class:`~optexp.sampling.protocol.SampleSource`) that yields an
+:class:`~optexp.sampling.batch.UpdateBatch` (single path with GAE, or vine), a value function
+where the sampler needs one, and a step rule. A
 subclass only says which step rule (:meth:`make_rule`).
 
 Order within an iteration (sec. 4.6.1): advantages use V_φi; the policy steps to θ_i+1; only then
@@ -20,13 +21,14 @@ import torch
 from torch import Tensor, nn
 
 from optexp.advantages import discounted_returns, gae, time_baseline, time_dependent_baseline
-from optexp.algos.base import EpisodeStats, IterationStats
+from optexp.algos.base import EpisodeStats, IterationStats, PolicyGradientCounters
 from optexp.algos.problem import PolicyGradientProblem
 from optexp.algos.steps import StepRule
 from optexp.normalization import Identity, Normalizer, RunningNormalizer
 from optexp.policies import make_policy
 from optexp.run.guards import check_batch_finite
 from optexp.sampling.batch import Batch, UpdateBatch
+from optexp.sampling.protocol import SampleSource, check_source
 from optexp.sampling.single_path import SinglePathSampler
 from optexp.values import ValueFitter, ValueFunction
 
@@ -198,7 +200,7 @@ class PolicyGradientAlgorithm:
         self,
         *,
         policy: nn.Module,
-        source: Any,
+        source: SampleSource,
         rule: StepRule,
         vf: ValueFunction | None,
         fitter: ValueFitter | None,
@@ -210,7 +212,7 @@ class PolicyGradientAlgorithm:
         seed: int = 0,
     ) -> None:
         self.policy = policy
-        self.source = source
+        self.source = check_source(source)
         self.rule = rule
         self.vf = vf
         self.fitter = fitter
@@ -238,16 +240,16 @@ class PolicyGradientAlgorithm:
         if vine and no_vf:
             raise ValueError("baseline 'time' is for single_path sampling; vine uses no baseline")
         if not vine and not no_vf:
-            vf = ValueFunction(obs_size(env), cfg.vf_hidden)
+            vf = ValueFunction(obs_size(env), hidden=cfg.vf_hidden)
         reward_gamma = cfg.gamma if cfg.normalize_rewards else None
-        source: Any
+        source: SampleSource
         if vine:
             from optexp.sampling.vine import VineSampler
 
             source = VineSampler.from_config(cfg, env, normalizer)
         else:
             sampler = SinglePathSampler(
-                env, normalizer, seed=cfg.seed, reward_scale_gamma=reward_gamma
+                env=env, normalizer=normalizer, seed=cfg.seed, reward_scale_gamma=reward_gamma
             )
             source = SinglePathGAE(
                 sampler=sampler,
@@ -262,11 +264,11 @@ class PolicyGradientAlgorithm:
         if vf is not None:
             fitter = ValueFitter(
                 vf,
-                cfg.vf_fit,
-                cfg.vf_max_kl,
-                cfg.vf_iters,
-                cfg.vf_lr,
-                cfg.vf_batch_size,
+                method=cfg.vf_fit,
+                max_kl=cfg.vf_max_kl,
+                iters=cfg.vf_iters,
+                lr=cfg.vf_lr,
+                batch_size=cfg.vf_batch_size,
                 cg_iters=cfg.vf_cg_iters,
                 damping=cfg.vf_damping,
                 seed=cfg.seed + 2,
@@ -316,10 +318,10 @@ class PolicyGradientAlgorithm:
             time_value=t3 - t2,
             policy=pstats,
             value=vstats,
-            extra={
-                "rejected_steps_total": float(self.rejected_total),
-                "cg_nonpositive_total": float(self.nonpositive_total),
-            },
+            counters=PolicyGradientCounters(
+                rejected_steps_total=self.rejected_total,
+                cg_nonpositive_total=self.nonpositive_total,
+            ),
         )
 
     @property
