@@ -609,3 +609,13 @@ def test_empirical_fisher_with_enumerated_vine_actions_is_one_line(tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and "enumerates them" in err[0]
     assert not (tmp_path / "r").exists()
+
+
+def test_max_kl_with_empirical_fisher_is_one_line(tmp_path, capsys):
+    argv = ["train", "--kl", "max", "--fisher", "empirical", "--iters", "1"]
+    argv += ["--out", str(tmp_path / "r"), "--no-progress"]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "--fisher analytic" in err[0]
+    assert not (tmp_path / "r").exists()

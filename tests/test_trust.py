@@ -295,7 +295,9 @@ def test_ctrl_c_prints_folder_and_resume_command(tmp_path):
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.time() + 60
-    while time.time() < deadline and len(list_checkpoints(d)) < 1:
+    # wait for a second checkpoint: the first is then complete (its checksum written and
+    # counted by the trainer), whatever the disk's latency
+    while time.time() < deadline and len(list_checkpoints(d)) < 2:
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)

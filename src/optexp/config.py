@@ -518,6 +518,11 @@ class TrainConfig:
             )
         if check_inert:
             self._check_inert(inherited or {})
+        if self.kl == "max" and self.fisher == "empirical":
+            raise ConfigError(
+                "--kl max constrains every state's own KL, whose Hessian is the analytic Fisher: "
+                "use --fisher analytic (or hessian) with --kl max"
+            )
         if self.baseline == "time" and self.sampling == "vine":
             raise ConfigError(
                 "baseline 'time' (No VF, sec. 4.6.3) is for single_path sampling: the vine "

@@ -23,6 +23,8 @@ if TYPE_CHECKING:
 class NaturalPolicyGradient(PolicyGradientAlgorithm):
     """θ_new = θ_old + step_size · A⁻¹ g (sec. 3.7), A⁻¹ g by conjugate gradient."""
 
+    uses_kl = False
+
     @classmethod
     def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:
         return NaturalGradientRule(step_size=cfg.npg_step_size, cg_iters=cfg.cg_iters)

@@ -195,6 +195,9 @@ class PolicyGradientAlgorithm:
     """
 
     name: ClassVar[str] = "policy_gradient"
+    # whether the step rule reads the trust region's divergence (--kl); the fixed-step rules
+    # (npg, vpg) do not, and their problem keeps the mean KL whatever --kl says
+    uses_kl: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -279,7 +282,7 @@ class PolicyGradientAlgorithm:
             rule=rule,
             vf=vf,
             fitter=fitter,
-            kl=cfg.kl,
+            kl=cfg.kl if cls.uses_kl else "mean",
             fisher=cfg.fisher,
             damping=cfg.cg_damping,
             fvp_subsample=cfg.fvp_subsample,

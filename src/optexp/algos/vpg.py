@@ -25,6 +25,8 @@ if TYPE_CHECKING:
 class VanillaPolicyGradient(PolicyGradientAlgorithm):
     """Algorithm 2: θ ← θ + ε ĝ by Adam (default) or SGD."""
 
+    uses_kl = False
+
     @classmethod
     def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:
         return FirstOrderRule(

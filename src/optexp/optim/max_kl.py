@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MaxKLSolution:
     """The max-KL trust region's solution, primal and dual.
 
