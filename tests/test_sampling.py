@@ -149,9 +149,14 @@ def test_state_restore_replays_identically_cartpole_and_mujoco():
         other.set_env_state(0, saved)
         again = [other.step(np.stack([a[1], a[1]])) for a in acts]
         for r1, r2 in zip(first, again, strict=True):
-            np.testing.assert_array_equal(r1.obs[1], r2.obs[0], err_msg=env_id)
             assert r1.rewards[1] == r2.rewards[0], env_id
             assert r1.terminated[1] == r2.terminated[0], env_id
+            if r1.terminated[1] or r1.truncated[1]:
+                # the episode ended: the next observation starts a new episode, whose initial
+                # state the cart-pole draws from an RNG shared by its sub-environments (not part
+                # of one sub-environment's state); the replay contract ends here
+                break
+            np.testing.assert_array_equal(r1.obs[1], r2.obs[0], err_msg=env_id)
         env.close()
         other.close()
 
