@@ -140,6 +140,7 @@ def test_state_restore_replays_identically_cartpole_and_mujoco():
     for env_id in ids:
         env = make_env(env_id, 2, seed=3)
         space = env.single_action_space
+        space.seed(0)  # the same actions on every run
         for _ in range(5):
             env.step(np.stack([space.sample() for _ in range(2)]))
         saved = env.get_env_state(1)

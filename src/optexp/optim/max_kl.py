@@ -41,12 +41,13 @@ class MaxKLSolution:
     iterations: int
 
 
-def certificate(b: Tensor, g: Tensor, w: Tensor) -> tuple[Tensor, Tensor, float]:
-    """(M_w, x = M_w⁻¹g, gain of x's maximal step / dual bound at w) for ``b`` = [N, P, P]."""
+def certificate(b: Tensor, g: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor, float]:
+    """(M_w, x = M_w⁻¹g, q_n = xᵀB_n x ``[N]``, gain of x's maximal step / dual bound at w)
+    for ``b`` = [N, P, P]."""
     m = torch.einsum("n,npq->pq", w, b)
     x = torch.linalg.solve(m, g)
     q = torch.einsum("p,npq,q->n", x, b, x)
-    return m, x, math.sqrt(max(float(g @ x), 0.0) / float(q.max()))
+    return m, x, q, math.sqrt(max(float(g @ x), 0.0) / float(q.max()))
 
 
 def max_kl_direction(
@@ -83,8 +84,7 @@ def max_kl_direction(
         steps += k
         w = torch.zeros(n, dtype=torch.float64)
         w[work] = w_work
-        m, x, ratio = certificate(b, g, w)
-        q = torch.einsum("p,npq,q->n", x, b, x)
+        m, x, q, ratio = certificate(b, g, w)
         inside = float(q[work].max())
         outside = torch.ones(n, dtype=torch.bool)
         outside[work] = False
