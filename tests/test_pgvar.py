@@ -234,7 +234,7 @@ def test_batch_gradient_equals_per_trajectory_sum():
                 {
                     "state": traj.obs[t, n][None].double().numpy(),
                     "elapsed": [0],
-                    "rng": np.random.default_rng(0).bit_generator.state,
+                    "rngs": [np.random.default_rng(0).bit_generator.state],
                 }
             )
             reached = one.step(traj.actions[t, n][None].numpy()).final_obs[0]

@@ -131,12 +131,14 @@ def test_policy_step_sees_the_value_function_before_its_refit():
 
 
 def test_state_restore_replays_identically_cartpole_and_mujoco():
-    """save → steps → restore → the same actions give identical observations and rewards."""
+    """save → steps → restore → the same actions give identical observations and rewards,
+    across the end of an episode too (the reset draw is part of one sub-environment's state)."""
     import importlib.util
 
     ids = ["ContinuousCartPole-v0", "Pendulum-v1", "CartPole-v1"]
     if importlib.util.find_spec("mujoco") is not None:
         ids += ["Hopper-v5", "Swimmer-v5"]
+    must_cross_reset = {"ContinuousCartPole-v0", "CartPole-v1", "Hopper-v5"}
     for env_id in ids:
         env = make_env(env_id, 2, seed=3)
         space = env.single_action_space
@@ -144,22 +146,44 @@ def test_state_restore_replays_identically_cartpole_and_mujoco():
         for _ in range(5):
             env.step(np.stack([space.sample() for _ in range(2)]))
         saved = env.get_env_state(1)
-        acts = [np.stack([space.sample() for _ in range(2)]) for _ in range(8)]
+        acts = [np.stack([space.sample() for _ in range(2)]) for _ in range(120)]
         first = [env.step(a) for a in acts]
         other = make_env(env_id, 2, seed=99)  # a different copy, put into the saved state
         other.set_env_state(0, saved)
         again = [other.step(np.stack([a[1], a[1]])) for a in acts]
+        ends = 0
         for r1, r2 in zip(first, again, strict=True):
             assert r1.rewards[1] == r2.rewards[0], env_id
             assert r1.terminated[1] == r2.terminated[0], env_id
-            if r1.terminated[1] or r1.truncated[1]:
-                # the episode ended: the next observation starts a new episode, whose initial
-                # state the cart-pole draws from an RNG shared by its sub-environments (not part
-                # of one sub-environment's state); the replay contract ends here
-                break
+            assert r1.truncated[1] == r2.truncated[0], env_id
             np.testing.assert_array_equal(r1.obs[1], r2.obs[0], err_msg=env_id)
+            ends += int(r1.terminated[1] or r1.truncated[1])
+        if env_id in must_cross_reset:  # else the test would not see the reset draw
+            assert ends >= 1, env_id
         env.close()
         other.close()
+
+
+def test_cartpole_reset_streams_depend_on_seed_and_index_only():
+    """Sub-environment i's reset draws are the same whatever num_envs is."""
+    from optexp.envs.cartpole import ContinuousCartPole
+
+    a = ContinuousCartPole(num_envs=2).reset(seed=5)
+    b = ContinuousCartPole(num_envs=5).reset(seed=5)
+    np.testing.assert_array_equal(a, b[:2])
+    assert not np.array_equal(a[0], a[1])
+
+
+def test_cartpole_state_from_an_older_version_is_refused():
+    import pytest
+
+    from optexp.envs.cartpole import ContinuousCartPole
+
+    env = ContinuousCartPole(num_envs=2)
+    env.reset(seed=0)
+    old = {"state": env.state.copy(), "elapsed": env.elapsed.copy(), "rng": {}}
+    with pytest.raises(ValueError, match="older optexp"):
+        env.set_state(old)
 
 
 def test_vine_refuses_an_environment_that_cannot_restore():

@@ -66,11 +66,12 @@ def _vine_gradient(pol, seed, K=2):
 
 def test_vine_gradient_agrees_in_expectation_with_single_path():
     """Both estimate E_s E_a[∇log π(a|s) Q^γ(s, a)] over the same state distribution (states
-    along π's trajectories); per component the means over 20 independent batches agree within
+    along π's trajectories); per component the means over 60 independent batches agree within
     4 combined standard errors. The comparison has power: without the K/(K−1) correction (a
-    factor 2 at K = 2) some component is more than 4 standard errors off."""
+    factor 2 at K = 2) some component is more than 4 standard errors off (about 6-7 at n = 60;
+    at n = 20 the expected z is only ≈ 3-4, so the power check passed or failed by chance)."""
     pol = _policy()
-    n = 20
+    n = 60
     sp = torch.stack([_single_path_gradient(pol, 100 + i) for i in range(n)])
     vn = torch.stack([_vine_gradient(pol, 200 + i) for i in range(n)])
     m_sp, m_vn = sp.mean(0), vn.mean(0)

@@ -46,19 +46,24 @@ class ContinuousCartPole:
         self.single_action_space = gym.spaces.Box(-FORCE_MAX, FORCE_MAX, (1,), dtype=np.float32)
         self.state = np.zeros((num_envs, 4))
         self.elapsed = np.zeros(num_envs, dtype=np.int64)
-        self.rng = np.random.default_rng()
+        # one RNG per sub-environment, so that one sub-environment's state (get_env_state)
+        # includes everything that decides its future, reset draws included
+        self.rngs = [np.random.default_rng() for _ in range(num_envs)]
 
     def _observe(self, state: np.ndarray) -> np.ndarray:
         obs = state[:, [0, 2]] if self.hide_velocities else state
         return obs.astype(np.float32)
 
     def _reset_rows(self, rows: np.ndarray) -> None:
-        self.state[rows] = self.rng.uniform(-0.05, 0.05, size=(int(rows.sum()), 4))
+        for i in np.flatnonzero(rows):
+            self.state[i] = self.rngs[i].uniform(-0.05, 0.05, size=4)
         self.elapsed[rows] = 0
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         if seed is not None:
-            self.rng = np.random.default_rng(seed)
+            # sub-environment i's stream depends on (seed, i) only, not on num_envs
+            seqs = np.random.SeedSequence(seed).spawn(self.num_envs)
+            self.rngs = [np.random.default_rng(q) for q in seqs]
         self._reset_rows(np.ones(self.num_envs, dtype=bool))
         return self._observe(self.state)
 
@@ -100,26 +105,47 @@ class ContinuousCartPole:
         return {
             "state": self.state.copy(),
             "elapsed": self.elapsed.copy(),
-            "rng": self.rng.bit_generator.state,
+            "rngs": [r.bit_generator.state for r in self.rngs],
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
         self.state = np.array(state["state"], dtype=np.float64)
         self.elapsed = np.array(state["elapsed"], dtype=np.int64)
-        self.rng = np.random.default_rng()
-        self.rng.bit_generator.state = state["rng"]
+        if "rngs" not in state:
+            raise ValueError(
+                "this cart-pole state was saved by an older optexp (one RNG shared by all "
+                "sub-environments); it cannot be restored bit-exactly: start the run again"
+            )
+        if len(state["rngs"]) != self.num_envs:
+            raise ValueError(
+                f"cart-pole state has {len(state['rngs'])} sub-environments, this environment "
+                f"has {self.num_envs}"
+            )
+        self.rngs = [_generator(st) for st in state["rngs"]]
 
     def supports_state_restore(self) -> bool:
         return True
 
     def get_env_state(self, i: int) -> dict[str, Any]:
-        """Sub-environment ``i``'s physics and step counter (the dynamics are deterministic;
-        the shared RNG only draws reset states)."""
-        return {"state": self.state[i].copy(), "elapsed": int(self.elapsed[i])}
+        """Sub-environment ``i``'s physics, step counter and reset RNG (the dynamics are
+        deterministic; the RNG draws the initial state after the episode ends)."""
+        return {
+            "state": self.state[i].copy(),
+            "elapsed": int(self.elapsed[i]),
+            "rng": self.rngs[i].bit_generator.state,
+        }
 
     def set_env_state(self, i: int, state: dict[str, Any]) -> None:
         self.state[i] = np.asarray(state["state"], dtype=np.float64)
         self.elapsed[i] = int(state["elapsed"])
+        self.rngs[i] = _generator(state["rng"])
 
     def close(self) -> None:
         pass
+
+
+def _generator(bit_state: dict[str, Any]) -> np.random.Generator:
+    """A fresh PCG64 generator in the saved ``bit_generator.state``."""
+    g = np.random.default_rng()
+    g.bit_generator.state = bit_state
+    return g

@@ -286,8 +286,7 @@ def _measure(run: Path, args: argparse.Namespace) -> Any:
     from optexp.run.trainer import build
 
     cfg, loaded = load_run(run, "measure")
-    cfg.num_envs, cfg.steps_per_iter = 1, 1  # the trainer's own env is not used
-    comp = build(cfg)
+    comp = build(cfg)  # the saved num_envs: the saved sampler state holds one state per sub-env
     try:
         comp.load_state_dict(loaded.state["components"])
     finally:
