@@ -714,7 +714,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     **{
         k: dict(_MUJOCO)
         for k in (
-            "Hopper-v5",
             "Walker2d-v5",
             "HalfCheetah-v5",
             "Ant-v5",
@@ -729,6 +728,18 @@ PRESETS: dict[str, dict[str, Any]] = {
     # alive bonus and the policy learns to end episodes early (1M steps: 377 mean action; with
     # log σ = −1, 2881 on seed 0, BENCHMARKS.md).
     "Ant-v5": {**_MUJOCO, "log_std_init": -1.0},
+    # Hopper: with observation and reward normalization the outcome over seeds is bimodal
+    # (1M steps, mean action: 3658, 3730, 3659, 2863, 1926; over 2 envs 1597 ... 3717); with
+    # neither, one environment, CG 15 and 10 V epochs (SB3-contrib's defaults) every seed lands
+    # at 3318-3547 (3427 ± 44, BENCHMARKS.md).
+    "Hopper-v5": {
+        **_MUJOCO,
+        "num_envs": 1,
+        "normalize_obs": False,
+        "normalize_rewards": False,
+        "cg_iters": 15,
+        "vf_iters": 10,
+    },
     # Swimmer: long-horizon credit assignment; λ 0.95 stalls at return ≈ 125, λ 0.99 reaches ≈ 355
     # (BENCHMARKS.md).
     "Swimmer-v5": {**_MUJOCO, "gamma": 0.9999, "lam": 0.99},
