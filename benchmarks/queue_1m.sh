@@ -19,6 +19,11 @@ done
 for env in Walker2d-v5 Ant-v5 Hopper-v5 Swimmer-v5; do
   for s in 0 1 2 3 4; do cells+=("sb3 '' $env $s"); done
 done
+# ablations (session 2026-12-14): the Hopper spread and the Swimmer regression
+SB3LIKE="num_envs=1 normalize_obs=false normalize_rewards=false cg_iters=15 vf_iters=10"
+P1="cg_iters=15 vf_iters=10 vf_batch_size=256"   # the preset before 2f175a7
+for s in 3 4 0 2; do cells+=("optexp -sb3like Hopper-v5 $s $SB3LIKE"); done
+for s in 0 1 2 3 4; do cells+=("optexp -p1fix Swimmer-v5 $s $P1"); done
 i=0
 for c in "${cells[@]}"; do
   i=$((i + 1))
