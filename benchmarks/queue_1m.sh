@@ -23,7 +23,11 @@ done
 SB3LIKE="num_envs=1 normalize_obs=false normalize_rewards=false cg_iters=15 vf_iters=10"
 P1="cg_iters=15 vf_iters=10 vf_batch_size=256"   # the preset before 2f175a7
 for s in 3 4 0 2; do cells+=("optexp -sb3like Hopper-v5 $s $SB3LIKE"); done
+for s in 4 3 0; do cells+=("optexp -e2 Hopper-v5 $s num_envs=2 $P2"); done
+cells+=("optexp -e2 Walker2d-v5 2 num_envs=2 $P2")
 for s in 0 1 2 3 4; do cells+=("optexp -p1fix Swimmer-v5 $s $P1"); done
+# the presets as shipped (-p4: Hopper-v5's own preset), on fresh seeds 5-9
+for s in 5 6 7 8 9; do cells+=("optexp -p4 Hopper-v5 $s"); done
 i=0
 for c in "${cells[@]}"; do
   i=$((i + 1))
@@ -34,7 +38,8 @@ for c in "${cells[@]}"; do
   [ -f "$dir/final.json" ] && continue
   echo "$(date +%T) start $lib$tag $env seed $seed $*"
   if [ "$lib" = optexp ]; then
-    $B --lib optexp --env "$env" --seed "$seed" --tag="$tag" --set $P2 "$@" > "$dir.log" 2>&1 || echo "failed: $dir"
+    sets=("$@"); [ "$tag" = -p3 ] && sets=($P2 "$@")   # -p3: the shared preset before -p4
+    $B --lib optexp --env "$env" --seed "$seed" --tag="$tag" --set "${sets[@]}" > "$dir.log" 2>&1 || echo "failed: $dir"
   else
     mkdir -p "$dir"; $B --lib "$lib" --env "$env" --seed "$seed" > "$dir.log" 2>&1 || echo "failed: $dir"
   fi
