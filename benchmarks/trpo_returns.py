@@ -159,7 +159,8 @@ def summary(plot: str | None) -> None:
         for lib in libs:
             finals = []
             for d in sorted(task.glob(f"{lib}-s*")):
-                if (d / "final.json").is_file():
+                # "optexp-s*" also matches "optexp-sb3like-s1": keep the exact tag only
+                if d.name.rsplit("-s", 1)[0] == lib and (d / "final.json").is_file():
                     finals.append(json.loads((d / "final.json").read_text()))
                     with (d / "curve.csv").open() as f:
                         rows = [
