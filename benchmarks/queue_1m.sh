@@ -28,6 +28,7 @@ cells+=("optexp -e2 Walker2d-v5 2 num_envs=2 $P2")
 for s in 0 1 2 3 4; do cells+=("optexp -p1fix Swimmer-v5 $s $P1"); done
 # the presets as shipped (-p4: Hopper-v5's own preset), on fresh seeds 5-9
 for s in 5 6 7 8 9; do cells+=("optexp -p4 Hopper-v5 $s"); done
+for s in 5 6 7 8 9; do cells+=("optexp -p4 Swimmer-v5 $s"); done
 i=0
 for c in "${cells[@]}"; do
   i=$((i + 1))

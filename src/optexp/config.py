@@ -741,8 +741,16 @@ PRESETS: dict[str, dict[str, Any]] = {
         "vf_iters": 10,
     },
     # Swimmer: long-horizon credit assignment; λ 0.95 stalls at return ≈ 125, λ 0.99 reaches ≈ 355
-    # (BENCHMARKS.md).
-    "Swimmer-v5": {**_MUJOCO, "gamma": 0.9999, "lam": 0.99},
+    # (BENCHMARKS.md). CG 15 and 10 V epochs of 256: 5 seeds at 359-360 (1M steps, mean action),
+    # where CG 25 and 20 epochs of 128 gave 321-360 (343 ± 8).
+    "Swimmer-v5": {
+        **_MUJOCO,
+        "gamma": 0.9999,
+        "lam": 0.99,
+        "cg_iters": 15,
+        "vf_iters": 10,
+        "vf_batch_size": 256,
+    },
 }
 # The thesis's 3D tasks (sec. 4.6.2): policy and value both tanh 100-50-25 with a linear output,
 # the trust-region value fit (Eq. 33-34), γ = 0.995 and λ = 0.96 (the best λ of Figures 9-10),
