@@ -1,0 +1,75 @@
+"""The 1M-step table of BENCHMARKS.md from benchmarks/out (run folders of trpo_returns.py).
+
+    python benchmarks/table_1m.py
+
+One row per (task, setting): the settings pool run tags, e.g. the shipped Hopper-v5 preset is
+its seeds 0-4 (run as the ablation ``-sb3like`` before it became the preset) and 5-9 (``-p4``,
+the preset as shipped). Mean ± standard error (sample std / √n) over seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from pathlib import Path
+
+OUT = Path(__file__).parent / "out"
+GOAL = {"Hopper-v5": 3400, "Walker2d-v5": 4500, "Ant-v5": 3600, "Swimmer-v5": 360}
+ROWS: list[tuple[str, str, list[str]]] = [
+    ("Hopper-v5", "**optexp, preset as shipped**", ["optexp-sb3like", "optexp-p4"]),
+    ("Hopper-v5", "optexp, shared preset (-p3, 8 envs, normalized)", ["optexp-p3"]),
+    ("Hopper-v5", "SB3-contrib defaults", ["sb3"]),
+    ("Hopper-v5", "SB3-contrib, rl-zoo settings", ["sb3zoo"]),
+    ("Walker2d-v5", "**optexp, preset as shipped** (-p3)", ["optexp-p3"]),
+    ("Walker2d-v5", "SB3-contrib defaults", ["sb3"]),
+    ("Walker2d-v5", "SB3-contrib, rl-zoo settings", ["sb3zoo"]),
+    ("Ant-v5", "**optexp, preset as shipped** (-p3, σ₀ = e⁻¹)", ["optexp-p3"]),
+    ("Ant-v5", "SB3-contrib defaults", ["sb3"]),
+    ("Ant-v5", "SB3-contrib, rl-zoo settings", ["sb3zoo"]),
+    ("Swimmer-v5", "**optexp, preset as shipped**", ["optexp-p1fix", "optexp-p4"]),
+    ("Swimmer-v5", "optexp, CG 25 / 20 epochs of 128 (-p3)", ["optexp-p3"]),
+    ("Swimmer-v5", "SB3-contrib defaults (γ 0.99)", ["sb3"]),
+    ("Swimmer-v5", "SB3-contrib, rl-zoo settings (γ 0.9999)", ["sb3zoo"]),
+]
+
+
+def _finals(task: str, tags: list[str]) -> list[tuple[int, dict]]:
+    out = []
+    for tag in tags:
+        for d in sorted((OUT / task).glob(f"{tag}-s*")):
+            head, seed = d.name.rsplit("-s", 1)
+            if head == tag and (d / "final.json").is_file():
+                out.append((int(seed), json.loads((d / "final.json").read_text())))
+    return sorted(out, key=lambda x: x[0])
+
+
+def _ms(v: list[float]) -> str:
+    if len(v) < 2:
+        return f"{v[0]:.0f}"
+    se = statistics.stdev(v) / math.sqrt(len(v))
+    digits = 1 if se < 5 else 0
+    return f"{statistics.mean(v):.{digits}f} ± {se:.{digits}f}"
+
+
+def main() -> None:
+    print(
+        "| task (goal) | setting | seeds | training (last 10%) | eval, sampled | "
+        "**eval, mean action** | mean action, every seed (seed: return) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for task, name, tags in ROWS:
+        f = _finals(task, tags)
+        if not f:
+            print(f"| {task} ({GOAL[task]}) | {name} | 0 | not run yet | | | |")
+            continue
+        col = {k: [x[k] for _, x in f] for k in f[0][1]}
+        each = ", ".join(f"{s}: {x['eval_deterministic']:.0f}" for s, x in f)
+        print(
+            f"| {task} ({GOAL[task]}) | {name} | {len(f)} | {_ms(col['train_return_last10pct'])}"
+            f" | {_ms(col['eval_stochastic'])} | **{_ms(col['eval_deterministic'])}** | {each} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
