@@ -730,8 +730,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "Ant-v5": {**_MUJOCO, "log_std_init": -1.0},
     # Hopper: with observation and reward normalization the outcome over seeds is bimodal
     # (1M steps, mean action: 3658, 3730, 3659, 2863, 1926; over 2 envs 1597 ... 3717); with
-    # neither, one environment, CG 15 and 10 V epochs (SB3-contrib's defaults) every seed lands
-    # at 3318-3547 (3427 ± 44, BENCHMARKS.md).
+    # neither, one environment, CG 15 and 10 V epochs (SB3-contrib's defaults) 9 of 10 seeds
+    # land at 3318-3547, one at 2830 (3380 ± 66, BENCHMARKS.md).
     "Hopper-v5": {
         **_MUJOCO,
         "num_envs": 1,
