@@ -741,8 +741,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "vf_iters": 10,
     },
     # Swimmer: long-horizon credit assignment; λ 0.95 stalls at return ≈ 125, λ 0.99 reaches ≈ 355
-    # (BENCHMARKS.md). CG 15 and 10 V epochs of 256: 5 seeds at 359-360 (1M steps, mean action),
-    # where CG 25 and 20 epochs of 128 gave 321-360 (343 ± 8).
+    # (BENCHMARKS.md). CG 15 and 10 V epochs of 256: 355.1 ± 3.5 over 10 seeds (1M steps, mean
+    # action; 8 of 10 at 358-360), where CG 25 and 20 epochs of 128 gave 343 ± 8 (5 seeds).
     "Swimmer-v5": {
         **_MUJOCO,
         "gamma": 0.9999,
