@@ -184,6 +184,8 @@ def test_cartpole_state_from_an_older_version_is_refused():
     old = {"state": env.state.copy(), "elapsed": env.elapsed.copy(), "rng": {}}
     with pytest.raises(ValueError, match="older optexp"):
         env.set_state(old)
+    with pytest.raises(ValueError, match="has 2 sub-environments, this environment has 3"):
+        ContinuousCartPole(num_envs=3).set_state(env.get_state())
 
 
 def test_vine_refuses_an_environment_that_cannot_restore():
