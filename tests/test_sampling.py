@@ -168,10 +168,14 @@ def test_cartpole_reset_streams_depend_on_seed_and_index_only():
     """Sub-environment i's reset draws are the same whatever num_envs is."""
     from optexp.envs.cartpole import ContinuousCartPole
 
-    a = ContinuousCartPole(num_envs=2).reset(seed=5)
-    b = ContinuousCartPole(num_envs=5).reset(seed=5)
-    np.testing.assert_array_equal(a, b[:2])
-    assert not np.array_equal(a[0], a[1])
+    a, b = ContinuousCartPole(num_envs=2), ContinuousCartPole(num_envs=5)
+    np.testing.assert_array_equal(a.reset(seed=5), b.reset(seed=5)[:2])
+    # the next reset of sub-environment 1 alone (its episode ended): with one shared stream
+    # the two would draw different positions of it
+    a._reset_rows(np.array([False, True]))
+    b._reset_rows(np.array([False, True, False, False, False]))
+    np.testing.assert_array_equal(a.state[1], b.state[1])
+    assert not np.array_equal(a.state[0], a.state[1])
 
 
 def test_cartpole_state_from_an_older_version_is_refused():

@@ -109,8 +109,6 @@ class ContinuousCartPole:
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
-        self.state = np.array(state["state"], dtype=np.float64)
-        self.elapsed = np.array(state["elapsed"], dtype=np.int64)
         if "rngs" not in state:
             raise ValueError(
                 "this cart-pole state was saved by an older optexp (one RNG shared by all "
@@ -121,7 +119,10 @@ class ContinuousCartPole:
                 f"cart-pole state has {len(state['rngs'])} sub-environments, this environment "
                 f"has {self.num_envs}"
             )
-        self.rngs = [_generator(st) for st in state["rngs"]]
+        self.state = np.array(state["state"], dtype=np.float64)
+        self.elapsed = np.array(state["elapsed"], dtype=np.int64)
+        for r, bit_state in zip(self.rngs, state["rngs"], strict=True):
+            r.bit_generator.state = bit_state
 
     def supports_state_restore(self) -> bool:
         return True
@@ -138,14 +139,8 @@ class ContinuousCartPole:
     def set_env_state(self, i: int, state: dict[str, Any]) -> None:
         self.state[i] = np.asarray(state["state"], dtype=np.float64)
         self.elapsed[i] = int(state["elapsed"])
-        self.rngs[i] = _generator(state["rng"])
+        self.rngs[i].bit_generator.state = state["rng"]
 
     def close(self) -> None:
         pass
 
-
-def _generator(bit_state: dict[str, Any]) -> np.random.Generator:
-    """A fresh PCG64 generator in the saved ``bit_generator.state``."""
-    g = np.random.default_rng()
-    g.bit_generator.state = bit_state
-    return g
