@@ -143,4 +143,3 @@ class ContinuousCartPole:
 
     def close(self) -> None:
         pass
-
