@@ -29,6 +29,14 @@ for s in 0 1 2 3 4; do cells+=("optexp -p1fix Swimmer-v5 $s $P1"); done
 # the presets as shipped (-p4: Hopper-v5's own preset), on fresh seeds 5-9
 for s in 5 6 7 8 9; do cells+=("optexp -p4 Hopper-v5 $s"); done
 for s in 5 6 7 8 9; do cells+=("optexp -p4 Swimmer-v5 $s"); done
+# Ant-v5 variants on seed 0 (session 2026-12-14 b; the preset gave 2881 on seed 0): unnormalized
+# as Hopper's preset, δ 0.02, 1,024 steps a batch, a 256-256 value network, no contact forces in
+# the observation (Ant-v4's layout)
+cells+=("optexp -a1 Ant-v5 0 $SB3LIKE log_std_init=-1")
+cells+=("optexp -a2 Ant-v5 0 $P2 log_std_init=-1 max_kl=0.02")
+cells+=("optexp -a3 Ant-v5 0 $P2 log_std_init=-1 steps_per_iter=1024")
+cells+=("optexp -a4 Ant-v5 0 $P2 log_std_init=-1 vf_hidden=256,256")
+cells+=("optexp -nocf Ant-v5 0 $P2 log_std_init=-1 'env_kwargs={\"include_cfrc_ext_in_observation\": false}'")
 i=0
 for c in "${cells[@]}"; do
   i=$((i + 1))
