@@ -4,7 +4,8 @@
 
 One row per (task, setting): the settings pool run tags, e.g. the shipped Hopper-v5 preset is
 its seeds 0-4 (run as the ablation ``-sb3like`` before it became the preset) and 5-9 (``-p4``,
-the preset as shipped). Mean ± standard error (sample std / √n) over seeds.
+the preset as shipped); Walker2d-v5's shared preset is ``-p3`` on seeds 0-4 and ``-p4`` (rerun as
+shipped) on 5-9. Mean ± standard error (sample std / √n) over seeds.
 """
 
 from __future__ import annotations
@@ -19,9 +20,11 @@ GOAL = {"Hopper-v5": 3400, "Walker2d-v5": 4500, "Ant-v5": 3600, "Swimmer-v5": 36
 ROWS: list[tuple[str, str, list[str]]] = [
     ("Hopper-v5", "**optexp, preset as shipped**", ["optexp-sb3like", "optexp-p4"]),
     ("Hopper-v5", "optexp, shared preset (-p3, 8 envs, normalized)", ["optexp-p3"]),
+    ("Hopper-v5", "optexp, preset + reward normalization (-nr)", ["optexp-nr"]),
+    ("Hopper-v5", "optexp, preset + observation normalization (-no)", ["optexp-no"]),
     ("Hopper-v5", "SB3-contrib defaults", ["sb3"]),
     ("Hopper-v5", "SB3-contrib, rl-zoo settings", ["sb3zoo"]),
-    ("Walker2d-v5", "**optexp, preset as shipped** (-p3)", ["optexp-p3"]),
+    ("Walker2d-v5", "**optexp, preset as shipped** (-p3, -p4)", ["optexp-p3", "optexp-p4"]),
     ("Walker2d-v5", "SB3-contrib defaults", ["sb3"]),
     ("Walker2d-v5", "SB3-contrib, rl-zoo settings", ["sb3zoo"]),
     ("Ant-v5", "**optexp, preset as shipped** (-p3, σ₀ = e⁻¹)", ["optexp-p3"]),
