@@ -31,7 +31,7 @@ for s in 5 6 7 8 9; do cells+=("optexp -p4 Hopper-v5 $s"); done
 for s in 5 6 7 8 9; do cells+=("optexp -p4 Swimmer-v5 $s"); done
 for s in 5 6 7 8 9; do cells+=("optexp -p4 Walker2d-v5 $s"); done  # the shared preset, fresh seeds
 # Hopper-v5's preset with one normalization switched back on (which one made Hopper bimodal?)
-for s in 0 1 2 3 4; do cells+=("optexp -nr Hopper-v5 $s normalize_rewards=true"); done
+for s in 0 1 2 3 4 5 6 7 8 9; do cells+=("optexp -nr Hopper-v5 $s normalize_rewards=true"); done
 for s in 0 1 2 3 4; do cells+=("optexp -no Hopper-v5 $s normalize_obs=true"); done
 # Ant-v5 variants on seed 0 (session 2026-12-14 b; the preset gave 2881 on seed 0): unnormalized
 # as Hopper's preset, δ 0.02, 1,024 steps a batch, a 256-256 value network, no contact forces in
