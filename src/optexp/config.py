@@ -732,7 +732,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # (1M steps, mean action: 3658, 3730, 3659, 2863, 1926; over 2 envs 1597 ... 3717); with
     # neither, one environment, CG 15 and 10 V epochs (SB3-contrib's defaults) 9 of 10 seeds
     # land at 3318-3547, one at 2830 (3380 ± 66, BENCHMARKS.md). Observation normalization is
-    # the harmful one: this preset with it gives 2457 ± 193, with reward normalization 3499 ± 41.
+    # the harmful one: this preset with it gives 2457 ± 193 (5 seeds), with reward normalization
+    # 3153 ± 220 (10 seeds: level, but two seeds at 2318 and 1510).
     "Hopper-v5": {
         **_MUJOCO,
         "num_envs": 1,
