@@ -40,3 +40,30 @@ def test_failed_cells_are_skipped_unless_retried(tmp_path):
     assert failed.stat().st_mtime_ns == t0
     (res,) = run_grid([bad], tmp_path, retry_failed=True)
     assert "lam" in res["error"] and failed.stat().st_mtime_ns != t0
+
+
+def test_curves_average_the_seeds_with_episodes_and_join_the_gaps():
+    """Iterations without a finished episode (NaN) are left out per seed, not per column."""
+    import math
+    import warnings
+
+    import numpy as np
+
+    from optexp.experiments.grid import curves
+
+    nan = math.nan
+    ys = [[1.0, nan, 3.0, nan], [5.0, nan, nan, nan], [6.0, nan, 7.0, nan]]
+    runs = [{"rows": [{"iteration": i, "return_mean": y} for i, y in enumerate(r)]} for r in ys]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "mean of empty slice"
+        xs, m, se = curves(runs)
+    np.testing.assert_array_equal(xs, [0.0, 2.0])  # iterations 1 and 3: no seed has a value
+    np.testing.assert_allclose(m, [4.0, 5.0])
+    # se over the k seeds with a value: iteration 0 (1, 5, 6), iteration 2 (3, 7)
+    np.testing.assert_allclose(
+        se, [np.std([1, 5, 6], ddof=1) / 3**0.5, np.std([3, 7], ddof=1) / 2**0.5]
+    )
+    one = [{"rows": [{"iteration": 0, "return_mean": 2.0}, {"iteration": 1, "return_mean": nan}]}]
+    xs, m, se = curves(one)
+    np.testing.assert_array_equal(xs, [0.0])
+    np.testing.assert_array_equal(se, [0.0])

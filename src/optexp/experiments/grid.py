@@ -256,15 +256,27 @@ def summary_table(
 
 
 def curves(runs: list[dict[str, Any]], x: str = "iteration") -> tuple[np.ndarray, ...]:
-    """Mean and standard error of ``return_mean`` over seeds at each common x: (x, m, se)."""
+    """Mean and standard error of ``return_mean`` over seeds at each common x: (x, m, se).
+
+    An iteration in which no episode ended has ``return_mean`` NaN; each point averages the seeds
+    that have a value there (k of them, se = sample std / √k; 0 for k = 1), and x values where no
+    seed has one are dropped, so a curve joins the iterations with data (the vine swimmer ends
+    an episode only every few iterations). Shapes: [n'] each, n' ≤ the shortest run.
+    """
     n = min(len(r["rows"]) for r in runs)
     if n == 0:
         return np.zeros(0), np.zeros(0), np.zeros(0)
     xs = np.array([row[x] for row in runs[0]["rows"][:n]], dtype=float)
     Y = np.array([[row["return_mean"] for row in r["rows"][:n]] for r in runs], dtype=float)
-    m = np.nanmean(Y, 0)
-    se = np.nanstd(Y, 0, ddof=1) / np.sqrt(len(runs)) if len(runs) > 1 else np.zeros(n)
-    return xs, m, se
+    ok = np.isfinite(Y)  # [seeds, n]
+    k = ok.sum(0)
+    keep = k > 0
+    Y0 = np.where(ok, Y, 0.0)
+    m = Y0.sum(0)[keep] / k[keep]
+    dev = np.where(ok, Y - np.where(keep, Y0.sum(0) / np.maximum(k, 1), 0.0), 0.0)
+    var = (dev**2).sum(0)[keep] / np.maximum(k[keep] - 1, 1)
+    se = np.where(k[keep] > 1, np.sqrt(var / k[keep]), 0.0)
+    return xs[keep], m, se
 
 
 def plot_panels(
