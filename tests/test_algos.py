@@ -233,6 +233,56 @@ def test_natural_step_is_fixed_multiple_of_inverse_fisher_gradient():
     assert stats.step_accepted == 1.0 and stats.line_search_steps == 1.0
 
 
+# Mutant: the natural-gradient rule ignores its cg_iters (always the default 10).
+def test_natural_step_runs_the_cg_iterations_it_is_given():
+    """One CG iteration from 0 is the Cauchy point (gᵀg / gᵀAg) g: with cg_iters = 1 the step
+    is exactly step_size times that, not the (different) converged A⁻¹g."""
+    pol = _linear_gaussian()
+    b = _batch(pol, n=40)
+    theta0 = flat_params(pol)
+    prob = PolicyGradientProblem(policy=pol, batch=b, damping=0.0, normalize_scores=False)
+    g = prob.gradient()
+    A = _explicit_fisher(pol, b.obs)
+    stats = NaturalGradientRule(step_size=0.3, cg_iters=1).step(prob)
+    expect = 0.3 * float(g @ g) / float(g @ A @ g) * g
+    torch.testing.assert_close(flat_params(pol) - theta0, expect, rtol=1e-9, atol=1e-12)
+    assert stats.cg_iterations == 1.0
+    full = 0.3 * torch.linalg.solve(A, g)
+    assert float((expect - full).norm()) > 0.1 * float(full.norm())  # the test can tell
+
+
+# Mutant: a zero gradient (CG runs no iteration) is reported as an accepted natural step.
+def test_natural_step_with_zero_gradient_is_not_taken():
+    pol = _linear_gaussian()
+    b = _batch(pol, n=10)
+    b = UpdateBatch(obs=b.obs, actions=b.actions, scores=torch.zeros(10, dtype=torch.float64))
+    theta0 = flat_params(pol)
+    prob = PolicyGradientProblem(policy=pol, batch=b, damping=0.1, normalize_scores=False)
+    stats = NaturalGradientRule(step_size=0.3).step(prob)
+    assert stats.step_accepted == 0.0 and stats.step_fraction == 0.0
+    assert stats.cg_iterations == 0.0 and stats.expected_gain == 0.0
+    assert torch.equal(flat_params(pol), theta0)
+
+
+# Mutant: a natural step with a non-finite result keeps the broken parameters.
+def test_natural_step_with_non_finite_result_restores_theta_exactly():
+    from optexp.optim.trust_region import natural_step
+
+    lin = nn.Linear(2, 1).double()
+    theta0 = flat_params(lin).clone()
+    calls = []
+
+    def evaluate():
+        calls.append(0)
+        x = lin.weight.sum() + lin.bias.sum()
+        # finite at θ_old, NaN after the step
+        return (x if len(calls) == 1 else x * float("nan")), torch.zeros((), dtype=x.dtype)
+
+    res = natural_step(lin, evaluate, torch.ones(3, dtype=torch.float64), lambda v: v, 0.5)
+    assert not res.accepted and res.cg_iterations >= 1 and len(calls) == 2
+    assert torch.equal(flat_params(lin), theta0)
+
+
 def test_first_order_sgd_step_is_lr_times_policy_gradient():
     """Algorithm 2: θ ← θ + ε ĝ, ĝ = (1/N) Σ ∇log π(a_n|s_n) Â_n (the surrogate's gradient)."""
     pol = _linear_gaussian()
@@ -244,6 +294,62 @@ def test_first_order_sgd_step_is_lr_times_policy_gradient():
     prob = PolicyGradientProblem(policy=pol, batch=b, normalize_scores=False)
     FirstOrderRule(params=trainable(pol), optimizer="sgd", lr=0.1, steps=1).step(prob)
     torch.testing.assert_close(flat_params(pol) - theta0, 0.1 * ghat)
+
+
+# Mutant: FirstOrderRule takes one gradient step whatever ``steps`` says.
+@pytest.mark.parametrize("optimizer", ["sgd", "adam"])
+def test_first_order_rule_takes_its_number_of_steps(optimizer):
+    """``steps = 3`` on one problem is the same as three ``steps = 1`` calls of one rule (the
+    surrogate keeps π_old, the optimizer keeps its state), and differs from one step."""
+    lr = 0.1 if optimizer == "sgd" else 0.01
+    pol_a, pol_b = _linear_gaussian(), _linear_gaussian()
+    b = _batch(pol_a, n=30)
+    theta0 = flat_params(pol_a)
+    prob_a = PolicyGradientProblem(policy=pol_a, batch=b, normalize_scores=False)
+    prob_b = PolicyGradientProblem(policy=pol_b, batch=b, normalize_scores=False)
+    stats = FirstOrderRule(params=trainable(pol_a), optimizer=optimizer, lr=lr, steps=3).step(
+        prob_a
+    )
+    assert stats.line_search_steps == 3.0
+    one = FirstOrderRule(params=trainable(pol_b), optimizer=optimizer, lr=lr, steps=1)
+    one.step(prob_b)
+    after_one = flat_params(pol_b)
+    one.step(prob_b)
+    one.step(prob_b)
+    torch.testing.assert_close(flat_params(pol_a), flat_params(pol_b), rtol=1e-12, atol=1e-14)
+    d1, d3 = after_one - theta0, flat_params(pol_a) - theta0
+    assert float((d3 - d1).norm()) > 0.5 * float(d1.norm())
+    if optimizer == "sgd":  # Algorithm 2 exactly: θ ← θ + ε ∇L(θ), no momentum
+        pol_c = _linear_gaussian()
+        prob_c = PolicyGradientProblem(policy=pol_c, batch=b, normalize_scores=False)
+        for _ in range(3):
+            g = torch.autograd.grad(prob_c.surrogate(pol_c(b.obs)), trainable(pol_c))
+            with torch.no_grad():
+                for p, gp in zip(trainable(pol_c), g, strict=True):
+                    p.add_(lr * gp)
+        torch.testing.assert_close(flat_params(pol_a), flat_params(pol_c), rtol=1e-12, atol=1e-14)
+
+
+# Mutants: vpg / npg ignore the config's optimizer, step size, steps or CG iterations.
+def test_vpg_and_npg_rules_follow_the_config():
+    from optexp.config import make_config
+    from optexp.run.trainer import build
+
+    base = {"env": "cartpole", "num_envs": 1, "steps_per_iter": 100, "progress": False}
+    c = build(make_config({**base, "algo": "vpg", "pg_optimizer": "sgd", "pg_lr": 0.07,
+                           "pg_steps": 4}))  # fmt: skip
+    rule = c.algo.rule
+    assert isinstance(rule, FirstOrderRule) and type(rule.optimizer) is torch.optim.SGD
+    assert rule.steps == 4 and rule.optimizer.param_groups[0]["lr"] == 0.07
+    c.env.close()
+    c = build(make_config({**base, "algo": "vpg", "pg_optimizer": "adam"}))
+    assert type(c.algo.rule.optimizer) is torch.optim.Adam
+    c.env.close()
+    c = build(make_config({**base, "algo": "npg", "npg_step_size": 0.03, "cg_iters": 7}))
+    rule = c.algo.rule
+    assert isinstance(rule, NaturalGradientRule)
+    assert rule.step_size == 0.03 and rule.cg_iters == 7
+    c.env.close()
 
 
 @pytest.mark.parametrize("rule", ["trust_region", "natural", "sgd", "adam"])

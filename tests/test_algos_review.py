@@ -289,6 +289,67 @@ def test_cma_maximizes_the_return_and_keeps_numpy_global_state():
     assert np.linalg.norm(cma.mean() - target) < 0.2 * d0
 
 
+# Mutant: CEM samples θ_i with σ² where Algorithm 1 has σ (N(μ, diag(σ²))).
+def test_cem_proposals_are_drawn_from_n_mu_sigma_squared():
+    """4000 candidates: per component the sample mean is within 4 standard errors of μ and
+    the sample std within 4 standard errors (σ/√(2n)) of σ, for σ from 0.3 to 3."""
+    n = 4000
+    cem = _population_algo(CrossEntropyMethod, population=n)
+    std = np.array([0.3, 0.7, 1.5, 2.0, 3.0])
+    assert std.size == cem.evaluator.dim
+    cem.std = std.copy()
+    mu = cem.mean()
+    thetas = cem.propose()
+    assert thetas.shape == (n, 5)
+    assert (np.abs(thetas.mean(0) - mu) < 4 * std / np.sqrt(n)).all()
+    assert (np.abs(thetas.std(0) - std) < 4 * std / np.sqrt(2 * n)).all(), thetas.std(0)
+
+
+# Mutant: the elite set has ⌊p·n⌋ members instead of ⌈p·n⌉ (the top p%, at least one).
+def test_cem_elite_count_rounds_up():
+    for frac, n, k in [(0.25, 10, 3), (0.2, 10, 2), (0.01, 10, 1), (1.0, 7, 7), (0.34, 3, 2)]:
+        assert _population_algo(CrossEntropyMethod, population=n, elite_frac=frac).n_elite == k
+
+
+# Mutant: CEM ignores the config's [SL06] schedule (or another of its options).
+def test_cem_and_cma_options_follow_the_config():
+    from optexp.algos.cma_es import CMAES
+
+    base = {"env": "cartpole", "num_envs": 2, "progress": False}
+    cem_opts = {"population": 12, "elite_frac": 0.4, "dfo_init_std": 0.6, "cem_extra_var": 0.3}
+    cfg = make_config({**base, "algo": "cem", **cem_opts, "cem_extra_decay_iters": 7})
+    c = build(cfg)
+    cem = c.algo
+    assert isinstance(cem, CrossEntropyMethod) and cem.population == 12 and cem.n_elite == 5
+    assert cem.extra_var == 0.3 and cem.extra_decay_iters == 7
+    np.testing.assert_array_equal(cem.std, np.full(cem.evaluator.dim, 0.6))
+    cem.iter = 2
+    assert cem.extra_noise() == pytest.approx(0.3 * (1 - 2 / 7), rel=1e-15)
+    c.env.close()
+    c = build(make_config({**base, "algo": "cma", "population": 6, "dfo_init_std": 0.7}))
+    assert isinstance(c.algo, CMAES) and c.algo.sigma0 == 0.7 and c.algo.es.popsize == 6
+    c.env.close()
+
+
+# Mutant: the policy is set to the best candidate instead of the CMA-ES distribution mean.
+def test_cma_policy_holds_the_recombined_mean():
+    """After one generation the mean is m + Σ_{i≤μ} w_i (x_{i:λ} − m) ([HO96]/Hansen's
+    tutorial, c_m = 1), x_{i:λ} the candidates by decreasing return, w the positive weights."""
+    from optexp.algos.cma_es import CMAES
+
+    cma = _population_algo(CMAES, population=8, sigma0=0.5, cma_seed=3)
+    m0 = cma.mean()
+    thetas = cma.propose()
+    returns = -((thetas - 1.0) ** 2).sum(1)
+    cma.learn(thetas, returns)
+    w = np.asarray(cma.es.sp.weights)
+    w = w[w > 0]
+    best = thetas[np.argsort(-returns)[: w.size]]
+    expect = m0 + (w[:, None] * (best - m0)).sum(0)
+    np.testing.assert_allclose(cma.mean(), expect, rtol=1e-6, atol=1e-7)  # float32 θ
+    assert np.abs(expect - best[0]).max() > 1e-2  # not the best candidate
+
+
 # --- vine.py and the environments' state restore ------------------------------------------
 def _balancing_policy():
     torch.manual_seed(0)

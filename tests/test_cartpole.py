@@ -77,3 +77,23 @@ def test_state_restore_is_exact():
 def test_hidden_velocities():
     env = make_env("cartpole", 2, seed=0, hide_velocities=True)
     assert env.step(np.zeros((2, 1))).obs.shape == (2, 2)
+
+
+# Mutant: the whole-environment set_state restores the physics and RNGs but not the step counters.
+def test_full_state_restore_keeps_the_time_limit():
+    """Saved 3 steps before the time limit and restored into a fresh copy: it truncates on the
+    same step, and everything after (the reset draw included) is the same."""
+    env = make_env("cartpole", 2, seed=3, max_steps=8)
+    zero = np.zeros((2, 1))
+    for _ in range(5):
+        env.step(zero)
+    saved = env.get_state()
+    first = [env.step(zero) for _ in range(6)]
+    other = make_env("cartpole", 2, seed=99, max_steps=8)
+    other.set_state(saved)
+    second = [other.step(zero) for _ in range(6)]
+    assert [bool(r.truncated[0]) for r in first] == [False, False, True, False, False, False]
+    for r1, r2 in zip(first, second, strict=True):
+        np.testing.assert_array_equal(r1.truncated, r2.truncated)
+        np.testing.assert_array_equal(r1.terminated, r2.terminated)
+        np.testing.assert_array_equal(r1.obs, r2.obs)

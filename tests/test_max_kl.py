@@ -181,3 +181,55 @@ def test_large_policies_warn_and_empirical_fisher_is_refused():
         PolicyGradientProblem(policy=_linear_policy(), batch=_batch(_linear_policy()), kl="max")
     with pytest.raises(ValueError, match="--fisher analytic"):
         PolicyGradientProblem(policy=_linear_policy(), batch=batch, kl="max", fisher="empirical")
+
+
+# Mutant: the problem solves Eq. (13) without the damping (A_n instead of A_n + dI).
+def test_problem_max_kl_matrix_is_the_weighted_damped_sum():
+    """M_μ = Σ_n μ_n (A_n + dI) with the problem's damping, and the direction is M_μ⁻¹g."""
+    pol = _linear_policy()
+    d = 0.05
+    prob = PolicyGradientProblem(policy=pol, batch=_batch(pol), kl="max", damping=d)
+    g = prob.gradient()
+    prob.fisher_product()
+    sol = prob.max_kl_solution
+    a = per_state_kl_matrices(pol, prob.batch.obs).double()
+    m = torch.einsum("n,npq->pq", sol.weights, a) + d * torch.eye(6, dtype=a.dtype)
+    np.testing.assert_allclose(sol.matrix, m, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(sol.direction, torch.linalg.solve(m, g), rtol=1e-8)
+    assert sol.optimality >= 1 - 1e-4
+
+
+# Mutant: the returned direction is not checked against its certificate.
+def test_an_uncertified_direction_is_refused(monkeypatch):
+    """If the dual solver returned poor weights (here: uniform over the working set, the
+    mean-KL weights), the certificate's gain ratio falls below 1 − tol: RuntimeError."""
+    import optexp.optim.max_kl as mk
+
+    a, g = _psd(n=40, p=4, rank=1, seed=0)
+    monkeypatch.setattr(
+        mk,
+        "_barrier",
+        lambda b, g, *, tol, max_newton: (
+            torch.full((b.shape[0],), 1.0 / b.shape[0], dtype=torch.float64),
+            0,
+        ),
+    )
+    with pytest.raises(RuntimeError, match="not certified"):
+        max_kl_direction(a, g, damping=1e-3)
+
+
+# Mutant: the approximate max-KL step (large policies) scales by the mean of sᵀA_n s.
+def test_approximate_max_kl_scale_is_the_max_over_states():
+    """Without the exact step, step_scale(s) = max_n sᵀA_n s (Eq. 13's quadratic model), which
+    on heavy-tailed states is far above the mean."""
+    torch.manual_seed(0)
+    pol = GaussianPolicy(obs_dim=4, act_dim=1, hidden=(16,), log_std=-0.5).double()
+    batch = _batch(pol, n=50)
+    with pytest.warns(UserWarning, match="mean-KL direction scaled"):
+        prob = PolicyGradientProblem(policy=pol, batch=batch, kl="max")
+    scale = prob.step_scale()
+    n_params = sum(p.numel() for p in trainable(pol))
+    s = torch.randn(n_params, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    per_state = per_state_kl_curvature(pol, batch.obs)(s)
+    assert float(per_state.max()) > 2 * float(per_state.mean())
+    assert scale(s) == pytest.approx(float(per_state.max()), rel=1e-12)

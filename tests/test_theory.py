@@ -131,3 +131,37 @@ def test_algorithm3_checker_catches_an_update_that_lowers_eta(seed, monkeypatch)
     pi0 = _random_policy(5, 3, np.random.default_rng(seed))
     with pytest.raises(BoundViolationError, match="η fell"):
         approximate_policy_iteration(mdp, pi0, iters=8)
+
+
+# Mutants: C = 2εγ/(1−γ) (a power of (1 − γ) dropped); D_KL^max with its arguments swapped.
+def test_penalty_and_kl_max_closed_forms():
+    """C = 2εγ/(1−γ)² (Eq. 11) and D_KL^max(π, π̃) = max_s Σ_a π log(π/π̃), KL(π ‖ π̃) in that
+    order (the bound of Eq. 11 is in KL(π_old ‖ π_new))."""
+    mdp = FiniteMDP.random(3, 2, 0.9, seed=0)
+    assert penalty(mdp, 0.5) == pytest.approx(2 * 0.5 * 0.9 / 0.1**2, rel=1e-14)
+    pi = np.array([[0.5, 0.5], [0.9, 0.1], [0.2, 0.8]])
+    new = np.array([[0.99, 0.01], [0.6, 0.4], [0.25, 0.75]])
+    kl = (pi * np.log(pi / new)).sum(1)
+    reverse = (new * np.log(new / pi)).sum(1)
+    assert abs(kl.max() - reverse.max()) > 0.3  # the order matters here
+    assert kl_max(pi, new) == pytest.approx(kl.max(), rel=1e-12)
+
+
+# Mutant: Algorithm 3's ε' = max A instead of max |A| (a smaller, invalid penalty).
+@pytest.mark.parametrize("seed", [3, 4])
+def test_algorithm3_step_and_bound_use_epsilon_max_abs_advantage(seed):
+    """One iteration: π_1 = argmax L − C·D_KL^max with C = 2ε'γ/(1−γ)², ε' = max_{s,a} |A|,
+    and the logged bound is L_π0(π_1) − C·D_KL^max(π_0, π_1)."""
+    from optexp.theory import maximize_penalized
+
+    mdp = FiniteMDP.random(5, 3, 0.6, seed=seed)
+    pi0 = _random_policy(5, 3, np.random.default_rng(seed))
+    ev = evaluate(mdp, pi0)
+    eps = float(np.abs(ev.A).max())
+    assert eps > float(ev.A.max()) * 1.2  # the sign of A matters for these MDPs
+    C = 2 * eps * mdp.gamma / (1 - mdp.gamma) ** 2
+    pi1, log = approximate_policy_iteration(mdp, pi0, iters=1)
+    np.testing.assert_allclose(pi1, maximize_penalized(ev, pi0, C), rtol=0, atol=1e-12)
+    assert log.bound[0] == pytest.approx(surrogate(ev, pi1) - C * kl_max(pi0, pi1), abs=1e-12)
+    assert log.eta == pytest.approx([ev.eta, evaluate(mdp, pi1).eta], abs=1e-12)
+    assert log.kl[0] > 1e-6

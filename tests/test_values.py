@@ -101,3 +101,36 @@ def test_fit_is_deterministic():
         ValueFitter(vf, method="adam", iters=2, seed=4).fit(obs, y)
         outs.append(flat_params(vf))
     assert torch.equal(*outs)
+
+
+# Mutant: the fitter ignores its cg_iters (CG always runs the default 10 iterations).
+@pytest.mark.parametrize("cg_iters", [1, 4])
+def test_trust_region_fit_of_a_linear_v_is_the_closed_form_step(cg_iters):
+    """V linear in φ: Eq. (33)'s divergence is exactly quadratic with Hessian
+    A = (JᵀJ/N + d·I)/σ², J = [s, 1]. The step is β s_k on the boundary sᵀAs = 2ε, with s_k
+    the k-iteration CG solution of A s = g (g = ∇ of −MSE): k = 1 is the gradient direction
+    (Cauchy point), k = P = 4 is A⁻¹g."""
+    torch.manual_seed(0)
+    vf = ValueFunction(3, hidden=()).double()
+    obs, y = _data(2, 100)
+    obs = obs.double() * torch.tensor([1.0, 3.0, 0.3], dtype=torch.float64)  # ill-conditioned
+    y = y.double()
+    phi0 = flat_params(vf)
+    with torch.no_grad():
+        v0 = vf(obs)
+    n, eps, d = obs.shape[0], 0.01, 1e-3
+    sigma2 = float((v0 - y).pow(2).mean()) + 1e-8
+    J = torch.cat([obs, torch.ones(n, 1, dtype=obs.dtype)], 1)  # params order: weight, bias
+    A = (J.T @ J / n + d * torch.eye(4, dtype=obs.dtype)) / sigma2
+    g = -2.0 / n * J.T @ (v0 - y)
+    s = g * float(g @ g) / float(g @ A @ g) if cg_iters == 1 else torch.linalg.solve(A, g)
+    expect = s * (2 * eps / float(s @ A @ s)) ** 0.5
+    stats = ValueFitter(vf, method="trust_region", max_kl=eps, cg_iters=cg_iters, damping=d).fit(
+        obs, y
+    )
+    torch.testing.assert_close(flat_params(vf) - phi0, expect, rtol=1e-7, atol=1e-12)
+    exact_d = float(0.5 * expect @ (J.T @ J / n) @ expect / sigma2)
+    assert stats.vf_divergence == pytest.approx(exact_d, rel=1e-9)
+    other = torch.linalg.solve(A, g) if cg_iters == 1 else g
+    cos = float(other @ expect) / float(other.norm() * expect.norm())
+    assert cos < 0.99  # the two CG budgets give clearly different steps here

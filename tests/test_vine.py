@@ -120,3 +120,77 @@ def test_vine_on_discrete_actions_enumerates_every_action():
     q = s.batch.scores.view(-1, 2)
     assert (q > 0).all() and (q <= (1 - 0.99**20) / 0.01 + 1e-4).all()
     assert math.isfinite(float(q.sum()))
+
+
+# Mutants: the Gaussian branch action uses log σ as σ; the categorical inverse CDF is reversed.
+def test_act_with_noise_is_mean_plus_sigma_z_and_the_inverse_cdf():
+    """Gaussian: exactly mean + σ·z. Categorical: u ↦ the a with F(a−1) ≤ u < F(a), so u on a
+    stratified grid of 1000 points picks each action with frequency π(a) to within 1/1000."""
+    from optexp.distributions import Categorical, DiagGaussian, FactoredCategorical
+    from optexp.sampling.vine import act_with_noise
+
+    g = torch.Generator().manual_seed(0)
+    mean = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    log_std = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    z = np.random.default_rng(0).standard_normal((5, 3))
+    a = act_with_noise(DiagGaussian(mean, log_std), z)
+    np.testing.assert_allclose(a, mean.numpy() + log_std.exp().numpy() * z, rtol=1e-12)
+
+    n = 1000
+    u = (np.arange(n) + 0.5) / n
+    logits = torch.tensor([0.3, -1.0, 1.2, 0.0], dtype=torch.float64)
+    p = torch.softmax(logits, -1).numpy()
+    a = act_with_noise(Categorical(logits.expand(n, 4)), u)
+    assert a.dtype == np.int64
+    np.testing.assert_allclose(np.bincount(a, minlength=4) / n, p, atol=1.0 / n)
+    assert (np.diff(a) >= 0).all()  # monotone in u: the inverse CDF, not any map onto A
+    # u just below 1 where the float CDF ends just below 1 too: still the last action
+    last = torch.tensor([[0.0, 1.0, 2.0]], dtype=torch.float64)
+    assert torch.softmax(last, -1).cumsum(-1)[0, -1] < np.nextafter(1.0, 0.0)
+    assert act_with_noise(Categorical(last), np.array([np.nextafter(1.0, 0.0)]))[0] == 2
+    # factored: each factor reads its own column of u
+    fac = FactoredCategorical(torch.cat([logits, logits.flip(0)]).expand(n, 8), (4, 4))
+    a = act_with_noise(fac, np.stack([u, u[::-1]], 1))
+    np.testing.assert_allclose(np.bincount(a[:, 0], minlength=4) / n, p, atol=1.0 / n)
+    np.testing.assert_allclose(np.bincount(a[:, 1], minlength=4) / n, p[::-1], atol=1.0 / n)
+
+
+# Mutant: every branch step reuses the first step's noise (noise[0] instead of noise[t]).
+def test_branch_q_replays_a_one_branch_reference_rollout():
+    """Each Q̂(s_n, a_{n,k}) equals a rollout simulated on its own: restore s_n in a fresh
+    copy, take a_{n,k}, then for t < H − 1 take mean + σ·z_t with z_t the state's t-th common
+    noise draw, summing γ^t r_t. Pendulum's reward depends on every action, so a branch that
+    followed other noise (or another state, or another discount) gives another Q̂. The noise
+    is one standard-normal draw of shape [H − 1, m, 1, d] per round of m states."""
+    Hs, K, gamma = 6, 2, 0.9
+    torch.manual_seed(0)
+    pol = GaussianPolicy(obs_dim=3, act_dim=1, hidden=(), log_std=0.0)
+    v = VineSampler(
+        env=make_env("Pendulum-v1", 2, seed=0), branch_env=make_env("Pendulum-v1", 6, seed=1),
+        normalizer=Identity(), n_states=4, actions_per_state=K, rollout_len=Hs, trunk_len=10,
+        gamma=gamma, seed=0,
+    )  # fmt: skip
+    states, raw, _, _ = v._trunk(pol)
+    rng = np.random.default_rng()
+    rng.bit_generator.state = v.rng.bit_generator.state
+    a0, q, _, _ = v._branches(pol, states, raw)
+    per_round = 6 // K  # rounds of 3 states, then 1 (the last round pads the branch env)
+    noise = [rng.standard_normal((Hs - 1, min(per_round, 4 - s), 1, 1)) for s in (0, 3)]
+    one = make_env("Pendulum-v1", 1, seed=5)
+    ref = np.zeros(4 * K)
+    for n in range(4):
+        z = noise[n // per_round][:, n % per_round, 0]
+        for k in range(K):
+            one.set_env_state(0, states[n])
+            a = a0[n * K + k][None]
+            for t in range(Hs):
+                res = one.step(a)
+                ref[n * K + k] += gamma**t * res.rewards[0]
+                if res.terminated[0] or res.truncated[0] or t == Hs - 1:
+                    break
+                with torch.inference_mode():
+                    d = pol(torch.from_numpy(res.obs))
+                    mean, log_std = d.params
+                    a = (mean + torch.from_numpy(z[t]).float() * log_std.exp()).numpy()
+    assert np.abs(q[0::2] - q[1::2]).min() > 1e-3  # the two first actions matter
+    np.testing.assert_allclose(q, ref, rtol=1e-5, atol=1e-6)
