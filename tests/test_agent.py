@@ -56,8 +56,10 @@ def test_predict_applies_the_normalizer_and_matches_the_checkpoint(cartpole_run)
     got = agent.predict(obs, deterministic=True)
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
     assert got.shape == (64, 1) and agent.predict(obs[0]).shape == (1,)
-    for i in (0, 17, 63):  # batched = one at a time
-        assert np.array_equal(agent.predict(obs[i]), got[i])
+    # batched = one at a time, to float32 rounding: torch does not promise batch-invariant
+    # results (on an AVX-512 machine a batch of one takes another matmul kernel)
+    for i in (0, 17, 63):
+        np.testing.assert_allclose(agent.predict(obs[i]), got[i], rtol=1e-6, atol=1e-6)
     s1 = agent.predict(obs, deterministic=False)
     assert s1.shape == (64, 1) and not np.array_equal(s1, got)
     with pytest.raises(ValueError, match=r"obs must have shape \[4\] or \[B, 4\], got \[3\]"):
