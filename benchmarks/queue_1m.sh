@@ -41,6 +41,25 @@ cells+=("optexp -a2 Ant-v5 0 $P2 log_std_init=-1 max_kl=0.02")
 cells+=("optexp -a3 Ant-v5 0 $P2 log_std_init=-1 steps_per_iter=1024")
 cells+=("optexp -a4 Ant-v5 0 $P2 log_std_init=-1 vf_hidden=256,256")
 cells+=("optexp -nocf Ant-v5 0 $P2 log_std_init=-1 'env_kwargs={\"include_cfrc_ext_in_observation\": false}'")
+# Ant-v5 screens (session 2026-12-17), seeds 1-2 (the preset gave 2583 and 2112 there): the
+# thesis's γ 0.995 / λ 0.97, a 256-256 policy, σ₀ = e^-1.5, and twice the batch with twice δ
+for s in 1 2; do cells+=("optexp -a5 Ant-v5 $s gamma=0.995 lam=0.97"); done
+# -a6 (a 256-256 policy) was stopped at about 310k steps: training return 505 and 356 against
+# the preset's 823 and 581 there, at about 4x the time per step
+# for s in 1 2; do cells+=("optexp -a6 Ant-v5 $s policy_hidden=256,256"); done
+for s in 1 2; do cells+=("optexp -a7 Ant-v5 $s log_std_init=-1.5"); done
+for s in 1 2; do cells+=("optexp -a8 Ant-v5 $s steps_per_iter=4096 max_kl=0.02"); done
+for s in 1 2 0 3 4; do cells+=("optexp -a9 Ant-v5 $s log_std_init=-2"); done  # σ₀ = e^-2
+for s in 1 2; do cells+=("optexp -a10 Ant-v5 $s log_std_init=-2.5"); done  # σ₀ = e^-2.5
+# the shared 8-env preset on Hopper-v5 with observation normalization off (reward normalization
+# kept): does that alone mend its bimodal outcome (-p3: 3658, 3730, 3659, 2863, 1926)?
+for s in 0 1 2 3 4; do cells+=("optexp -sno Hopper-v5 $s $P2 num_envs=8 normalize_obs=false normalize_rewards=true"); done
+# -a9 (σ₀ = e^-2) on fresh seeds 5-9 before the preset changes (seeds 0-4: 2740 ± 82 mean
+# action, training 2251 ± 85, against the preset's 2486 ± 148 and 1407 ± 43)
+for s in 5 6 7 8 9; do cells+=("optexp -a9 Ant-v5 $s log_std_init=-2"); done
+# Hopper-v5's preset as shipped, seed 0, on this session's machine: its time beside -sno's, and
+# whether it repeats -sb3like's 3329 on another machine
+cells+=("optexp -p5 Hopper-v5 0")
 i=0
 for c in "${cells[@]}"; do
   i=$((i + 1))
