@@ -29,6 +29,7 @@ ROWS: list[tuple[str, str, list[str]]] = [
     ("Walker2d-v5", "SB3-contrib defaults", ["sb3"]),
     ("Walker2d-v5", "SB3-contrib, rl-zoo settings", ["sb3zoo"]),
     ("Ant-v5", "**optexp, preset as shipped** (-p3, σ₀ = e⁻¹)", ["optexp-p3"]),
+    ("Ant-v5", "optexp, preset with σ₀ = e⁻² (-a9)", ["optexp-a9"]),
     ("Ant-v5", "SB3-contrib defaults", ["sb3"]),
     ("Ant-v5", "SB3-contrib, rl-zoo settings", ["sb3zoo"]),
     ("Swimmer-v5", "**optexp, preset as shipped**", ["optexp-p1fix", "optexp-p4"]),

@@ -726,7 +726,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # Ant: σ = e⁻¹ initially. At σ = 1 the control cost 0.5‖u‖² (≈ 2.1 a step) outweighs the +1
     # alive bonus and the policy learns to end episodes early (1M steps: 377 mean action; with
-    # log σ = −1, 2881 on seed 0, BENCHMARKS.md).
+    # log σ = −1, 2881 on seed 0, BENCHMARKS.md). σ₀ = e⁻² lifts the training return at 1M
+    # (2214 ± 58 against 1407 ± 43, 10 and 5 seeds) but not the mean action (2666 ± 77, level)
+    # and slows later progress (2M steps, seeds 0-1: 2786, 3310 against 4452, 4524).
     "Ant-v5": {**_MUJOCO, "log_std_init": -1.0},
     # Hopper: with observation and reward normalization the outcome over seeds is bimodal
     # (1M steps, mean action: 3658, 3730, 3659, 2863, 1926; over 2 envs 1597 ... 3717); with
