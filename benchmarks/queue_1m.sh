@@ -53,7 +53,7 @@ for s in 1 2 0 3 4; do cells+=("optexp -a9 Ant-v5 $s log_std_init=-2"); done  # 
 for s in 1 2; do cells+=("optexp -a10 Ant-v5 $s log_std_init=-2.5"); done  # σ₀ = e^-2.5
 # the shared 8-env preset on Hopper-v5 with observation normalization off (reward normalization
 # kept): does that alone mend its bimodal outcome (-p3: 3658, 3730, 3659, 2863, 1926)?
-for s in 0 1 2 3 4; do cells+=("optexp -sno Hopper-v5 $s $P2 num_envs=8 normalize_obs=false normalize_rewards=true"); done
+for s in 0 1 2 3 4 5 6 7 8 9; do cells+=("optexp -sno Hopper-v5 $s $P2 num_envs=8 normalize_obs=false normalize_rewards=true"); done
 # -a9 (σ₀ = e^-2) on fresh seeds 5-9 before the preset changes (seeds 0-4: 2740 ± 82 mean
 # action, training 2251 ± 85, against the preset's 2486 ± 148 and 1407 ± 43)
 for s in 5 6 7 8 9; do cells+=("optexp -a9 Ant-v5 $s log_std_init=-2"); done
