@@ -268,14 +268,13 @@ def curves(runs: list[dict[str, Any]], x: str = "iteration") -> tuple[np.ndarray
         return np.zeros(0), np.zeros(0), np.zeros(0)
     xs = np.array([row[x] for row in runs[0]["rows"][:n]], dtype=float)
     Y = np.array([[row["return_mean"] for row in r["rows"][:n]] for r in runs], dtype=float)
-    ok = np.isfinite(Y)  # [seeds, n]
-    k = ok.sum(0)
-    keep = k > 0
-    Y0 = np.where(ok, Y, 0.0)
-    m = Y0.sum(0)[keep] / k[keep]
-    dev = np.where(ok, Y - np.where(keep, Y0.sum(0) / np.maximum(k, 1), 0.0), 0.0)
-    var = (dev**2).sum(0)[keep] / np.maximum(k[keep] - 1, 1)
-    se = np.where(k[keep] > 1, np.sqrt(var / k[keep]), 0.0)
+    keep = np.isfinite(Y).any(0)
+    Y = Y[:, keep]  # [seeds, n']
+    ok = np.isfinite(Y)
+    k = ok.sum(0)  # seeds with a value at each x
+    m = np.where(ok, Y, 0.0).sum(0) / k
+    var = np.where(ok, (Y - m) ** 2, 0.0).sum(0) / np.maximum(k - 1, 1)
+    se = np.where(k > 1, np.sqrt(var / k), 0.0)
     return xs[keep], m, se
 
 
