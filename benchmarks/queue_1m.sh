@@ -60,6 +60,9 @@ for s in 5 6 7 8 9; do cells+=("optexp -a9 Ant-v5 $s log_std_init=-2"); done
 # Hopper-v5's preset as shipped, seed 0, on this session's machine: its time beside -sno's, and
 # whether it repeats -sb3like's 3329 on another machine
 cells+=("optexp -p5 Hopper-v5 0")
+# the shared 8-env preset with both normalizations off (-snn), on the seeds 5-9
+# where -sno gave 1976, 2451, 3287, 3425, 3382: is reward normalization the source of its low seeds?
+for s in 5 6 7 8 9; do cells+=("optexp -snn Hopper-v5 $s $P2 num_envs=8 normalize_obs=false normalize_rewards=false"); done
 i=0
 for c in "${cells[@]}"; do
   i=$((i + 1))

@@ -23,6 +23,7 @@ ROWS: list[tuple[str, str, list[str]]] = [
     ("Hopper-v5", "optexp, preset + reward normalization (-nr)", ["optexp-nr"]),
     ("Hopper-v5", "optexp, preset + observation normalization (-no)", ["optexp-no"]),
     ("Hopper-v5", "optexp, shared preset without observation normalization (-sno)", ["optexp-sno"]),
+    ("Hopper-v5", "optexp, shared preset without either normalization (-snn)", ["optexp-snn"]),
     ("Hopper-v5", "SB3-contrib defaults", ["sb3"]),
     ("Hopper-v5", "SB3-contrib, rl-zoo settings", ["sb3zoo"]),
     ("Walker2d-v5", "**optexp, preset as shipped** (-p3, -p4)", ["optexp-p3", "optexp-p4"]),
