@@ -1,11 +1,22 @@
 """The grid runner's bookkeeping: a finished cell made under other settings is an error, failed
 cells are skipped unless retried."""
 
+import math
 import time
+import warnings
 
+import numpy as np
 import pytest
 
-from optexp.experiments.grid import DONE, FAILED, Cell, StaleCellError, run_grid, stale_keys
+from optexp.experiments.grid import (
+    DONE,
+    FAILED,
+    Cell,
+    StaleCellError,
+    curves,
+    run_grid,
+    stale_keys,
+)
 
 TINY = {"env": "cartpole", "iters": 1, "steps_per_iter": 200, "num_envs": 1, "torch_threads": 1}
 
@@ -44,13 +55,6 @@ def test_failed_cells_are_skipped_unless_retried(tmp_path):
 
 def test_curves_average_the_seeds_with_episodes_and_join_the_gaps():
     """Iterations without a finished episode (NaN) are left out per seed, not per column."""
-    import math
-    import warnings
-
-    import numpy as np
-
-    from optexp.experiments.grid import curves
-
     nan = math.nan
     ys = [[1.0, nan, 3.0, nan], [5.0, nan, nan, nan], [6.0, nan, 7.0, nan]]
     runs = [{"rows": [{"iteration": i, "return_mean": y} for i, y in enumerate(r)]} for r in ys]
