@@ -63,6 +63,33 @@ cells+=("optexp -p5 Hopper-v5 0")
 # the shared 8-env preset with both normalizations off (-snn), on the seeds 5-9
 # where -sno gave 1976, 2451, 3287, 3425, 3382: is reward normalization the source of its low seeds?
 for s in 5 6 7 8 9; do cells+=("optexp -snn Hopper-v5 $s $P2 num_envs=8 normalize_obs=false normalize_rewards=false"); done
+# Ant-v5 screens (session 2026-12-17 b), seeds 1-2 against the preset's 2583 and 2112: σ₀ = e⁻²
+# with twice δ (a smaller σ caps the mean's step at the same KL), λ 0.98, a longer value fit
+# (V explains only ≈ 45% of the return variance before each fit on Ant, 99% on Hopper), no
+# reward normalization, no advantage standardization (then λ 0.9 and 0.85)
+for s in 1 2; do cells+=("optexp -a11 Ant-v5 $s log_std_init=-2 max_kl=0.02"); done
+for s in 1 2; do cells+=("optexp -a12 Ant-v5 $s lam=0.98"); done
+# -a11 gave 2474 and 3382 (mean 2928, the preset 2348): on seeds 0, 3, 4 as well, and σ₀ = e⁻²
+# with three times δ
+for s in 0 3 4; do cells+=("optexp -a11 Ant-v5 $s log_std_init=-2 max_kl=0.02"); done
+for s in 1 2; do cells+=("optexp -a17 Ant-v5 $s log_std_init=-2 max_kl=0.03"); done
+# λ 0.98 (-a12) gave 1842 and 2046, below the preset: -a11 with λ 0.9
+for s in 1 2; do cells+=("optexp -a18 Ant-v5 $s log_std_init=-2 max_kl=0.02 lam=0.9"); done
+for s in 1 2; do cells+=("optexp -a13 Ant-v5 $s vf_iters=50"); done
+for s in 1 2; do cells+=("optexp -a14 Ant-v5 $s normalize_rewards=false"); done
+# -a18 (λ 0.9 with σ₀ = e⁻², δ 0.02) gave 2808 and 2877: λ 0.9 on the preset itself
+for s in 1 2; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
+# -a19 gave 3449 on seed 1 (the preset 2583): on seeds 0, 3, 4 as well; λ 0.85
+for s in 0 3 4; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
+for s in 1 2 0 3 4; do cells+=("optexp -a20 Ant-v5 $s lam=0.85"); done  # seeds 0, 3, 4 after 1-2
+# -a19 on fresh seeds 5-9 (seeds 1-2 chose it)
+for s in 5 6 7 8 9; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
+# -a15 (no advantage standardization) was run on seed 1 only (2033), and -a16 (σ₀ = e^-1.5 with
+# δ 0.02) not at all: their slots went to λ
+for s in 1; do cells+=("optexp -a15 Ant-v5 $s normalize_advantages=false"); done
+# Ant-v5's preset as shipped (λ 0.95), seed 1, on this session's machine: does it repeat -p3's
+# 2583 from the machine of 2026-12-13?
+cells+=("optexp -p5 Ant-v5 1")
 i=0
 for c in "${cells[@]}"; do
   i=$((i + 1))
