@@ -82,6 +82,7 @@ for s in 1 2; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
 # -a19 gave 3449 on seed 1 (the preset 2583): on seeds 0, 3, 4 as well; λ 0.85
 for s in 0 3 4; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
 for s in 1 2 0 3 4 5 6 7 8; do cells+=("optexp -a20 Ant-v5 $s lam=0.85"); done  # 0, 3, 4 after 1-2, then 5-8
+for s in 1 2; do cells+=("optexp -a21 Ant-v5 $s lam=0.8"); done  # λ 0.8: the next seeds are 0, 3-9
 # -a19 on fresh seeds 5-9 (seeds 1-2 chose it)
 for s in 5 6 7 8 9; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
 # -a15 (no advantage standardization) was run on seed 1 only (2033), and -a16 (σ₀ = e^-1.5 with
