@@ -65,7 +65,8 @@ cells+=("optexp -p5 Hopper-v5 0")
 for s in 5 6 7 8 9; do cells+=("optexp -snn Hopper-v5 $s $P2 num_envs=8 normalize_obs=false normalize_rewards=false"); done
 # Ant-v5 screens (session 2026-12-17 b), seeds 1-2 against the preset's 2583 and 2112: σ₀ = e⁻²
 # with twice δ (a smaller σ caps the mean's step at the same KL), λ 0.98, a longer value fit
-# (V explains only ≈ 45% of the return variance before each fit on Ant, 99% on Hopper), no
+# (V explains only ≈ 45% of the return variance before each fit on Ant at σ₀ = e⁻², 99% on
+# Hopper), no
 # reward normalization, no advantage standardization (then λ 0.9 and 0.85)
 for s in 1 2; do cells+=("optexp -a11 Ant-v5 $s log_std_init=-2 max_kl=0.02"); done
 for s in 1 2; do cells+=("optexp -a12 Ant-v5 $s lam=0.98"); done
@@ -87,7 +88,7 @@ for s in 1 2; do cells+=("optexp -a21 Ant-v5 $s lam=0.8"); done  # λ 0.8: the n
 for s in 5 6 7 8 9; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
 # -a15 (no advantage standardization) was run on seed 1 only (2033), and -a16 (σ₀ = e^-1.5 with
 # δ 0.02) not at all: their slots went to λ
-for s in 1; do cells+=("optexp -a15 Ant-v5 $s normalize_advantages=false"); done
+cells+=("optexp -a15 Ant-v5 1 normalize_advantages=false")
 # Ant-v5's preset as shipped (λ 0.95), seed 1, on this session's machine: does it repeat -p3's
 # 2583 from the machine of 2026-12-13?
 cells+=("optexp -p5 Ant-v5 1")
