@@ -87,6 +87,7 @@ for s in 1 2 0 3 4 5 6 7 8 9; do cells+=("optexp -a21 Ant-v5 $s lam=0.8"); done 
 # -a21 gave 3874 and 3799 on seeds 1-2: λ 0.75 there, then λ 0.9 without reward normalization
 for s in 1 2; do cells+=("optexp -a22 Ant-v5 $s lam=0.75"); done
 for s in 1 2; do cells+=("optexp -a23 Ant-v5 $s lam=0.9 normalize_rewards=false"); done
+for s in 1 2; do cells+=("optexp -a24 Ant-v5 $s lam=0.8 normalize_rewards=false"); done
 # -a19 on fresh seeds 5-9 (seeds 1-2 chose it)
 for s in 5 6 7 8 9; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
 # -a15 (no advantage standardization) was run on seed 1 only (2033), and -a16 (σ₀ = e^-1.5 with
