@@ -88,6 +88,9 @@ for s in 1 2 0 3 4 5 6 7 8 9; do cells+=("optexp -a21 Ant-v5 $s lam=0.8"); done 
 for s in 1 2; do cells+=("optexp -a22 Ant-v5 $s lam=0.75"); done
 for s in 1 2; do cells+=("optexp -a23 Ant-v5 $s lam=0.9 normalize_rewards=false"); done
 for s in 1 2; do cells+=("optexp -a24 Ant-v5 $s lam=0.8 normalize_rewards=false"); done
+# λ 0.8 became the preset (3520 ± 208 over seeds 0-9): five more fresh seeds; λ 0.85's seed 9
+for s in 10 11 12 13 14; do cells+=("optexp -a21 Ant-v5 $s lam=0.8"); done
+cells+=("optexp -a20 Ant-v5 9 lam=0.85")
 # -a19 on fresh seeds 5-9 (seeds 1-2 chose it)
 for s in 5 6 7 8 9; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
 # -a15 (no advantage standardization) was run on seed 1 only (2033), and -a16 (σ₀ = e^-1.5 with

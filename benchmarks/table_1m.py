@@ -5,7 +5,7 @@
 One row per (task, setting): the settings pool run tags, e.g. the shipped Hopper-v5 preset is
 its seeds 0-4 (run as the ablation ``-sb3like`` before it became the preset) and 5-9 (``-p4``,
 the preset as shipped); Walker2d-v5's shared preset is ``-p3`` on seeds 0-4 and ``-p4`` (rerun as
-shipped) on 5-9; Ant-v5's preset (λ 0.9) is ``-a19``, run with ``--set lam=0.9`` before it
+shipped) on 5-9; Ant-v5's preset (λ 0.8) is ``-a21``, run with ``--set lam=0.8`` before it
 became the preset. Mean ± standard error (sample std / √n) over seeds.
 """
 
@@ -30,7 +30,8 @@ ROWS: list[tuple[str, str, list[str]]] = [
     ("Walker2d-v5", "**optexp, preset as shipped** (-p3, -p4)", ["optexp-p3", "optexp-p4"]),
     ("Walker2d-v5", "SB3-contrib defaults", ["sb3"]),
     ("Walker2d-v5", "SB3-contrib, rl-zoo settings", ["sb3zoo"]),
-    ("Ant-v5", "**optexp, preset as shipped** (-a19: λ 0.9, σ₀ = e⁻¹)", ["optexp-a19"]),
+    ("Ant-v5", "**optexp, preset as shipped** (-a21: λ 0.8, σ₀ = e⁻¹)", ["optexp-a21"]),
+    ("Ant-v5", "optexp, the preset in session 2026-12-17 b (-a19: λ 0.9)", ["optexp-a19"]),
     ("Ant-v5", "optexp, the preset until 2026-12-17 b (-p3: λ 0.95)", ["optexp-p3"]),
     ("Ant-v5", "optexp, λ 0.95 and σ₀ = e⁻² (-a9)", ["optexp-a9"]),
     ("Ant-v5", "optexp, λ 0.95, σ₀ = e⁻² and δ = 0.02 (-a11)", ["optexp-a11"]),

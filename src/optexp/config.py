@@ -728,10 +728,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     # alive bonus and the policy learns to end episodes early (1M steps: 377 mean action; with
     # log σ = −1, 2881 on seed 0, BENCHMARKS.md). σ₀ = e⁻² lifts the training return at 1M
     # (2214 ± 58 against 1407 ± 43, 10 and 5 seeds) but not the mean action (2666 ± 77, level)
-    # and slows later progress (2M steps, seeds 0-1: 2786, 3310 against 4452, 4524). λ = 0.9
-    # instead of 0.95: 2963 ± 118 mean action over 10 seeds against 2486 ± 148 (5 seeds, Welch
-    # p = 0.03; λ 0.98 gave 1944 on two seeds), and faster beyond 1M (2M, seeds 0-1: 4807, 4867).
-    "Ant-v5": {**_MUJOCO, "log_std_init": -1.0, "lam": 0.9},
+    # and slows later progress (2M steps, seeds 0-1: 2786, 3310 against 4452, 4524). λ = 0.8
+    # instead of 0.95: 3520 ± 208 mean action over 10 seeds, against 2963 ± 118 at λ 0.9 (Welch
+    # p = 0.035) and 2486 ± 148 at λ 0.95 (5 seeds); on seeds 1-2, λ 0.98, 0.95, 0.9, 0.85, 0.8
+    # and 0.75 gave 1944, 2348, 3128, 3558, 3836 and 3418 (BENCHMARKS.md).
+    "Ant-v5": {**_MUJOCO, "log_std_init": -1.0, "lam": 0.8},
     # Hopper: with observation and reward normalization the outcome over seeds is bimodal
     # (1M steps, mean action: 3658, 3730, 3659, 2863, 1926; over 2 envs 1597 ... 3717); with
     # neither, one environment, CG 15 and 10 V epochs (SB3-contrib's defaults) 9 of 10 seeds
