@@ -91,6 +91,9 @@ for s in 1 2; do cells+=("optexp -a24 Ant-v5 $s lam=0.8 normalize_rewards=false"
 # λ 0.8 became the preset (3520 ± 208 over seeds 0-9): five more fresh seeds; λ 0.85's seed 9
 for s in 10 11 12 13 14; do cells+=("optexp -a21 Ant-v5 $s lam=0.8"); done
 cells+=("optexp -a20 Ant-v5 9 lam=0.85")
+# around the new preset, on seeds 1-2: the thesis's γ 0.995 with λ 0.8; δ 0.02 with λ 0.8
+for s in 1 2; do cells+=("optexp -a25 Ant-v5 $s lam=0.8 gamma=0.995"); done
+for s in 1 2; do cells+=("optexp -a26 Ant-v5 $s lam=0.8 max_kl=0.02"); done
 # -a19 on fresh seeds 5-9 (seeds 1-2 chose it)
 for s in 5 6 7 8 9; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
 # -a15 (no advantage standardization) was run on seed 1 only (2033), and -a16 (σ₀ = e^-1.5 with
