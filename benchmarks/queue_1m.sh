@@ -94,6 +94,8 @@ cells+=("optexp -a20 Ant-v5 9 lam=0.85")
 # around the new preset, on seeds 1-2: the thesis's γ 0.995 with λ 0.8; δ 0.02 with λ 0.8
 for s in 1 2; do cells+=("optexp -a25 Ant-v5 $s lam=0.8 gamma=0.995"); done
 for s in 1 2; do cells+=("optexp -a26 Ant-v5 $s lam=0.8 max_kl=0.02"); done
+# -a25 and -a26 gave 3010 and 3345 on seeds 1-2, below λ 0.8 (3836): the preset on seeds 15-20
+for s in 15 16 17 18 19 20; do cells+=("optexp -a21 Ant-v5 $s lam=0.8"); done
 # -a19 on fresh seeds 5-9 (seeds 1-2 chose it)
 for s in 5 6 7 8 9; do cells+=("optexp -a19 Ant-v5 $s lam=0.9"); done
 # -a15 (no advantage standardization) was run on seed 1 only (2033), and -a16 (σ₀ = e^-1.5 with
