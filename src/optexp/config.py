@@ -729,8 +729,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # log σ = −1, 2881 on seed 0, BENCHMARKS.md). σ₀ = e⁻² lifts the training return at 1M
     # (2214 ± 58 against 1407 ± 43, 10 and 5 seeds) but not the mean action (2666 ± 77, level)
     # and slows later progress (2M steps, seeds 0-1: 2786, 3310 against 4452, 4524). λ = 0.8
-    # instead of 0.95: 3464 ± 167 mean action over 15 seeds, against 2963 ± 118 at λ 0.9 (10 seeds,
-    # Welch p = 0.02) and 2486 ± 148 at λ 0.95 (5 seeds); on seeds 1-2, λ 0.98, 0.95, 0.9, 0.85, 0.8
+    # instead of 0.95: 3452 ± 130 mean action over 21 seeds, against 2963 ± 118 at λ 0.9 (10 seeds,
+    # Welch p = 0.01) and 2486 ± 148 at λ 0.95 (5 seeds); on seeds 1-2, λ 0.98, 0.95, 0.9, 0.85, 0.8
     # and 0.75 gave 1944, 2348, 3128, 3558, 3836 and 3418 (BENCHMARKS.md).
     "Ant-v5": {**_MUJOCO, "log_std_init": -1.0, "lam": 0.8},
     # Hopper: with observation and reward normalization the outcome over seeds is bimodal
