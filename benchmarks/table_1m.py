@@ -1,6 +1,9 @@
 """The 1M-step table of BENCHMARKS.md from benchmarks/out (run folders of trpo_returns.py).
 
     python benchmarks/table_1m.py
+    python benchmarks/table_1m.py --task Ant-v5 --tags optexp-a21 --seeds 10 11 12 13 14
+
+With ``--task`` and ``--tags``, one row for those runs only (``--seeds``: only those seeds).
 
 One row per (task, setting): the settings pool run tags, e.g. the shipped Hopper-v5 preset is
 its seeds 0-4 (run as the ablation ``-sb3like`` before it became the preset) and 5-9 (``-p4``,
@@ -11,6 +14,7 @@ became the preset. Mean ± standard error (sample std / √n) over seeds.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import statistics
@@ -45,12 +49,14 @@ ROWS: list[tuple[str, str, list[str]]] = [
 ]
 
 
-def _finals(task: str, tags: list[str]) -> list[tuple[int, dict]]:
+def _finals(task: str, tags: list[str], seeds: set[int] | None = None) -> list[tuple[int, dict]]:
     out = []
     for tag in tags:
         for d in sorted((OUT / task).glob(f"{tag}-s*")):
             head, seed = d.name.rsplit("-s", 1)
-            if head == tag and (d / "final.json").is_file():
+            if head != tag or not (d / "final.json").is_file():
+                continue  # another tag's runs, a run's log, or a run not finished yet
+            if seeds is None or int(seed) in seeds:
                 out.append((int(seed), json.loads((d / "final.json").read_text())))
     return sorted(out, key=lambda x: x[0])
 
@@ -64,20 +70,30 @@ def _ms(v: list[float]) -> str:
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    ap.add_argument("--task", help="with --tags: one row for these runs only")
+    ap.add_argument("--tags", nargs="+", metavar="TAG")
+    ap.add_argument("--seeds", nargs="+", type=int, metavar="SEED")
+    args = ap.parse_args()
+    if (args.task is None) != (args.tags is None) or (args.seeds and not args.tags):
+        ap.error("--task and --tags go together (and --seeds needs them)")
+    rows = [(args.task, " ".join(args.tags), args.tags)] if args.tags else ROWS
+    seeds = set(args.seeds) if args.seeds else None
     print(
         "| task (goal) | setting | seeds | training (last 10%) | eval, sampled | "
         "**eval, mean action** | mean action, every seed (seed: return) |"
     )
     print("|---|---|---|---|---|---|---|")
-    for task, name, tags in ROWS:
-        f = _finals(task, tags)
+    for task, name, tags in rows:
+        f = _finals(task, tags, seeds)
+        goal = GOAL.get(task, "")
         if not f:
-            print(f"| {task} ({GOAL[task]}) | {name} | 0 | not run yet | | | |")
+            print(f"| {task} ({goal}) | {name} | 0 | not run yet | | | |")
             continue
         col = {k: [x[k] for _, x in f] for k in f[0][1]}
         each = ", ".join(f"{s}: {x['eval_deterministic']:.0f}" for s, x in f)
         print(
-            f"| {task} ({GOAL[task]}) | {name} | {len(f)} | {_ms(col['train_return_last10pct'])}"
+            f"| {task} ({goal}) | {name} | {len(f)} | {_ms(col['train_return_last10pct'])}"
             f" | {_ms(col['eval_stochastic'])} | **{_ms(col['eval_deterministic'])}** | {each} |"
         )
 
