@@ -26,10 +26,10 @@ import torch
 from optexp.algos.problem import PolicyGradientProblem, surrogate_loss
 from optexp.algos.steps import TrustRegionRule
 from optexp.config import make_config
+from optexp.core.networks import flat_grad
+from optexp.data import UpdateBatch
 from optexp.envs import make_env
-from optexp.networks import flat_grad
 from optexp.run.trainer import build, iteration
-from optexp.sampling.batch import UpdateBatch
 
 
 def raw_env_rate(env_id: str, num_envs: int, steps: int, seed: int) -> float:

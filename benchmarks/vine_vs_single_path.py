@@ -19,12 +19,12 @@ import time
 import torch
 
 import optexp
-from optexp.advantages import discounted_returns
 from optexp.algos.problem import PolicyGradientProblem
+from optexp.core.advantages import discounted_returns
+from optexp.core.networks import flat_grad, trainable
+from optexp.core.normalization import Identity
 from optexp.envs.make import make_env
-from optexp.networks import flat_grad, trainable
-from optexp.normalization import Identity
-from optexp.policies import GaussianPolicy
+from optexp.models.policies import GaussianPolicy
 from optexp.sampling.single_path import SinglePathSampler
 from optexp.sampling.vine import VineSampler
 

@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from optexp.advantages import discounted_returns
+from optexp.core.advantages import discounted_returns
 from optexp.envs.cartpole import ContinuousCartPole
 from optexp.experiments.pgvar import measure_pg_bias_variance, plot_pgvar, sample_episodes
-from optexp.policies import GaussianPolicy
-from optexp.values import ValueFitter, ValueFunction
+from optexp.models.policies import GaussianPolicy
+from optexp.models.values import ValueFitter, ValueFunction
 
 
 def main() -> None:

@@ -10,7 +10,7 @@ A random tabular MDP (6 states, 3 actions, horizon 8) is written as an explicit 
 
 Checks, all on the same batch: (1) the SCG gradient equals the policy gradient that optexp's RL
 code computes (``optexp.algos.trpo.surrogate_loss`` with reward-to-go advantages from
-``optexp.advantages.discounted_returns``, γ = 1); (2) its mean over batches matches the exact
+``optexp.core.advantages.discounted_returns``, γ = 1); (2) its mean over batches matches the exact
 policy gradient (dynamic programming, autograd) within 4 standard errors; (3) training with a
 learned state baseline b_t(s_t) (Theorem 2) approaches the optimal return found by value
 iteration. Run ``python examples/reinforce_mdp.py``; writes ``examples/out/reinforce_mdp.png``.
@@ -28,9 +28,9 @@ from torch import Tensor, nn
 from torch.distributions import Categorical
 
 from optexp import scg
-from optexp.advantages import discounted_returns
 from optexp.algos.trpo import surrogate_loss
-from optexp.policies import CategoricalPolicy
+from optexp.core.advantages import discounted_returns
+from optexp.models.policies import CategoricalPolicy
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 S, A, T = 6, 3, 8

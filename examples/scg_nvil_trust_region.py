@@ -3,11 +3,12 @@
 The SBN-200 of ``nvil.py`` (with baselines) is trained two ways from the same initialization:
 
 * Adam (3e-4) on every parameter, the NVIL recipe;
-* Adam on the generative model and the baselines, and on the inference network φ a trust-region
-  step from ``optexp.optim.trust_region.trust_region_step`` (the same code as TRPO's policy step):
+* Adam on the generative model and the baselines, and on the inference network φ a
+  trust-region step from ``optexp.core.optim.trust_region.trust_region_step`` (the same code as
+  TRPO's policy step):
   maximize the importance-sampled surrogate ``−scg.importance_surrogate`` (the ratio form of
   Corollary 1, cf. Eq. 35) subject to ``mean_x KL(q_old(·|x) ‖ q_φ(·|x)) ≤ δ``, with the direction
-  from conjugate gradient on Hessian-of-KL products (``optexp.optim.conjugate_gradient``).
+  from conjugate gradient on Hessian-of-KL products (``optexp.core.optim.conjugate_gradient``).
 
 Run ``python examples/scg_nvil_trust_region.py --seconds 60``; writes
 ``examples/out/nvil_trust_region.png`` and ``.json``.
@@ -26,8 +27,8 @@ from torch import Tensor
 from torch.distributions import Bernoulli, kl_divergence
 
 from optexp import scg
-from optexp.networks import flat_grad
-from optexp.optim.trust_region import trust_region_step
+from optexp.core.networks import flat_grad
+from optexp.core.optim.trust_region import trust_region_step
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

@@ -5,7 +5,7 @@ import re
 import pytest
 import torch
 
-from optexp.advantages import (
+from optexp.core.advantages import (
     discounted_returns,
     episode_timesteps,
     gae,

@@ -11,7 +11,7 @@ import torch
 
 import optexp
 from optexp.cli import main
-from optexp.normalization import RunningNormalizer
+from optexp.core.normalization import RunningNormalizer
 from optexp.run.checkpoint import load_latest
 from optexp.run.plots import mean_and_stderr
 

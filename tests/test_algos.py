@@ -10,11 +10,11 @@ from torch import nn
 from optexp.algos.base import REGISTRY, EpisodeStats, IterationStats, register
 from optexp.algos.problem import PolicyGradientProblem
 from optexp.algos.steps import FirstOrderRule, NaturalGradientRule, TrustRegionRule
-from optexp.distributions import Categorical
-from optexp.networks import flat_params, trainable
-from optexp.optim.fisher import empirical_fvp, per_state_kl_curvature
-from optexp.policies import CategoricalPolicy, GaussianPolicy
-from optexp.sampling.batch import UpdateBatch
+from optexp.core.distributions import Categorical
+from optexp.core.networks import flat_params, trainable
+from optexp.core.optim.fisher import empirical_fvp, per_state_kl_curvature
+from optexp.data import UpdateBatch
+from optexp.models.policies import CategoricalPolicy, GaussianPolicy
 
 
 def _linear_gaussian(obs_dim=3, act_dim=2, log_std=-0.5, seed=0):
@@ -207,7 +207,7 @@ def test_trust_region_full_step_lands_on_the_constraint_it_names(kl):
         assert cos < 0.999
         from scipy.optimize import minimize
 
-        from optexp.optim.fisher import per_state_kl_matrices
+        from optexp.core.optim.fisher import per_state_kl_matrices
 
         an = per_state_kl_matrices(pol, b.obs).numpy()
         gn = g.numpy()
@@ -266,7 +266,7 @@ def test_natural_step_with_zero_gradient_is_not_taken():
 
 # Mutant: a natural step with a non-finite result keeps the broken parameters.
 def test_natural_step_with_non_finite_result_restores_theta_exactly():
-    from optexp.optim.trust_region import natural_step
+    from optexp.core.optim.trust_region import natural_step
 
     lin = nn.Linear(2, 1).double()
     theta0 = flat_params(lin).clone()

@@ -9,21 +9,21 @@ import numpy as np
 import pytest
 import torch
 
-from optexp.advantages import gae
 from optexp.algos.cem import CrossEntropyMethod
 from optexp.algos.population import PopulationEvaluator
 from optexp.algos.problem import PolicyGradientProblem, standardize
 from optexp.algos.steps import TrustRegionRule
 from optexp.config import make_config
+from optexp.core.advantages import gae
+from optexp.core.networks import flat_params, trainable
+from optexp.core.normalization import Identity, RunningNormalizer
+from optexp.core.optim.conjugate_gradient import conjugate_gradient
+from optexp.core.optim.fisher import analytic_fvp, empirical_fvp, subsample_indices
+from optexp.core.optim.trust_region import trust_region_step
+from optexp.data import UpdateBatch
 from optexp.envs.make import make_env
-from optexp.networks import flat_params, trainable
-from optexp.normalization import Identity, RunningNormalizer
-from optexp.optim.conjugate_gradient import conjugate_gradient
-from optexp.optim.fisher import analytic_fvp, empirical_fvp, subsample_indices
-from optexp.optim.trust_region import trust_region_step
-from optexp.policies import CategoricalPolicy, GaussianPolicy
+from optexp.models.policies import CategoricalPolicy, GaussianPolicy
 from optexp.run.trainer import build
-from optexp.sampling.batch import UpdateBatch
 from optexp.sampling.vine import VineSampler
 
 

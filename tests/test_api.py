@@ -20,21 +20,21 @@ import pytest
 import optexp
 
 NN_STYLE: dict[str, tuple[str, ...]] = {
-    "optexp.values.ValueFunction": ("obs_dim",),
-    "optexp.values.ValueFitter": ("vf",),
-    "optexp.normalization.RunningNormalizer": ("dim",),
+    "optexp.models.values.ValueFunction": ("obs_dim",),
+    "optexp.models.values.ValueFitter": ("vf",),
+    "optexp.core.normalization.RunningNormalizer": ("dim",),
     "optexp.scg.baselines.LearnedBaseline": ("module", "*inputs"),
     "optexp.scg.trace.Tracer": ("dependencies",),
 }
 RECORDS: dict[str, tuple[str, ...]] = {
-    "optexp.algos.base.EpisodeStats": (
+    "optexp.data.EpisodeStats": (
         "return_mean", "return_std", "episode_length_mean", "episodes",
     ),
     "optexp.algos.base.IterationStats": (
         "env_steps", "episodes", "time_sampling", "time_policy", "time_value", "policy", "value",
         "counters", "population", "extra",
     ),
-    "optexp.algos.policy_gradient.Sample": (
+    "optexp.data.Sample": (
         "batch", "env_steps", "episodes", "value_obs", "value_targets",
     ),
     "optexp.algos.steps.PolicyStepStats": (
@@ -42,21 +42,21 @@ RECORDS: dict[str, tuple[str, ...]] = {
         "step_accepted", "step_fraction", "cg_residual", "cg_iterations",
         "cg_nonpositive_curvature", "time_fvp_setup",
     ),
-    "optexp.distributions.DiagGaussian": ("mean", "log_std"),
-    "optexp.distributions.Categorical": ("logits",),
-    "optexp.distributions.FactoredCategorical": ("logits", "sizes"),
+    "optexp.core.distributions.DiagGaussian": ("mean", "log_std"),
+    "optexp.core.distributions.Categorical": ("logits",),
+    "optexp.core.distributions.FactoredCategorical": ("logits", "sizes"),
     "optexp.envs.base.StepResult": ("obs", "rewards", "terminated", "truncated", "final_obs"),
     "optexp.experiments.grid.Cell": ("task", "setting", "seed", "config"),
-    "optexp.optim.conjugate_gradient.CGResult": (
+    "optexp.core.optim.conjugate_gradient.CGResult": (
         "x", "xAx", "residual", "iterations", "nonpositive_curvature",
     ),
-    "optexp.optim.trust_region.TrustRegionResult": (
+    "optexp.core.optim.trust_region.TrustRegionResult": (
         "accepted", "step_fraction", "line_search_steps", "expected_improvement", "improvement",
         "divergence", "cg_residual", "sAs", "cg_iterations", "nonpositive_curvature",
     ),
     "optexp.run.trainer.Components": ("config", "env", "algo"),
     "optexp.run.trainer.RunResult": ("run_dir", "rows", "status"),
-    "optexp.sampling.batch.Batch": (
+    "optexp.data.Batch": (
         "obs", "next_obs", "actions", "log_probs", "rewards", "terminated", "truncated",
         "timesteps", "episode_returns", "episode_lengths",
     ),
@@ -75,10 +75,10 @@ RECORDS: dict[str, tuple[str, ...]] = {
         "n", "stochastic", "cost_values", "weights", "graph", "values", "batched", "rng_states",
         "baseline_values", "baselines_done", "_q_cache",
     ),
-    "optexp.theory.FiniteMDP": ("P", "R", "rho0", "gamma"),
-    "optexp.theory.Evaluation": ("V", "Q", "A", "eta", "rho"),
-    "optexp.theory.PolicyIterationLog": ("eta", "bound", "kl"),
-    "optexp.values.ValueFitStats": (
+    "optexp.core.theory.FiniteMDP": ("P", "R", "rho0", "gamma"),
+    "optexp.core.theory.Evaluation": ("V", "Q", "A", "eta", "rho"),
+    "optexp.core.theory.PolicyIterationLog": ("eta", "bound", "kl"),
+    "optexp.models.values.ValueFitStats": (
         "vf_explained_variance", "vf_loss_before", "vf_loss_after", "vf_divergence",
     ),
 }  # fmt: skip
@@ -122,8 +122,8 @@ def test_the_walk_finds_the_public_classes():
     found = public_classes()
     for name in (
         "optexp.config.TrainConfig",
-        "optexp.values.ValueFitter",
-        "optexp.policies.GaussianPolicy",
+        "optexp.models.values.ValueFitter",
+        "optexp.models.policies.GaussianPolicy",
         "optexp.sampling.single_path.SinglePathSampler",
         "optexp.sampling.vine.VineSampler",
         "optexp.envs.cartpole.ContinuousCartPole",
@@ -149,8 +149,8 @@ def test_positional_calls_are_refused():
     """The constructors the audit named refuse positional arguments (a silent mix-up of, e.g.,
     ValueFitter's max_kl and iters is no longer possible)."""
     from optexp.envs.cartpole import ContinuousCartPole
-    from optexp.policies import GaussianPolicy
-    from optexp.values import ValueFitter, ValueFunction
+    from optexp.models.policies import GaussianPolicy
+    from optexp.models.values import ValueFitter, ValueFunction
 
     vf = ValueFunction(3, hidden=(4,))
     with pytest.raises(TypeError):

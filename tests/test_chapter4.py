@@ -6,14 +6,14 @@ import pytest
 import torch
 
 import optexp
-from optexp.advantages import gae, value_targets
-from optexp.algos.policy_gradient import SinglePathGAE, complete_segments
 from optexp.config import ConfigError, make_config
+from optexp.core.advantages import gae, value_targets
 from optexp.envs.make import make_env
-from optexp.policies import GaussianPolicy
+from optexp.models.policies import GaussianPolicy
+from optexp.models.values import ValueFunction
 from optexp.run.checkpoint import load_latest
+from optexp.sampling.gae import SinglePathGAE, complete_segments
 from optexp.sampling.single_path import SinglePathSampler
-from optexp.values import ValueFunction
 
 GAMMA, LAM = 0.9, 0.7
 

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from optexp.optim.conjugate_gradient import conjugate_gradient
+from optexp.core.optim.conjugate_gradient import conjugate_gradient
 
 
 def _spd(n, seed):

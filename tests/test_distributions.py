@@ -3,7 +3,7 @@
 import torch
 from torch.autograd.functional import hessian
 
-from optexp.distributions import Categorical, DiagGaussian, FactoredCategorical
+from optexp.core.distributions import Categorical, DiagGaussian, FactoredCategorical
 
 
 def _gauss(seed=0, b=3, d=2):

@@ -5,9 +5,9 @@ import torch
 from torch.autograd.functional import hessian
 from torch.func import functional_call
 
-from optexp.networks import flat_params
-from optexp.optim.fisher import analytic_fvp, kl_hessian_fvp, subsample_indices
-from optexp.policies import CategoricalPolicy, FactoredCategoricalPolicy, GaussianPolicy
+from optexp.core.networks import flat_params
+from optexp.core.optim.fisher import analytic_fvp, kl_hessian_fvp, subsample_indices
+from optexp.models.policies import CategoricalPolicy, FactoredCategoricalPolicy, GaussianPolicy
 
 
 def _explicit_kl_hessian(policy, obs):

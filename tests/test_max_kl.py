@@ -11,11 +11,11 @@ from scipy.optimize import minimize
 
 from optexp.algos.problem import MAX_KL_EXACT_PARAMS, PolicyGradientProblem
 from optexp.algos.steps import TrustRegionRule
-from optexp.networks import trainable
-from optexp.optim.fisher import per_state_kl_curvature, per_state_kl_matrices
-from optexp.optim.max_kl import max_kl_direction
-from optexp.policies import GaussianPolicy
-from optexp.sampling.batch import UpdateBatch
+from optexp.core.networks import trainable
+from optexp.core.optim.fisher import per_state_kl_curvature, per_state_kl_matrices
+from optexp.core.optim.max_kl import max_kl_direction
+from optexp.data import UpdateBatch
+from optexp.models.policies import GaussianPolicy
 
 
 def _psd(n, p, rank, seed):
@@ -203,7 +203,7 @@ def test_problem_max_kl_matrix_is_the_weighted_damped_sum():
 def test_an_uncertified_direction_is_refused(monkeypatch):
     """If the dual solver returned poor weights (here: uniform over the working set, the
     mean-KL weights), the certificate's gain ratio falls below 1 − tol: RuntimeError."""
-    import optexp.optim.max_kl as mk
+    import optexp.core.optim.max_kl as mk
 
     a, g = _psd(n=40, p=4, rank=1, seed=0)
     monkeypatch.setattr(

@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from optexp.policies import CategoricalPolicy, FactoredCategoricalPolicy, GaussianPolicy
+from optexp.models.policies import CategoricalPolicy, FactoredCategoricalPolicy, GaussianPolicy
 from optexp.sampling.numpy_actor import NumpyActor
 
 

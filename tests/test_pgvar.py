@@ -12,7 +12,7 @@ import torch
 from optexp.envs.base import StepResult
 from optexp.envs.cartpole import ContinuousCartPole
 from optexp.experiments.pgvar import measure_pg_bias_variance, plot_pgvar
-from optexp.policies import GaussianPolicy
+from optexp.models.policies import GaussianPolicy
 
 Z = 4.5  # tolerance in standard errors (fixed seeds; a false failure has probability ~1e-5)
 
@@ -202,7 +202,7 @@ def test_batch_gradient_equals_per_trajectory_sum():
     lengths = traj.alive.sum(0)
     assert len(set(lengths.tolist())) > 1 and traj.truncated.any() and traj.terminated.any()
     v, nv = _values(vf, traj.obs), _values(vf, traj.next_obs)
-    from optexp.advantages import gae
+    from optexp.core.advantages import gae
 
     gamma, lam = 0.95, 0.8
     adv = gae(traj.rewards, v, nv, traj.terminated, traj.truncated, gamma, lam)

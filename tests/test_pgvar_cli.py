@@ -8,9 +8,9 @@ import torch
 
 import optexp
 from optexp.cli import main
+from optexp.core.normalization import RunningNormalizer
 from optexp.experiments.cli import _OnRawObs
-from optexp.normalization import RunningNormalizer
-from optexp.policies import GaussianPolicy
+from optexp.models.policies import GaussianPolicy
 
 TINY = ["--batches", "2", "--reference-batches", "2", "--trajectories", "2", "--gammas", "0.99",
         "--lams", "0,1"]  # fmt: skip

@@ -8,9 +8,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from optexp.advantages import discounted_returns, gae
-from optexp.distributions import Categorical, DiagGaussian, FactoredCategorical
-from optexp.optim.conjugate_gradient import conjugate_gradient
+from optexp.core.advantages import discounted_returns, gae
+from optexp.core.distributions import Categorical, DiagGaussian, FactoredCategorical
+from optexp.core.optim.conjugate_gradient import conjugate_gradient
 
 SETTINGS = settings(max_examples=60, deadline=None)
 

@@ -7,8 +7,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from optexp.advantages import gae
 from optexp.config import make_config
+from optexp.core.advantages import gae
 from optexp.envs.base import StepResult
 from optexp.envs.make import make_env
 from optexp.run.trainer import build
@@ -63,7 +63,7 @@ class Scripted:
 def test_single_path_sampler_on_scripted_episodes():
     env = Scripted()
     sampler = SinglePathSampler(env=env, normalizer=None, seed=0)
-    from optexp.policies import GaussianPolicy
+    from optexp.models.policies import GaussianPolicy
 
     b = sampler.collect(
         GaussianPolicy(obs_dim=2, act_dim=1, hidden=()), 14
@@ -240,9 +240,9 @@ def test_both_sources_satisfy_the_sampler_protocol_and_restore_exactly():
     import inspect
 
     from optexp.algos import get_algorithm
-    from optexp.algos.policy_gradient import Sample, SinglePathGAE
+    from optexp.data import Sample, UpdateBatch
     from optexp.sampling import SampleSource, check_source
-    from optexp.sampling.batch import UpdateBatch
+    from optexp.sampling.gae import SinglePathGAE
     from optexp.sampling.vine import VineSampler
 
     for sampling, kind in (("single_path", SinglePathGAE), ("vine", VineSampler)):

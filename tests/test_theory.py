@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from optexp.theory import (
+from optexp.core.theory import (
     FiniteMDP,
     approximate_policy_iteration,
     evaluate,
@@ -86,7 +86,7 @@ def test_algorithm3_never_decreases_eta_and_respects_the_bound(seed):
     # each step is the penalized maximizer: it beats π_i itself and small perturbations of it
     ev = evaluate(mdp, pi0)
     C = penalty(mdp, float(np.abs(ev.A).max()))
-    from optexp.theory import maximize_penalized
+    from optexp.core.theory import maximize_penalized
 
     best = maximize_penalized(ev, pi0, C)
     m = lambda q: surrogate(ev, q) - C * kl_max(pi0, q)
@@ -105,8 +105,8 @@ def test_algorithm3_never_decreases_eta_and_respects_the_bound(seed):
 def test_algorithm3_checker_catches_a_zero_penalty(seed, monkeypatch):
     """With C = 0 the step maximizes L alone (a policy-iteration step): η still rises, but L
     overestimates it and Eq. (11)'s bound η ≥ L − C·D_KL^max = L fails at some iteration."""
-    import optexp.theory as th
-    from optexp.theory import BoundViolationError
+    import optexp.core.theory as th
+    from optexp.core.theory import BoundViolationError
 
     monkeypatch.setattr(th, "penalty", lambda mdp, eps: 0.0)
     mdp = FiniteMDP.random(5, 3, 0.6, seed=seed)
@@ -119,8 +119,8 @@ def test_algorithm3_checker_catches_a_zero_penalty(seed, monkeypatch):
 def test_algorithm3_checker_catches_an_update_that_lowers_eta(seed, monkeypatch):
     """An update toward the worst actions (π̃ ∝ π·exp(−A)) lowers η while the bound with the
     true C stays below it, so it is the monotonic-improvement check that must fire."""
-    import optexp.theory as th
-    from optexp.theory import BoundViolationError
+    import optexp.core.theory as th
+    from optexp.core.theory import BoundViolationError
 
     def worse(ev, pi, C):
         q = pi * np.exp(-ev.A)  # the opposite of an improvement step
@@ -152,7 +152,7 @@ def test_penalty_and_kl_max_closed_forms():
 def test_algorithm3_step_and_bound_use_epsilon_max_abs_advantage(seed):
     """One iteration: π_1 = argmax L − C·D_KL^max with C = 2ε'γ/(1−γ)², ε' = max_{s,a} |A|,
     and the logged bound is L_π0(π_1) − C·D_KL^max(π_0, π_1)."""
-    from optexp.theory import maximize_penalized
+    from optexp.core.theory import maximize_penalized
 
     mdp = FiniteMDP.random(5, 3, 0.6, seed=seed)
     pi0 = _random_policy(5, 3, np.random.default_rng(seed))

@@ -19,6 +19,7 @@ import torch
 
 import optexp
 from optexp.cli import main
+from optexp.errors import CheckpointError
 from optexp.run.checkpoint import list_checkpoints, load_latest
 from optexp.run.logger import read_progress
 from optexp.run.run_dir import folder_name
@@ -124,7 +125,7 @@ def test_malicious_pickle_in_every_file_is_never_run(kind, run3, tmp_path, monke
                 assert code == 0, (target, argv, err)
             assert not marker.exists(), (target, argv)
         if target == "checkpoint":
-            with pytest.raises(optexp.ConfigError):
+            with pytest.raises(CheckpointError):
                 optexp.load(d)
             assert not marker.exists()
     if kind == "torch.save zip":  # the payload is live: unrestricted unpickling would run it

@@ -6,8 +6,8 @@ import pytest
 import torch
 from torch import nn
 
-from optexp.networks import flat_params, set_flat_params
-from optexp.optim.trust_region import trust_region_step
+from optexp.core.networks import flat_params, set_flat_params
+from optexp.core.optim.trust_region import trust_region_step
 
 
 class Vec(nn.Module):

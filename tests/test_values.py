@@ -4,8 +4,8 @@ import pytest
 import torch
 from torch.func import functional_call, jacrev
 
-from optexp.networks import flat_params
-from optexp.values import ValueFitter, ValueFunction, explained_variance, gauss_newton_fvp
+from optexp.core.networks import flat_params
+from optexp.models.values import ValueFitter, ValueFunction, explained_variance, gauss_newton_fvp
 
 
 def _data(seed=0, n=200):

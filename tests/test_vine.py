@@ -5,12 +5,12 @@ import math
 import numpy as np
 import torch
 
-from optexp.advantages import discounted_returns
 from optexp.algos.problem import PolicyGradientProblem
+from optexp.core.advantages import discounted_returns
+from optexp.core.networks import flat_grad, trainable
+from optexp.core.normalization import Identity
 from optexp.envs.make import make_env
-from optexp.networks import flat_grad, trainable
-from optexp.normalization import Identity
-from optexp.policies import GaussianPolicy
+from optexp.models.policies import GaussianPolicy
 from optexp.sampling.single_path import SinglePathSampler
 from optexp.sampling.vine import VineSampler
 
@@ -105,7 +105,7 @@ def test_vine_on_discrete_actions_enumerates_every_action():
     """CartPole-v1 has 2 actions: every rollout state gets both, and the exact sum is used."""
     env = make_env("CartPole-v1", 4, seed=0)
     branch = make_env("CartPole-v1", 8, seed=1)
-    from optexp.policies import CategoricalPolicy
+    from optexp.models.policies import CategoricalPolicy
 
     torch.manual_seed(0)
     pol = CategoricalPolicy(obs_dim=4, n=2, hidden=())
@@ -126,7 +126,7 @@ def test_vine_on_discrete_actions_enumerates_every_action():
 def test_act_with_noise_is_mean_plus_sigma_z_and_the_inverse_cdf():
     """Gaussian: exactly mean + σ·z. Categorical: u ↦ the a with F(a−1) ≤ u < F(a), so u on a
     stratified grid of 1000 points picks each action with frequency π(a) to within 1/1000."""
-    from optexp.distributions import Categorical, DiagGaussian, FactoredCategorical
+    from optexp.core.distributions import Categorical, DiagGaussian, FactoredCategorical
     from optexp.sampling.vine import act_with_noise
 
     g = torch.Generator().manual_seed(0)

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from optexp.config import ConfigError, TrainConfig
-from optexp.normalization import Normalizer, RunningNormalizer
+from optexp.core.normalization import Normalizer, RunningNormalizer
 from optexp.run import run_dir as rd
 from optexp.run.checkpoint import CheckpointError, Loaded, load_latest
 
@@ -25,8 +25,9 @@ from optexp.run.checkpoint import CheckpointError, Loaded, load_latest
 class ActingNetwork(nn.Module):
     """``obs [B, *obs_shape] -> action``: normalizer, policy, mode, clipping to the action bounds.
 
-    Computes the normalizer in float64 exactly as :class:`~optexp.normalization.RunningNormalizer`
-    does, so the actions equal :meth:`Agent.predict`'s bit for bit.
+    Computes the normalizer in float64 exactly as
+    :class:`~optexp.core.normalization.RunningNormalizer` does, so the actions equal
+    :meth:`Agent.predict`'s bit for bit.
     """
 
     def __init__(
@@ -146,12 +147,12 @@ def load_run(run_dir: str | Path, action: str) -> tuple[TrainConfig, Loaded]:
 def load(run_dir: str | Path, seed: int = 0) -> Agent:
     """The trained policy of a run folder (its newest good checkpoint)."""
     from optexp.envs.make import make_env
-    from optexp.run.trainer import make_actor
+    from optexp.models.actor import actor_from_config
 
     cfg, loaded = load_run(run_dir, "load")
     probe = make_env(cfg.env, 1, seed=cfg.seed, **cfg.env_kwargs)
     try:
-        policy, norm = make_actor(cfg, probe)
+        policy, norm = actor_from_config(cfg, probe)
         obs_space, act_space = probe.single_observation_space, probe.single_action_space
     finally:
         probe.close()

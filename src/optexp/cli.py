@@ -24,7 +24,7 @@ from optexp.config import (
     make_config,
     named_presets,
 )
-from optexp.envs.base import EnvError
+from optexp.errors import OptexpError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -322,8 +322,6 @@ def _pgvar(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from optexp.run.checkpoint import CheckpointError
-    from optexp.run.guards import NonFiniteError
     from optexp.run.trainer import RunInterrupted
 
     args = build_parser().parse_args(argv)
@@ -338,7 +336,7 @@ def main(argv: list[str] | None = None) -> None:
     }
     try:
         commands[args.command](args)
-    except (ConfigError, EnvError, CheckpointError, NonFiniteError) as e:
+    except OptexpError as e:
         sys.stderr.write(f"optexp: error: {e}\n")
         sys.exit(2)
     except RunInterrupted:

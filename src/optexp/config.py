@@ -22,13 +22,11 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from optexp.errors import ConfigError
+
 DEFAULT_ENV = "ContinuousCartPole-v0"
 PRESET_DIR = Path(__file__).parent / "experiments" / "presets"
 CONFIG_SUFFIXES = (".toml", ".json")
-
-
-class ConfigError(ValueError):
-    """A bad configuration value or key (the CLI prints it as one line, exit status 2)."""
 
 
 # ---------------------------------------------------------------------------------------------

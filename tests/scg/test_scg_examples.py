@@ -38,7 +38,7 @@ def test_reinforce_mdp_gradient_equals_rl_policy_gradient() -> None:
     pytest.importorskip("optexp.algos.trpo")
     from reinforce_mdp import T, build_graph, make_mdp, rl_gradient
 
-    from optexp.policies import CategoricalPolicy
+    from optexp.models.policies import CategoricalPolicy
 
     torch.manual_seed(0)
     policy = CategoricalPolicy(obs_dim=6, n=3, hidden=(16,))

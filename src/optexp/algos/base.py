@@ -20,32 +20,13 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 import numpy as np
 from torch import nn
 
+from optexp.data import EpisodeStats
+
 if TYPE_CHECKING:
     from optexp.algos.steps import PolicyStepStats
     from optexp.config import TrainConfig
     from optexp.envs.base import VecEnv
-    from optexp.values import ValueFitStats
-
-
-@dataclass(frozen=True)
-class EpisodeStats:
-    """Undiscounted, raw-reward statistics of the episodes that ended in one iteration."""
-
-    return_mean: float = math.nan
-    return_std: float = math.nan
-    episode_length_mean: float = math.nan
-    episodes: float = 0.0
-
-    @classmethod
-    def of(cls, returns: list[float], lengths: list[int]) -> EpisodeStats:
-        if not returns:
-            return cls()
-        return cls(
-            float(np.mean(returns)),
-            float(np.std(returns)),
-            float(np.mean(lengths)),
-            float(len(returns)),
-        )
+    from optexp.models.values import ValueFitStats
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -22,10 +22,11 @@ import torch
 from torch import nn
 from torch.func import functional_call, vmap
 
-from optexp.algos.base import EpisodeStats, IterationStats, PopulationStats
-from optexp.algos.policy_gradient import make_actor
-from optexp.networks import flat_params, set_flat_params
-from optexp.normalization import Normalizer
+from optexp.algos.base import IterationStats, PopulationStats
+from optexp.core.networks import flat_params, set_flat_params
+from optexp.core.normalization import Normalizer
+from optexp.data import EpisodeStats
+from optexp.models.actor import actor_from_config
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
@@ -139,7 +140,7 @@ class PopulationAlgorithm:
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, env: VecEnv) -> PopulationAlgorithm:
-        policy, normalizer = make_actor(cfg, env)
+        policy, normalizer = actor_from_config(cfg, env)
         return cls(
             env=env,
             policy=policy,

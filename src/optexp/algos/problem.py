@@ -16,9 +16,9 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from optexp.distributions import Distribution
-from optexp.networks import flat_grad, trainable
-from optexp.optim.fisher import (
+from optexp.core.distributions import Distribution
+from optexp.core.networks import flat_grad, trainable
+from optexp.core.optim.fisher import (
     FVP,
     analytic_fvp,
     empirical_fvp,
@@ -27,16 +27,16 @@ from optexp.optim.fisher import (
     per_state_kl_matrices,
     subsample_indices,
 )
-from optexp.optim.max_kl import MaxKLSolution, max_kl_direction
-from optexp.sampling.batch import UpdateBatch
+from optexp.core.optim.max_kl import MaxKLSolution, max_kl_direction
+from optexp.data import UpdateBatch
 
 FisherKind = Literal["analytic", "hessian", "empirical"]
 KLKind = Literal["mean", "max"]
 FISHER_KINDS: tuple[str, ...] = ("analytic", "hessian", "empirical")
 KL_KINDS: tuple[str, ...] = ("mean", "max")
-# The exact max-KL step (Eq. 13, optexp.optim.max_kl) holds all N per-state P×P matrices: it runs
-# for policies of at most this many parameters and N·P² at most this many entries (the
-# cart-pole's linear policy: P = 6, N·P² = 180,000 at a 5,000-state batch).
+# The exact max-KL step (Eq. 13, optexp.core.optim.max_kl) holds all N per-state P×P
+# matrices: it runs for policies of at most this many parameters and N·P² at most this many
+# entries (the cart-pole's linear policy: P = 6, N·P² = 180,000 at a 5,000-state batch).
 MAX_KL_EXACT_PARAMS = 64
 MAX_KL_EXACT_ENTRIES = 20_000_000
 

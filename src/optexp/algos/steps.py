@@ -19,8 +19,8 @@ from typing import Any, Literal, Protocol
 import torch
 
 from optexp.algos.problem import PolicyGradientProblem
-from optexp.networks import flat_params
-from optexp.optim.trust_region import TrustRegionResult, natural_step, trust_region_step
+from optexp.core.networks import flat_params
+from optexp.core.optim.trust_region import TrustRegionResult, natural_step, trust_region_step
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from torch import nn
 from optexp.algos.base import register
 from optexp.algos.policy_gradient import PolicyGradientAlgorithm
 from optexp.algos.steps import FirstOrderRule, StepRule
-from optexp.networks import trainable
+from optexp.core.networks import trainable
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig

@@ -8,9 +8,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-
-class EnvError(ValueError):
-    """A bad environment id or option (reported as one line by the CLI)."""
+from optexp.errors import EnvError
 
 
 @dataclass

@@ -35,10 +35,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from optexp.advantages import discounted_returns, gae
 from optexp.algos.trpo import surrogate_loss
+from optexp.core.advantages import discounted_returns, gae
+from optexp.core.networks import flat_grad
 from optexp.envs.base import VecEnv
-from optexp.networks import flat_grad
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -177,7 +177,7 @@ def measure_pg_bias_variance(
         policy: maps ``obs [B, obs_dim]`` to a distribution with ``sample`` and ``log_prob``;
             θold is its current parameters (not changed).
         value_fn: the fixed V, ``[B, obs_dim] -> [B]`` (e.g. a fitted
-            :class:`~optexp.values.ValueFunction`).
+            :class:`~optexp.models.values.ValueFunction`).
         env: the task; one batch is one episode from each of its ``num_envs`` copies (the
             thesis's cart-pole: 20 trajectories per batch). Reset (unseeded) before each batch.
         gammas, lams: the grid, each value in [0, 1].

@@ -26,15 +26,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from optexp.config import ConfigError
+from optexp.errors import CheckpointError
 
 CHECKPOINT_DIR = "checkpoints"
 _NAME = re.compile(r"^iter-(\d{6,})\.pt$")
 _ND = "__ndarray__"
-
-
-class CheckpointError(ConfigError):
-    """No usable checkpoint (reported as one line by the CLI)."""
 
 
 def _umask() -> int:

@@ -24,12 +24,11 @@ import numpy as np
 import torch
 
 from optexp.algos.base import get_algorithm
-from optexp.algos.policy_gradient import make_actor  # noqa: F401  (re-exported)
 from optexp.config import ConfigError, TrainConfig, make_config
+from optexp.core.guards import NonFiniteError, check_params_finite
 from optexp.envs.make import make_env
 from optexp.run import run_dir as rd
 from optexp.run.checkpoint import load_latest, save_checkpoint
-from optexp.run.guards import NonFiniteError, check_params_finite
 from optexp.run.logger import RunLogger, read_progress
 from optexp.run.resume import apply_resume_overrides, check_consistent
 

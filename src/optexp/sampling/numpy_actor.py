@@ -16,7 +16,7 @@ import math
 import numpy as np
 from torch import nn
 
-from optexp.policies import CategoricalPolicy, GaussianPolicy
+from optexp.models.policies import CategoricalPolicy, GaussianPolicy
 
 LOG_2PI = math.log(2.0 * math.pi)
 

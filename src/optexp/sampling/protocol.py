@@ -1,7 +1,7 @@
 """The sampler protocol the policy-gradient loop reads (sec. 3.5): one iteration's data per call.
 
 :class:`SampleSource` is what :class:`~optexp.algos.policy_gradient.PolicyGradientAlgorithm`
-holds as ``source``: :class:`~optexp.algos.policy_gradient.SinglePathGAE` (single path, sec.
+holds as ``source``: :class:`~optexp.sampling.gae.SinglePathGAE` (single path, sec.
 3.5.1, with GAE advantages, Eq. 26) and :class:`~optexp.sampling.vine.VineSampler` (sec. 3.5.2)
 both satisfy it. (The lower-level :class:`~optexp.sampling.single_path.SinglePathSampler`,
 ``collect(policy, n_steps) -> Batch``, is not a source: it returns raw time-major steps, and
@@ -16,13 +16,13 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 if TYPE_CHECKING:
     from torch import nn
 
-    from optexp.algos.policy_gradient import Sample
-    from optexp.normalization import Normalizer
+    from optexp.core.normalization import Normalizer
+    from optexp.data import Sample
 
 
 @runtime_checkable
 class SampleSource(Protocol):
-    """Yields one iteration's :class:`~optexp.algos.policy_gradient.Sample` for a policy.
+    """Yields one iteration's :class:`~optexp.data.Sample` for a policy.
 
     ``collect(policy)`` simulates π (and the branches, for vine) and returns the update batch
     (``obs [B, *obs_shape]``, ``actions [B, ...]``, ``scores [B]``), the environment steps it

@@ -14,9 +14,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from optexp.core.normalization import Identity, Normalizer, RunningNormalizer
+from optexp.data import Batch
 from optexp.envs.base import VecEnv
-from optexp.normalization import Identity, Normalizer, RunningNormalizer
-from optexp.sampling.batch import Batch
 from optexp.sampling.numpy_actor import NumpyActor
 
 

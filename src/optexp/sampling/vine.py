@@ -14,7 +14,7 @@ One iteration:
    so Q̂ differences between actions are not drowned by noise.
 3. Q̂(s_n, a_{n,k}) = Σ_{t<H} γ^t r_t along the rollout (to its end if it ends sooner).
 
-The batch is an :class:`~optexp.sampling.batch.UpdateBatch` with the self-normalized importance
+The batch is an :class:`~optexp.data.UpdateBatch` with the self-normalized importance
 estimator (continuous, or uniform q) or the exact sum over all actions (small discrete spaces).
 
 Note on scale: at θ_old the self-normalized estimator's gradient, (1/K) Σ_k ∇r_k (Q̂_k − Q̄), has
@@ -31,13 +31,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from optexp.algos.base import EpisodeStats
+from optexp.core.normalization import Normalizer
+from optexp.data import EpisodeStats, Sample, UpdateBatch
 from optexp.envs.base import RestorableVecEnv, check_restorable
-from optexp.normalization import Normalizer
-from optexp.sampling.batch import UpdateBatch
 
 if TYPE_CHECKING:
-    from optexp.algos.policy_gradient import Sample
     from optexp.config import TrainConfig
     from optexp.envs.base import VecEnv
 
@@ -46,7 +44,7 @@ def act_with_noise(dist: Any, noise: np.ndarray) -> np.ndarray:
     """An action from ``dist`` given its random numbers (the common random numbers of a state):
     Gaussian ``mean + σ·z`` for ``z [B, d]``; categorical by inverse CDF for ``u [B]`` or
     ``[B, n_factors]`` in [0, 1)."""
-    from optexp.distributions import Categorical, DiagGaussian, FactoredCategorical
+    from optexp.core.distributions import Categorical, DiagGaussian, FactoredCategorical
 
     if isinstance(dist, DiagGaussian):
         mean, log_std = dist.params
@@ -284,7 +282,6 @@ class VineSampler:
 
     def collect(self, policy: nn.Module) -> Sample:
         """One vine batch: ``n_states · K`` (state, action, Q̂) samples."""
-        from optexp.algos.policy_gradient import Sample
 
         states, raw, episodes, trunk_steps = self._trunk(policy)
         actions, q, logq, branch_steps = self._branches(policy, states, raw)

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from optexp.networks import flat_params, set_flat_params
-from optexp.optim.conjugate_gradient import conjugate_gradient
+from optexp.core.networks import flat_params, set_flat_params
+from optexp.core.optim.conjugate_gradient import conjugate_gradient
 
 BOUNDARY = 1.0 + 1e-9  # relative slack on D ≤ δ for floating-point rounding only
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from optexp.distributions import Categorical
+from optexp.core.distributions import Categorical
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,7 @@ def surrogate(ev: Evaluation, pi_new: np.ndarray) -> float:
 
 def kl_max(pi: np.ndarray, pi_new: np.ndarray) -> float:
     """D_KL^max(π, π̃) = max_s KL(π(·|s) ‖ π̃(·|s)) (sec. 3.3), through the library's
-    :class:`~optexp.distributions.Categorical` (so the tests of this module test it too)."""
+    :class:`~optexp.core.distributions.Categorical` (so the tests of this module test it too)."""
     p = Categorical(torch.from_numpy(np.log(pi)))
     q = Categorical(torch.from_numpy(np.log(pi_new)))
     return float(p.kl(q).max())

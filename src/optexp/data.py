@@ -1,15 +1,23 @@
-"""Batches: the time-major rollout a sampler collects, and the flat batch an update reads.
+"""The data types that flow between the layers (a leaf module: it imports nothing of optexp).
 
-:class:`Batch` is what :class:`~optexp.sampling.single_path.SinglePathSampler` collects
-(``[T, N, ...]``); advantage estimation turns it into an :class:`UpdateBatch`, which is also
-what the vine sampler produces directly, so every policy update reads one type.
+* :class:`Batch` — the time-major rollout a sampler collects (``[T, N, ...]``).
+* :class:`UpdateBatch` — the flat batch a policy update reads (``[B, ...]``); advantage
+  estimation turns a :class:`Batch` into one, and the vine sampler produces one directly, so
+  every policy update reads one type.
+* :class:`EpisodeStats` — the episodes that ended in one iteration.
+* :class:`Sample` — one iteration's data from any sample source: the update batch, the steps it
+  cost, its episodes and the value-function regression data.
+
+Observations keep the dtype the environment gives (uint8 frames stay uint8 until the network).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 from torch import Tensor
 
 
@@ -18,8 +26,9 @@ class Batch:
     """A time-major batch of ``T`` steps from ``N`` environments.
 
     Attributes:
-        obs: ``[T, N, *obs_shape]`` float32, the (normalized) observations the policy acted on.
-        next_obs: ``[T, N, *obs_shape]`` float32, the (normalized) state each step reached, before
+        obs: ``[T, N, *obs_shape]`` the (normalized) observations the policy acted on: float32,
+            or the environment's own dtype (uint8 frames) when no normalizer applies.
+        next_obs: ``[T, N, *obs_shape]`` (dtype as ``obs``) the state each step reached, before
             any reset: the bootstrap state at a truncation.
         actions: ``[T, N, act_dim]`` float32 (continuous), ``[T, N]`` or ``[T, N, k]`` int64.
         log_probs: ``[T, N]`` log π_old(a_t|s_t) at sampling time.
@@ -101,3 +110,42 @@ class UpdateBatch:
     @property
     def size(self) -> int:
         return int(self.obs.shape[0])
+
+
+@dataclass(frozen=True)
+class EpisodeStats:
+    """Undiscounted, raw-reward statistics of the episodes that ended in one iteration."""
+
+    return_mean: float = math.nan
+    return_std: float = math.nan
+    episode_length_mean: float = math.nan
+    episodes: float = 0.0
+
+    @classmethod
+    def of(cls, returns: list[float], lengths: list[int]) -> EpisodeStats:
+        if not returns:
+            return cls()
+        return cls(
+            float(np.mean(returns)),
+            float(np.std(returns)),
+            float(np.mean(lengths)),
+            float(len(returns)),
+        )
+
+
+@dataclass
+class Sample:
+    """One iteration's data, from any sample source.
+
+    Attributes:
+        batch: what the policy update reads.
+        env_steps: simulator steps this cost.
+        episodes: statistics of the episodes that ended.
+        value_obs, value_targets: ``[B, ...]``, ``[B]`` regression data for V (None: no V).
+    """
+
+    batch: UpdateBatch
+    env_steps: int
+    episodes: EpisodeStats
+    value_obs: Tensor | None = None
+    value_targets: Tensor | None = None

@@ -22,8 +22,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from optexp.networks import flat_grad, mlp, trainable
-from optexp.optim.trust_region import trust_region_step
+from optexp.core.networks import flat_grad, mlp, trainable
+from optexp.core.optim.trust_region import trust_region_step
 
 
 class ValueFunction(nn.Module):

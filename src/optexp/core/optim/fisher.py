@@ -22,7 +22,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
-from optexp.networks import flat_grad, trainable
+from optexp.core.networks import flat_grad, trainable
 
 FVP = Callable[[Tensor], Tensor]
 
@@ -109,7 +109,7 @@ def per_state_kl_matrices(policy: nn.Module, obs: Tensor) -> Tensor:
 
     Built from P Jacobian-vector products (one per basis vector), so it costs P times one
     analytic Fisher-vector product and N·P² numbers of memory: for small policies only (the
-    exact max-KL step of Eq. 13, :mod:`optexp.optim.max_kl`).
+    exact max-KL step of Eq. 13, :mod:`optexp.core.optim.max_kl`).
     """
     params = trainable(policy)
     n_params = sum(p.numel() for p in params)

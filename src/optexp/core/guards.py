@@ -10,11 +10,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from optexp.sampling.batch import Batch
-
-
-class NonFiniteError(ValueError):
-    """A NaN or infinite value from the environment or an update (one line on the CLI)."""
+from optexp.data import Batch
+from optexp.errors import NonFiniteError
 
 
 def _first_bad(x: torch.Tensor) -> tuple[int, list[int]] | None:

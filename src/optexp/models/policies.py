@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from optexp.distributions import Categorical, DiagGaussian, FactoredCategorical
-from optexp.networks import mlp
+from optexp.core.distributions import Categorical, DiagGaussian, FactoredCategorical
+from optexp.core.networks import mlp
 
 
 class GaussianPolicy(nn.Module):

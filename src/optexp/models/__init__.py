@@ -1,0 +1,1 @@
+"""Models: policies (torso + head), value functions and their fitters, the actor."""

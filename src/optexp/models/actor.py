@@ -1,0 +1,50 @@
+"""The acting half of a run: the policy network and its observation normalizer."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+from torch import nn
+
+from optexp.core.normalization import Identity, Normalizer, RunningNormalizer
+from optexp.models.policies import make_policy
+
+
+def obs_size(observation_space: gym.Space) -> int:
+    """The number of entries of one observation (the MLPs flatten observations of any shape)."""
+    return int(np.prod(observation_space.shape))
+
+
+def make_actor(
+    observation_space: gym.Space,
+    action_space: gym.Space,
+    *,
+    hidden: Sequence[int],
+    log_std_init: float = 0.0,
+    normalize_obs: bool = True,
+    obs_clip: float = 10.0,
+) -> tuple[nn.Module, Normalizer]:
+    """The policy network for the spaces and its observation normalizer (Identity when off)."""
+    policy = make_policy(observation_space, action_space, hidden, log_std_init)
+    shape = tuple(int(d) for d in (observation_space.shape or ()))
+    normalizer: Normalizer = (
+        RunningNormalizer(shape if len(shape) != 1 else shape[0], clip=obs_clip)
+        if normalize_obs
+        else Identity()
+    )
+    return policy, normalizer
+
+
+def actor_from_config(cfg: object, env: object) -> tuple[nn.Module, Normalizer]:
+    """:func:`make_actor` for a vector env and any object with the policy options as attributes
+    (``policy_hidden``, ``log_std_init``, ``normalize_obs``, ``obs_clip``)."""
+    return make_actor(
+        env.single_observation_space,  # type: ignore[attr-defined]
+        env.single_action_space,  # type: ignore[attr-defined]
+        hidden=cfg.policy_hidden,  # type: ignore[attr-defined]
+        log_std_init=cfg.log_std_init,  # type: ignore[attr-defined]
+        normalize_obs=cfg.normalize_obs,  # type: ignore[attr-defined]
+        obs_clip=cfg.obs_clip,  # type: ignore[attr-defined]
+    )
