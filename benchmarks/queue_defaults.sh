@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# Issue #24: one shared MuJoCo default, chosen on a development set, as one resumable queue.
+# Each cell (tag, task, seed, steps, settings) is skipped once its final.json exists; an
+# interrupted cell resumes from its checkpoint. Runs go to benchmarks/out/<task>/optexp<tag>-s<seed>.
+#   nice -n 19 bash benchmarks/queue_defaults.sh > benchmarks/out_queue_defaults.log 2>&1 &
+#   QUEUE_PART=0 / QUEUE_PART=1: every other cell (two copies on two cores)
+#   PYTHONPATH=<a snapshot of src>: keep the code fixed while the worktree changes
+#
+# Screens (tags ending in "s") run 300k steps on the tuning seeds 100-101: they only eliminate
+# candidates. Evidence is 1M steps on seeds 0-4, which no screen used.
+set -u
+cd "$(dirname "$0")/.."
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+B="python benchmarks/trpo_returns.py run"
+DEV="Hopper-v5 Walker2d-v5 Swimmer-v5 Ant-v5 Reacher-v5 Pusher-v5 InvertedDoublePendulum-v5"
+# D0: the shared MuJoCo default of config.py (_MUJOCO) on 2026-12-17, spelled out so that the
+# Hopper-v5 and Ant-v5 presets do not apply; Swimmer keeps its horizon preset (γ 0.9999, λ 0.99).
+D0="policy_hidden=64,64 vf_hidden=64,64 steps_per_iter=2048 num_envs=8 gamma=0.99 lam=0.95
+ normalize_obs=true normalize_rewards=true cg_iters=25 fvp_subsample=1.0 vf_fit=adam vf_iters=20
+ vf_batch_size=128 vf_lr=1e-3 log_std_init=0.0"
+# T1: Tianshou's TRPO batch and σ₀ (16 envs × 64 steps = 1,024 a batch, ~977 updates in 1M;
+# log σ₀ −0.5); its orthogonal init with the last policy layer ×0.01 is optexp's already.
+T1="$D0 steps_per_iter=1024 num_envs=16 log_std_init=-0.5"
+# T2: σ₀ alone (the batch of D0), to tell the two parts of T1 apart.
+T2="$D0 log_std_init=-0.5"
+horizon() {  # the one per-task preset the issue allows: Swimmer's γ (and its λ)
+  [ "$1" = Swimmer-v5 ] && echo "gamma=0.9999 lam=0.99"
+}
+cells=()
+for s in 100 101; do
+  for env in $DEV; do
+    cells+=("-d0s $env $s 300000 $D0 $(horizon $env)")
+    cells+=("-t1s $env $s 300000 $T1 $(horizon $env)")
+  done
+done
+for s in 100 101; do
+  for env in $DEV; do cells+=("-t2s $env $s 300000 $T2 $(horizon $env)"); done
+done
+# evidence: 1M steps, fresh seeds 0-4 (the winner of the screens; T1 until they say otherwise)
+for s in 0 1 2 3 4; do
+  for env in $DEV; do
+    cells+=("-t1 $env $s 1000000 $T1 $(horizon $env)")
+    cells+=("-d0 $env $s 1000000 $D0 $(horizon $env)")
+  done
+done
+i=0
+for c in "${cells[@]}"; do
+  i=$((i + 1))
+  if [ -n "${QUEUE_PART:-}" ] && [ $((i % 2)) -ne "$QUEUE_PART" ]; then continue; fi
+  # shellcheck disable=SC2086
+  set -- $c
+  tag=$1; env=$2; seed=$3; steps=$4; shift 4
+  dir="benchmarks/out/$env/optexp$tag-s$seed"
+  [ -f "$dir/final.json" ] && continue
+  mkdir -p "benchmarks/out/$env"
+  echo "$(date +%T) start $tag $env seed $seed $steps steps"
+  $B --lib optexp --env "$env" --seed "$seed" --steps "$steps" --tag="$tag" --set "$@" \
+    > "$dir.log" 2>&1 || echo "failed: $dir"
+  echo "$(date +%T) done  $tag $env seed $seed"
+done
