@@ -265,3 +265,58 @@ def test_bad_inputs_raise_one_line_errors():
         value_targets("td", r, v, nv, term, trunc, 0.9, 0.9)
     with pytest.raises(ValueError, match="start must be"):
         episode_timesteps(term, trunc, torch.tensor([1, 2]))
+
+
+# ---- chapter 3's single-path estimator: Q̂ along the trajectory minus a baseline (sec. 3.5.1) ----
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("baseline", ["none", "time", "value_function"])
+def test_return_advantages_against_enumerated_sums(seed, baseline):
+    from optexp.core.advantages import return_advantages
+
+    r, v, nv, term, trunc, start = _ragged(seed, T=15, N=5)
+    gamma = 0.92
+    steps = episode_timesteps(term, trunc, start)
+    returns = discounted_returns(r, nv, term, trunc, gamma)
+    adv = return_advantages(baseline, returns, values=v, timesteps=steps)
+    T, N = r.shape
+    q = {}  # Q̂ by an explicit sum to the segment's end, bootstrapped only where cut
+    for n in range(N):
+        for t in range(T):
+            K = _segment(term, trunc, t, n)
+            q[(t, n)] = sum(gamma**i * float(r[t + i, n]) for i in range(K))
+            q[(t, n)] += gamma**K * _boot(nv, term, t + K - 1, n)
+    for (t, n), Q in q.items():
+        if baseline == "none":
+            want = Q
+        elif baseline == "value_function":
+            want = Q - float(v[t, n])
+        else:
+            same = [q[k] for k in q if int(steps[k]) == int(steps[t, n])]
+            want = Q - sum(same) / len(same)
+        assert float(adv[t, n]) == pytest.approx(want, rel=1e-12, abs=1e-12)
+
+
+def test_returns_minus_value_is_gae_at_lambda_one():
+    """Algorithm 2's Q̂ − V with Q̂ bootstrapped at cuts equals GAE(γ, 1) (Eq. 26)."""
+    from optexp.core.advantages import return_advantages
+
+    r, v, nv, term, trunc, _ = _ragged(4)
+    returns = discounted_returns(r, nv, term, trunc, 0.95)
+    torch.testing.assert_close(
+        return_advantages("value_function", returns, values=v),
+        gae(r, v, nv, term, trunc, 0.95, 1.0),
+    )
+
+
+def test_return_advantages_bad_input():
+    from optexp.core.advantages import return_advantages
+
+    x = torch.zeros(3, 2)
+    with pytest.raises(ValueError, match="baseline 'mean' unknown: use one of none, time"):
+        return_advantages("mean", x)
+    with pytest.raises(ValueError, match="needs V"):
+        return_advantages("value_function", x)
+    with pytest.raises(ValueError, match="needs the samples' within-episode timesteps"):
+        return_advantages("time", x)

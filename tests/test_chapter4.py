@@ -173,3 +173,71 @@ def test_thesis_cartpole_setup():
     assert _layers(c.algo.policy) == [1] and _layers(c.algo.vf) == [20, 1]
     assert (cfg.num_envs, cfg.steps_per_iter) == (20, 20_000)
     assert c.env.max_steps == 1000
+
+
+def _source3(baseline, advantage="returns", steps=150, envs=3):
+    torch.manual_seed(0)
+    env = make_env("ContinuousCartPole-v0", envs, seed=3)
+    vf = ValueFunction(4, hidden=(8,)) if baseline == "value_function" else None
+    src = SinglePathGAE(
+        sampler=_Spy(env=env, seed=1), vf=vf, steps=steps, gamma=GAMMA, lam=LAM,
+        vf_target="monte_carlo", baseline=baseline, advantage=advantage,
+    )  # fmt: skip
+    return src, GaussianPolicy(obs_dim=4, act_dim=1, hidden=(), log_std=0.5)
+
+
+def test_chapter3_returns_without_baseline_are_raw_discounted_sums():
+    """Sec. 3.5.1: Q̂_t is the discounted sum of future rewards along the trajectory."""
+    src, pol = _source3("none")
+    for _ in range(2):
+        s = src.collect(pol)
+        b = src.sampler.last
+        where, _ = _brute_no_vf(b, GAMMA)
+        done = (b.terminated | b.truncated).tolist()
+        want = []
+        for t, n in where:
+            end = next(u for u in range(t, b.rewards.shape[0]) if done[u][n])
+            want.append(sum(GAMMA ** (u - t) * float(b.rewards[u, n]) for u in range(t, end + 1)))
+        want_t = torch.tensor(want, dtype=torch.float64)
+        torch.testing.assert_close(s.batch.scores.double(), want_t, rtol=1e-5, atol=1e-5)
+        assert s.value_targets is None
+
+
+def test_chapter3_returns_minus_value_function():
+    """Algorithm 2: Â = Q̂ − V(s_t), Q̂ bootstrapped from V only where the batch cut the episode;
+    V is fitted to the same Q̂ (Eq. 32); λ is not read."""
+    src, pol = _source3("value_function")
+    s = src.collect(pol)
+    b, v, nv = _vf_inputs(src)
+    q = value_targets("mc", b.rewards, v, nv, b.terminated, b.truncated, GAMMA, 0.0)
+    torch.testing.assert_close(s.batch.scores, (q - v).reshape(-1))
+    torch.testing.assert_close(s.value_targets, q.reshape(-1))
+    lam_gae = gae(b.rewards, v, nv, b.terminated, b.truncated, GAMMA, LAM)
+    assert not torch.allclose(s.batch.scores, lam_gae.reshape(-1))  # not GAE(γ, λ = 0.7)
+
+
+def test_chapter3_time_baseline_matches_no_vf():
+    a, pol = _source3("time")
+    b, _ = _source3("time", advantage="gae")
+    torch.testing.assert_close(a.collect(pol).batch.scores, b.collect(pol).batch.scores)
+
+
+def test_advantage_choice_bad_input():
+    with pytest.raises(ValueError, match="advantage 'gae' needs a value function"):
+        _source3("none", advantage="gae")
+    with pytest.raises(ValueError, match="advantage 'q' unknown"):
+        _source3("none", advantage="q")
+    with pytest.raises(ConfigError, match="--baseline none with --advantage gae"):
+        make_config({"baseline": "none"})
+    cfg = make_config({"baseline": "none", "advantage": "returns"})
+    assert (cfg.baseline, cfg.advantage) == ("none", "returns")
+
+
+def test_chapter3_estimator_through_the_trainer(tmp_path):
+    res = optexp.train(
+        out=str(tmp_path / "r"), advantage="returns", baseline="none", iters=2,
+        steps_per_iter=400, num_envs=4, progress=False,
+    )  # fmt: skip
+    ckpt = load_latest(tmp_path / "r")
+    assert ckpt is not None and "vf" not in ckpt.state["components"]
+    assert all(math.isnan(r["vf_loss_before"]) for r in res.rows)

@@ -430,10 +430,19 @@ class TrainConfig:
         check=Choice(options=("td_lambda", "monte_carlo")),
         default="td_lambda",
     )
+    advantage: str = _doc(
+        "single-path advantage estimator: gae (GAE(γ, λ) from V, Eq. 26) or returns (chapter "
+        "3's Q̂, the discounted sum of future rewards along the trajectory, sec. 3.5.1, minus "
+        "--baseline)",
+        check=Choice(options=("gae", "returns")),
+        default="gae",
+    )
     baseline: str = _doc(
-        "policy-gradient baseline: value_function (GAE from V, Eq. 26) or time (sec. 4.6.3's "
-        "'No VF': the batch's mean return at each timestep; no value function is fitted)",
-        check=Choice(options=("value_function", "time")),
+        "policy-gradient baseline: value_function (a fitted V: GAE's δ, or Q̂ − V with "
+        "--advantage returns, Algorithm 2), time (sec. 4.6.3's 'No VF': the batch's mean return "
+        "at each timestep; always on returns, no value function is fitted) or none (raw Q̂; "
+        "needs --advantage returns)",
+        check=Choice(options=("value_function", "time", "none")),
         default="value_function",
     )
     vf_fit: str = _doc(
@@ -521,6 +530,11 @@ class TrainConfig:
                 "--kl max constrains every state's own KL, whose Hessian is the analytic Fisher: "
                 "use --fisher analytic (or hessian) with --kl max"
             )
+        if self.baseline == "none" and self.advantage == "gae":
+            raise ConfigError(
+                "--baseline none with --advantage gae: GAE's TD residuals need a value function; "
+                "use --advantage returns (chapter 3's Q̂) or --baseline value_function"
+            )
         if self.baseline == "time" and self.sampling == "vine":
             raise ConfigError(
                 "baseline 'time' (No VF, sec. 4.6.3) is for single_path sampling: the vine "
@@ -604,7 +618,15 @@ INERT: tuple[Inert, ...] = (
     ),
     Inert(
         algos=_POP,
-        fields=("sampling", *_LINE_SEARCH, *_FISHER, "baseline", "vf_target", "vf_fit"),
+        fields=(
+            "sampling",
+            *_LINE_SEARCH,
+            *_FISHER,
+            "advantage",
+            "baseline",
+            "vf_target",
+            "vf_fit",
+        ),
         why="population methods run one episode per candidate: no sampler, trust region, "
         "Fisher product, baseline or value function",
         instead="--algo trpo, npg or vpg",

@@ -84,9 +84,12 @@ class PolicyGradientAlgorithm:
         vine = cfg.sampling == "vine"
         vf: ValueFunction | None = None
         fitter: ValueFitter | None = None
-        no_vf = cfg.baseline == "time"  # sec. 4.6.3's "No VF": no value function is fitted
-        if vine and no_vf:
-            raise ValueError("baseline 'time' is for single_path sampling; vine uses no baseline")
+        # sec. 4.6.3's "No VF" (time) and raw Q̂ (none, sec. 3.5.1): no value function is fitted
+        no_vf = cfg.baseline in ("time", "none")
+        if vine and cfg.baseline == "time":
+            raise ValueError(
+                f"baseline {cfg.baseline!r} is for single_path sampling; vine uses no baseline"
+            )
         if not vine and not no_vf:
             vf = ValueFunction(obs_size(env.single_observation_space), hidden=cfg.vf_hidden)
         reward_gamma = cfg.gamma if cfg.normalize_rewards else None
@@ -107,6 +110,7 @@ class PolicyGradientAlgorithm:
                 lam=cfg.lam,
                 vf_target=cfg.vf_target,
                 baseline=cfg.baseline,
+                advantage=cfg.advantage,
             )
         rule = cls.make_rule(cfg, policy)
         if vf is not None:

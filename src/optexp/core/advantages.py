@@ -262,3 +262,46 @@ def time_dependent_baseline(
             f"got {int(timesteps[bad[0], bad[1]])}, expected {int(expected[bad[0], bad[1]])}"
         )
     return returns, time_baseline(returns, timesteps)
+
+
+ADVANTAGES: tuple[str, ...] = ("gae", "returns")
+RETURN_BASELINES: tuple[str, ...] = ("none", "time", "value_function")
+
+
+def return_advantages(
+    baseline: str,
+    returns: Tensor,
+    *,
+    values: Tensor | None = None,
+    timesteps: Tensor | None = None,
+) -> Tensor:
+    """Chapter 3's single-path estimate: Q̂_t, the discounted sum of future rewards along the
+    trajectory (sec. 3.5.1), minus a baseline chosen by name.
+
+    ``none``: Â_t = Q̂_t (Eq. 16 with the raw Monte Carlo Q̂); ``time``: Â_t = Q̂_t − b(k_t), the
+    batch's mean Q̂ at within-episode step k (sec. 4.6.3's "No VF"); ``value_function``:
+    Â_t = Q̂_t − V(s_t) (Algorithm 2's baseline; with Q̂ bootstrapped from V where the batch cut
+    the episode this is GAE(γ, 1), Eq. 26 at λ = 1).
+
+    Args:
+        baseline: ``none``, ``time`` or ``value_function``.
+        returns: ``[T, N]`` (or ``[M, 1]``) discounted returns Q̂.
+        values: ``[T, N]`` V(s_t), for ``value_function``.
+        timesteps: ``[T, N]`` int within-episode indices, for ``time``.
+
+    Returns:
+        Â, the shape of ``returns``.
+    """
+    _check({"returns": returns}, {})
+    if baseline == "none":
+        return returns.clone()
+    if baseline == "time":
+        if timesteps is None:
+            raise ValueError("baseline 'time' needs the samples' within-episode timesteps")
+        return returns - time_baseline(returns, timesteps)  # Â_t = R_t − b(k_t), sec. 4.6.3
+    if baseline == "value_function":
+        if values is None:
+            raise ValueError("baseline 'value_function' needs V(s_t) (values)")
+        _check({"returns": returns, "values": values}, {})
+        return returns - values  # Â_t = Q̂_t − V(s_t), Algorithm 2
+    raise ValueError(f"baseline {baseline!r} unknown: use one of {', '.join(RETURN_BASELINES)}")

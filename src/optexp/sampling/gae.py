@@ -1,4 +1,5 @@
-"""Single-path sampling with GAE advantages (sec. 3.5.1 with Eq. 26): a :class:`SampleSource`.
+"""Single-path sampling (sec. 3.5.1) with GAE (Eq. 26) or chapter 3's return advantages: a
+:class:`SampleSource`.
 
 :class:`SinglePathGAE` wraps the raw :class:`~optexp.sampling.single_path.SinglePathSampler`
 (``[T, N]`` steps) and turns its batch into the :class:`~optexp.data.UpdateBatch` the policy
@@ -13,7 +14,13 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from optexp.core.advantages import discounted_returns, gae, time_baseline, time_dependent_baseline
+from optexp.core.advantages import (
+    ADVANTAGES,
+    discounted_returns,
+    gae,
+    return_advantages,
+    time_dependent_baseline,
+)
 from optexp.core.guards import check_batch_finite
 from optexp.core.normalization import Normalizer
 from optexp.data import Batch, EpisodeStats, Sample, UpdateBatch
@@ -21,7 +28,7 @@ from optexp.models.values import ValueFunction
 from optexp.sampling.single_path import SinglePathSampler
 
 VF_TARGETS: tuple[str, ...] = ("td_lambda", "monte_carlo")
-BASELINES: tuple[str, ...] = ("value_function", "time")
+BASELINES: tuple[str, ...] = ("value_function", "time", "none")
 
 
 def complete_segments(done: Tensor) -> Tensor:
@@ -40,6 +47,14 @@ class SinglePathGAE:
     over the batch's trajectories at within-episode step k. R_t needs the episode's end, so
     samples of a segment the batch's end cuts (after each environment's last episode end in the
     batch) are left out of the update; a batch with no episode end raises ``ValueError``.
+
+    ``advantage="returns"`` is chapter 3's single-path estimator: Q̂_t is the discounted sum of
+    future rewards along the trajectory (sec. 3.5.1), and Â_t = Q̂_t − baseline with
+    ``baseline`` ``none`` (Â = Q̂), ``time`` (as above) or ``value_function`` (Â = Q̂ − V(s_t),
+    Algorithm 2; Q̂ bootstrapped from V where the batch or a time limit cut the episode, which
+    makes it GAE(γ, 1) whatever ``lam`` is). ``none`` and ``time`` fit no value function and
+    keep only complete segments. ``baseline="time"`` always uses returns (λ is not read);
+    ``advantage="gae"`` with ``baseline="none"`` raises (GAE needs V).
     """
 
     def __init__(
@@ -52,15 +67,23 @@ class SinglePathGAE:
         lam: float,
         vf_target: str = "td_lambda",
         baseline: str = "value_function",
+        advantage: str = "gae",
     ) -> None:
+        if advantage not in ADVANTAGES:
+            raise ValueError(f"advantage {advantage!r} unknown: use one of {', '.join(ADVANTAGES)}")
         if vf_target not in VF_TARGETS:
             raise ValueError(f"vf_target {vf_target!r} unknown: use one of {', '.join(VF_TARGETS)}")
         if baseline not in BASELINES:
             raise ValueError(f"baseline {baseline!r} unknown: use one of {', '.join(BASELINES)}")
-        if (vf is None) != (baseline == "time"):
+        if advantage == "gae" and baseline == "none":
+            raise ValueError(
+                "advantage 'gae' needs a value function (Eq. 26's δ uses V): use baseline "
+                "value_function, or advantage 'returns' with baseline none"
+            )
+        if (vf is None) != (baseline in ("time", "none")):
             raise ValueError(
                 f"baseline {baseline!r} with vf={'None' if vf is None else 'a ValueFunction'}: "
-                "the time baseline fits no value function, value_function needs one"
+                "the time and none baselines fit no value function, value_function needs one"
             )
         self.sampler = sampler
         self.vf = vf
@@ -69,6 +92,7 @@ class SinglePathGAE:
         self.lam = lam
         self.vf_target = vf_target
         self.baseline = baseline
+        self.advantage = advantage
 
     def collect(self, policy: nn.Module) -> Sample:
         batch = self.sampler.collect(policy, self.steps)
@@ -79,7 +103,12 @@ class SinglePathGAE:
             T, N = batch.rewards.shape
             values = self.vf(batch.flat(batch.obs)).view(T, N)  # V_φi, used by the policy step
             next_values = self.vf(batch.flat(batch.next_obs)).view(T, N)
-        adv = gae(
+        returns = None
+        if self.advantage == "returns" or self.vf_target == "monte_carlo":
+            returns = discounted_returns(
+                batch.rewards, next_values, batch.terminated, batch.truncated, self.gamma
+            )  # Eq. (32), bootstrapped from V where the episode was cut
+        lam_adv = gae(
             batch.rewards,
             values,
             next_values,
@@ -88,12 +117,16 @@ class SinglePathGAE:
             self.gamma,
             self.lam,
         )  # Eq. (26)
+        if self.advantage == "gae":
+            adv = lam_adv
+        else:  # sec. 3.5.1's Q̂ minus V (Algorithm 2)
+            assert returns is not None
+            adv = return_advantages("value_function", returns, values=values)
         if self.vf_target == "td_lambda":
-            targets = (adv + values).reshape(-1)  # TD(λ) targets V̂ = V_φi + Â (sec. 4.5, footnote)
+            targets = (lam_adv + values).reshape(-1)  # TD(λ) V̂ = V_φi + Â (sec. 4.5, footnote)
         else:
-            targets = discounted_returns(
-                batch.rewards, next_values, batch.terminated, batch.truncated, self.gamma
-            ).reshape(-1)  # Monte Carlo targets, Eq. (32)
+            assert returns is not None
+            targets = returns.reshape(-1)  # Monte Carlo targets, Eq. (32)
         obs = batch.flat(batch.obs)
         return Sample(
             batch=UpdateBatch(obs=obs, actions=batch.flat(batch.actions), scores=adv.reshape(-1)),
@@ -104,7 +137,8 @@ class SinglePathGAE:
         )
 
     def _no_vf(self, batch: Batch) -> Sample:
-        """Sec. 4.6.3's "No VF": Â_t = R_t − b(k_t) on the samples whose episode ends here."""
+        """Â_t = R_t − b(k_t) (sec. 4.6.3's "No VF", ``time``) or Â_t = R_t (``none``, sec.
+        3.5.1's Q̂) on the samples whose episode ends here."""
         returns, _ = time_dependent_baseline(
             batch.rewards, batch.terminated, batch.truncated, batch.timesteps, self.gamma
         )  # R_t, Eq. (32)'s discounted return (checks the timesteps against the flags)
@@ -116,8 +150,8 @@ class SinglePathGAE:
                 f"environments' episodes ended in {T} steps: raise steps_per_iter or lower num_envs"
             )
         r = returns[keep].view(-1, 1)
-        b = time_baseline(r, batch.timesteps[keep].view(-1, 1))  # b(k): mean R at step k
-        adv = (r - b).view(-1)  # Â_t = R_t − b(k_t), sec. 4.6.3's "No VF"
+        k = batch.timesteps[keep].view(-1, 1)
+        adv = return_advantages(self.baseline, r, timesteps=k).view(-1)  # Q̂ − b(k) or Q̂
         return Sample(
             batch=UpdateBatch(obs=batch.obs[keep], actions=batch.actions[keep], scores=adv),
             env_steps=batch.num_steps,
