@@ -62,16 +62,16 @@ RECORDS: dict[str, tuple[str, ...]] = {
     ),
     "optexp.scg.backprop.Algorithm4Result": ("inputs", "params"),
     "optexp.scg.diagnostics.EstimatorStats": ("mean", "stderr", "var"),
-    "optexp.scg.graph.NodeRef": ("name", "graph_id", "graph"),
-    "optexp.scg.graph.Node": (
+    "optexp.scg.nodes.NodeRef": ("name", "graph_id", "graph"),
+    "optexp.scg.nodes.Node": (
         "name", "kind", "parents", "fn", "value", "batched", "reparam", "likelihood",
         "differentiable", "baseline", "extra",
     ),
-    "optexp.scg.sample.StochasticRecord": (
+    "optexp.scg.record.StochasticRecord": (
         "name", "value", "log_prob", "reparam", "influenced_costs", "baseline",
         "baseline_inputs", "baseline_state", "shared",
     ),
-    "optexp.scg.sample.Sample": (
+    "optexp.scg.record.Sample": (
         "n", "stochastic", "cost_values", "weights", "graph", "values", "batched", "rng_states",
         "baseline_values", "baselines_done", "_q_cache",
     ),

@@ -32,9 +32,10 @@ from .errors import (
     UnknownParentError,
 )
 from .exact import enumerate_graph, expectation
-from .graph import Graph, Node, NodeKind, NodeRef
+from .graph import Graph
 from .loaded_dice import loaded_dice, reward_to_go, trajectory
-from .sample import Sample, StochasticRecord
+from .nodes import Node, NodeKind, NodeRef
+from .record import Sample, StochasticRecord
 from .surrogate import importance_surrogate, magic_box, mm_bound, surrogate
 from .trace import Tracer, cost, provenance, sample, trace
 

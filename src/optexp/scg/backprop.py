@@ -21,8 +21,8 @@ import torch
 from torch import Tensor
 
 from .errors import NodeSpecError
-from .graph import NodeKind
-from .sample import Sample
+from .nodes import NodeKind
+from .record import Sample
 
 __all__ = ["Algorithm4Result", "algorithm4"]
 
@@ -139,7 +139,8 @@ def algorithm4(sample: Sample, *, baselines: bool = False) -> Algorithm4Result:
                 continue
             w = node.parents[i]
             # g_w += (∂v/∂w)ᵀ g_v   or   g_w += (∂/∂w log p(v | PARENTS_v)) Q̂_v   (Algorithm 4)
-            g[w] = gr if g[w] is None else g[w] + gr
+            old = g[w]
+            g[w] = gr if old is None else old + gr
         for p, gr in zip(captured, grads[len(wrt_idx) :], strict=True):
             if gr is None:
                 continue

@@ -12,17 +12,21 @@ unbiased (Theorem 2) and, for a good ``b``, reduces its variance (sec. 5.4).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor, nn
 
 from .errors import BaselineError
 
-if TYPE_CHECKING:
-    from .graph import Graph, NodeRef
-
 __all__ = ["Baseline", "BatchAverage", "LearnedBaseline", "RunningAverage", "make_baseline"]
+
+
+class _Named(Protocol):
+    """A node handle (``NodeRef``): anything with a ``name``."""
+
+    @property
+    def name(self) -> str: ...
 
 
 class Baseline:
@@ -143,7 +147,7 @@ class LearnedBaseline(Baseline):
     """
 
     def __init__(
-        self, module: nn.Module, *inputs: NodeRef | str, center: bool = True, decay: float = 0.9
+        self, module: nn.Module, *inputs: _Named | str, center: bool = True, decay: float = 0.9
     ) -> None:
         if not isinstance(module, nn.Module):
             raise BaselineError(f"LearnedBaseline module {module!r} is not a torch.nn.Module")
@@ -189,7 +193,7 @@ class LearnedBaseline(Baseline):
         return (prediction - q_hat.detach()) ** 2
 
 
-def make_baseline(spec: Any, node: str, graph: Graph | None) -> Baseline | None:
+def make_baseline(spec: Any, node: str) -> Baseline | None:
     """Turn ``None`` / ``"running"`` / ``"loo"`` / a :class:`Baseline` into a baseline object."""
     if spec is None:
         return None
@@ -208,15 +212,3 @@ def make_baseline(spec: Any, node: str, graph: Graph | None) -> Baseline | None:
         f"node {node!r}: baseline {spec!r} is not a Baseline; use None, 'running', 'loo' or a"
         " Baseline instance"
     )
-
-
-def check_baseline_inputs(graph: Graph, node: str, baseline: Baseline) -> None:
-    """Refuse baseline inputs influenced by ``node`` (Theorem 2 needs ``b(NONINFLUENCED(v))``)."""
-    allowed = graph.noninfluenced(node)
-    for name in baseline.inputs:
-        graph.node(name)
-        if name == node or name not in allowed:
-            raise BaselineError(
-                f"baseline of {node!r} reads {name!r}, which {node!r} influences (or is);"
-                f" Theorem 2 allows only NONINFLUENCED({node}) = {sorted(allowed)}"
-            )

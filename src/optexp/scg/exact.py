@@ -1,6 +1,6 @@
 """Exact expectations of small discrete graphs by enumerating every configuration.
 
-Used to test estimators exactly: the enumeration is a :class:`~optexp.scg.sample.Sample` whose
+Used to test estimators exactly: the enumeration is a :class:`~optexp.scg.record.Sample` whose
 ``weights`` are the configuration probabilities, so ``surrogate(enumerate_graph(g))`` has gradient
 ``Σ_configs p · ∇L = E[∇L]`` — the *expectation* of the estimator, with no Monte-Carlo error.
 """
@@ -12,7 +12,7 @@ from torch import Tensor
 
 from .execute import run_graph
 from .graph import Graph
-from .sample import Sample
+from .record import Sample
 
 __all__ = ["enumerate_graph", "expectation"]
 

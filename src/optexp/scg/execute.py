@@ -15,7 +15,6 @@ import torch
 from torch import Tensor
 from torch.distributions import Distribution
 
-from .baselines import check_baseline_inputs
 from .errors import (
     Condition1Error,
     InvalidValueError,
@@ -25,8 +24,9 @@ from .errors import (
     SCGError,
 )
 from .gradcheck import DropRecorder, check_drops, check_output, check_parents
-from .graph import Graph, Node, NodeKind
-from .sample import Sample, StochasticRecord
+from .graph import Graph, check_baseline_inputs
+from .nodes import Node, NodeKind
+from .record import Sample, StochasticRecord
 
 __all__ = ["run_graph"]
 

@@ -23,103 +23,25 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import TYPE_CHECKING, Any
 
 import torch
-from torch import Tensor
 
+from .baselines import Baseline, make_baseline
 from .errors import (
+    BaselineError,
     Condition1Error,
     CycleError,
     DuplicateNodeError,
     NodeSpecError,
     UnknownParentError,
 )
+from .nodes import Node, NodeKind, NodeRef
 
 if TYPE_CHECKING:
-    from .baselines import Baseline
-    from .sample import Sample
+    from .record import Sample  # Graph.sample's return type (the convenience method)
 
-__all__ = ["Graph", "Node", "NodeKind", "NodeRef"]
-
-
-class NodeKind(StrEnum):
-    """The node types of Definition 3 (plus cost nodes, which are deterministic)."""
-
-    INPUT = "input"
-    DETERMINISTIC = "deterministic"
-    STOCHASTIC = "stochastic"
-    COST = "cost"
-
-
-@dataclass(frozen=True)
-class NodeRef:
-    """Handle to a node, returned by the ``Graph`` builder methods and accepted as a parent.
-
-    For an input node, ``ref.value`` is its value and ``ref.grad`` that tensor's ``.grad``.
-    """
-
-    name: str
-    graph_id: int
-    graph: Graph | None = field(default=None, compare=False, repr=False)
-
-    def __repr__(self) -> str:
-        return f"NodeRef({self.name!r})"
-
-    @property
-    def value(self) -> Any:
-        """The value of an input node (``None`` for other nodes)."""
-        return None if self.graph is None else self.graph.node(self.name).value
-
-    @property
-    def grad(self) -> Tensor | None:
-        """``.grad`` of an input node's tensor (the gradient estimate after ``backward()``)."""
-        v = self.value
-        return v.grad if isinstance(v, Tensor) else None
-
-
-@dataclass
-class Node:
-    """One node of a stochastic computation graph.
-
-    Attributes:
-        name: unique name.
-        kind: input / deterministic / stochastic / cost.
-        parents: names of the parents, in the order they are passed to ``fn``.
-        fn: node function (``None`` for inputs).
-        value: tensor of an input node.
-        batched: for inputs, whether the leading dimension of ``value`` is the sample dimension.
-        reparam: stochastic node sampled with ``rsample`` (pathwise derivative, sec. 5.10.1).
-        likelihood: stochastic node whose ``fn`` returns a Distribution (``False``: a sampler).
-        differentiable: deterministic node whose Jacobian exists (Condition 1).
-        baseline: Theorem-2 baseline of a stochastic node.
-    """
-
-    name: str
-    kind: NodeKind
-    parents: tuple[str, ...] = ()
-    fn: Callable[..., Any] | None = None
-    value: Any = None
-    batched: bool = False
-    reparam: bool = False
-    likelihood: bool = True
-    differentiable: bool = True
-    baseline: Baseline | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def is_score(self) -> bool:
-        """A stochastic node that takes a score-function term in the surrogate."""
-        return self.kind is NodeKind.STOCHASTIC and not self.reparam
-
-    @property
-    def acts_deterministic(self) -> bool:
-        """Deterministic for the ≺ᴰ relation: deterministic, cost or pathwise stochastic nodes."""
-        return self.kind in (NodeKind.DETERMINISTIC, NodeKind.COST) or (
-            self.kind is NodeKind.STOCHASTIC and self.reparam
-        )
+__all__ = ["Graph", "Node", "NodeKind", "NodeRef", "check_baseline_inputs"]
 
 
 ParentLike = NodeRef | str
@@ -253,8 +175,6 @@ class Graph:
             baseline: Theorem-2 baseline: ``None``, ``"running"``, ``"loo"`` or a
                 :class:`~optexp.scg.baselines.Baseline` (e.g. ``LearnedBaseline``).
         """
-        from .baselines import make_baseline
-
         if reparam and not likelihood:
             raise NodeSpecError(
                 f"node {name!r}: reparam=True needs a distribution with rsample; likelihood=False"
@@ -268,7 +188,7 @@ class Graph:
             reparam=reparam,
             likelihood=likelihood,
         )
-        node.baseline = make_baseline(baseline, name, self)
+        node.baseline = make_baseline(baseline, name)
         if node.baseline is not None and reparam:
             raise NodeSpecError(
                 f"node {name!r}: a baseline is only used by score-function nodes; remove it or set"
@@ -530,10 +450,22 @@ class Graph:
             seed: seed for torch's global generator, restored afterwards (``None``: use it as is).
 
         Returns:
-            A :class:`~optexp.scg.sample.Sample` with ``.costs`` of shape ``[n]`` and
+            A :class:`~optexp.scg.record.Sample` with ``.costs`` of shape ``[n]`` and
             ``.surrogate()``.
         """
-        from .execute import run_graph
+        from .execute import run_graph  # deferred: execute builds on graph
 
         self.check_condition1()
         return run_graph(self, n=n, seed=seed)
+
+
+def check_baseline_inputs(graph: Graph, node: str, baseline: Baseline) -> None:
+    """Refuse baseline inputs influenced by ``node`` (Theorem 2 needs ``b(NONINFLUENCED(v))``)."""
+    allowed = graph.noninfluenced(node)
+    for name in baseline.inputs:
+        graph.node(name)
+        if name == node or name not in allowed:
+            raise BaselineError(
+                f"baseline of {node!r} reads {name!r}, which {node!r} influences (or is);"
+                f" Theorem 2 allows only NONINFLUENCED({node}) = {sorted(allowed)}"
+            )

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from .errors import NodeSpecError
-from .sample import Sample
+from .record import Sample
 from .surrogate import baseline_values, magic_box
 
 __all__ = ["loaded_dice", "reward_to_go", "trajectory"]

@@ -21,8 +21,8 @@ from torch import Tensor
 
 from .baselines import BatchAverage
 from .errors import BaselineError, MMBoundError, NodeSpecError
-from .graph import NodeKind
-from .sample import Sample
+from .nodes import NodeKind
+from .record import Sample
 
 __all__ = ["FORMS", "importance_surrogate", "magic_box", "mm_bound", "surrogate"]
 

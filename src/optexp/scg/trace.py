@@ -60,7 +60,7 @@ from torch.distributions import Distribution
 from .baselines import Baseline
 from .errors import Condition1Error, NodeSpecError, NonScalarCostError, ReparamError, TraceError
 from .gradcheck import grad_leaves
-from .sample import Sample, StochasticRecord
+from .record import Sample, StochasticRecord
 
 __all__ = ["Tracer", "cost", "provenance", "sample", "trace"]
 
@@ -429,7 +429,7 @@ class Tracer:
         return {w for w, anc in self.ancestors.items() if v in anc}
 
     def to_sample(self) -> Sample:
-        """The recorded program as a :class:`~optexp.scg.sample.Sample`."""
+        """The recorded program as a :class:`~optexp.scg.record.Sample`."""
         if self._sample is not None:
             return self._sample
         if not self._costs:

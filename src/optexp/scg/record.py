@@ -14,8 +14,10 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
+from .baselines import Baseline
+from .errors import InvalidValueError, NodeSpecError
+
 if TYPE_CHECKING:
-    from .baselines import Baseline
     from .graph import Graph
 
 __all__ = ["Sample", "StochasticRecord"]
@@ -118,8 +120,6 @@ class Sample:
         v = value.detach()
         if math.isfinite(float(v if v.dim() == 0 else v.sum())):
             return value
-        from .errors import InvalidValueError
-
         for smp in (self, *also):
             smp._raise_nonfinite()
         raise InvalidValueError(
@@ -128,8 +128,6 @@ class Sample:
         )
 
     def _raise_nonfinite(self) -> None:
-        from .errors import InvalidValueError
-
         for k, rec in self.stochastic.items():
             if rec.log_prob is not None and not bool(torch.isfinite(rec.log_prob.detach()).all()):
                 raise InvalidValueError(
@@ -162,7 +160,7 @@ class Sample:
         See :func:`optexp.scg.surrogate.surrogate` for the forms (``"logprob"``, ``"ratio"``,
         ``"dice"``) and options.
         """
-        from .surrogate import surrogate
+        from .surrogate import surrogate  # deferred: surrogate builds on record
 
         return surrogate(
             self, form=form, baselines=baselines, fit_baselines=fit_baselines, reduction=reduction
@@ -173,8 +171,7 @@ class Sample:
 
         Score-function nodes keep their sampled values; pathwise nodes reuse their noise.
         """
-        from .errors import NodeSpecError
-        from .execute import run_graph
+        from .execute import run_graph  # deferred: execute builds on record
 
         if self.graph is None:
             raise NodeSpecError("replay() needs a Sample of an explicit Graph; got a traced one")
