@@ -15,7 +15,8 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from optexp.agent import Agent, load
-    from optexp.config import ConfigError, TrainConfig, make_config
+    from optexp.config import TrainConfig, make_config
+    from optexp.errors import ConfigError
     from optexp.run.trainer import RunResult, train
 
 __version__ = "0.1.0"
@@ -24,7 +25,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "Agent": "optexp.agent",
     "load": "optexp.agent",
-    "ConfigError": "optexp.config",
+    "ConfigError": "optexp.errors",
     "TrainConfig": "optexp.config",
     "make_config": "optexp.config",
     "RunResult": "optexp.run.trainer",

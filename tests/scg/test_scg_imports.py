@@ -27,7 +27,7 @@ def test_import_scg_loads_no_trainer_and_no_gymnasium():
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
     ).stdout.strip()
     # nothing of optexp outside scg but the shared error module
-    assert out in ("[] []", "[] ['optexp.errors']"), out
+    assert out == "[] ['optexp.errors']", out
 
 
 def test_record_module_and_sample_function_do_not_clash():
@@ -40,3 +40,10 @@ def test_lazy_top_level_names_still_import():
 
     assert all(callable(x) for x in (Agent, load, TrainConfig, make_config, train, RunResult))
     assert issubclass(ConfigError, Exception)
+
+
+def test_scg_errors_are_optexp_errors():
+    from optexp.errors import OptexpError, SCGError
+
+    assert scg.SCGError is SCGError and issubclass(scg.TraceError, OptexpError)
+    assert issubclass(scg.SCGError, ValueError)

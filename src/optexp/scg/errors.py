@@ -1,10 +1,13 @@
 """Error types of :mod:`optexp.scg`.
 
-Every error is a :class:`ValueError` subclass with a one-line message that names the offending
-value and says what is allowed.
+Every error is an :class:`optexp.errors.SCGError` (an ``OptexpError``, a :class:`ValueError`)
+with a one-line message that names the offending node or value and says what is allowed. This
+module and :mod:`optexp.errors` are the only parts of optexp that ``optexp.scg`` imports.
 """
 
 from __future__ import annotations
+
+from optexp.errors import SCGError
 
 __all__ = [
     "BaselineError",
@@ -20,10 +23,6 @@ __all__ = [
     "TraceError",
     "UnknownParentError",
 ]
-
-
-class SCGError(ValueError):
-    """Base class of every error raised by :mod:`optexp.scg`."""
 
 
 class DuplicateNodeError(SCGError):
