@@ -451,6 +451,7 @@ def test_bad_run_folder(mutation, command, good_run, in_tmp, capsys):
 
 def test_bad_resume_flags_and_outputs(good_run, in_tmp, capsys):
     d = _copy(good_run, in_tmp / "run")
+    d2 = _copy(good_run, in_tmp / "copy-of-run")
     cases = [
         (
             ["train", "--resume", str(d), "--max-kl", "0.02", "--seed", "3"],
@@ -476,6 +477,19 @@ def test_bad_resume_flags_and_outputs(good_run, in_tmp, capsys):
         (
             ["plot", str(d), "--out", str(in_tmp / "p.png"), "--x", "time"],
             "column 'time' is not in",
+        ),
+        (["plot", str(d), str(d), "--out", str(in_tmp / "p.png")], "is given twice"),
+        (
+            ["plot", str(d), str(d2), "--out", str(in_tmp / "p.png")],
+            "would hold seed 0 more than once",
+        ),
+        (
+            ["plot", str(d), "--out", str(in_tmp / "p.png"), "--label", "a", "b"],
+            "--label needs one label per run folder: got 2 labels for 1 folders",
+        ),
+        (
+            ["plot", str(d), "--out", str(in_tmp / "p.png"), "--group-by", "colour"],
+            "--group-by 'colour' is not a config field",
         ),
         (["evaluate", str(d), "--episodes", "0"], "episodes must be an integer in [1,"),
         (["evaluate", str(d), "--video", str(in_tmp / "v.avi")], "unsupported format '.avi'"),

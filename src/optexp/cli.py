@@ -156,7 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="episodes in the video (default: 1)",
     )
     pl = sub.add_parser(
-        "plot", help="plot learning curves; several seeds of one setting as mean ± s.e."
+        "plot",
+        help="plot learning curves; several seeds of one setting as mean ± s.e.",
+        description="Plot learning curves. Runs form one curve only when their config.json "
+        "agrees on every field but the seed (and iters, total_steps, target_return, out and "
+        "bookkeeping); the legend names the fields that differ between curves. A curve of "
+        "several seeds is their mean ± one standard error over the x range all of them "
+        "reached (the cut is stated). One line per curve names its runs.",
     )
     pl.add_argument("run_dirs", nargs="+", metavar="DIR", help="run folders")
     pl.add_argument(
@@ -174,6 +180,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="progress.csv column on the y axis (default: return_mean)",
     )
     pl.add_argument("--title", default=None, help="plot title (default: none)")
+    pl.add_argument(
+        "--label",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="one legend label per DIR, in order; runs with the same label form one curve "
+        "(default: runs form one curve when their whole config but the seed agrees)",
+    )
+    pl.add_argument(
+        "--group-by",
+        nargs="+",
+        default=None,
+        metavar="FIELD",
+        help="config fields: runs that agree on these form one curve (e.g. env algo "
+        "sampling; pooled runs whose other settings differ are named in a warning)",
+    )
     sub.add_parser("presets", help="list the per-environment presets and the named preset files")
     x = sub.add_parser(
         "export", help="export a run's deterministic policy (normalizer included) for deployment"
@@ -268,7 +290,18 @@ def _plot(args: argparse.Namespace) -> None:
         config_from_dict(rd.read_config_json(Path(d)), repr(str(Path(d) / rd.CONFIG)))
         if not (Path(d) / "progress.csv").is_file():
             raise ConfigError(f"cannot plot {d!r}: it has no progress.csv yet")
-    print(plot_runs(args.run_dirs, args.out, x=args.x, y=args.y, title=args.title))
+    res = plot_runs(
+        args.run_dirs,
+        args.out,
+        x=args.x,
+        y=args.y,
+        title=args.title,
+        labels=args.label,
+        group_by=args.group_by,
+    )
+    for curve in res.curves:
+        print(curve.describe(args.x))
+    print(res.path)
 
 
 def _presets(args: argparse.Namespace) -> None:

@@ -1,19 +1,42 @@
-"""Learning-curve plots from run folders' progress.csv; seeds of one setting as mean ± s.e."""
+"""Learning-curve plots from run folders' progress.csv; seeds of one setting as mean ± s.e.
+
+Runs form one curve only when their whole configuration agrees except the seed (and the
+bookkeeping fields in :data:`NOT_SETTING`, which do not change what an iteration computes), so
+different settings are never pooled as if they were seeds. ``labels`` or ``group_by`` name the
+curves explicitly; each curve's runs, seeds and x range are returned (and printed by
+``optexp plot``) so a script can check what was pooled.
+"""
 
 from __future__ import annotations
 
 import json
 import math
 import os
+import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from optexp.config import ConfigError
+from optexp.config import FIELD_NAMES, ConfigError, config_from_dict
 from optexp.run.logger import read_progress
 
 PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+# Fields that never split a curve: the seed (what a curve averages over), where the run lives,
+# how long it ran (curves are cut to their runs' common range, stated) and bookkeeping.
+NOT_SETTING = (
+    "seed",
+    "out",
+    "iters",
+    "total_steps",
+    "target_return",
+    "progress",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "torch_threads",
+)
 
 
 def mean_and_stderr(
@@ -62,16 +85,167 @@ def check_plot_out(out: str | Path) -> Path:
     return p
 
 
-def _label(d: Path) -> str:
-    cfg = d / "config.json"
-    if cfg.is_file():
-        try:
-            c = json.loads(cfg.read_text())
-            if isinstance(c, dict):
-                return f"{c.get('env')} {c.get('algo')}"
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-            pass
-    return d.name
+def _config(d: Path) -> dict[str, Any] | None:
+    """The run's full config (defaults filled in), or ``None`` if config.json is unreadable."""
+    try:
+        c = json.loads((d / "config.json").read_text())
+        return config_from_dict(c, repr(str(d / "config.json"))).to_dict()
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, ConfigError, TypeError):
+        return None
+
+
+def _show(v: Any) -> str:
+    if isinstance(v, list | tuple):
+        return "[" + ",".join(map(str, v)) + "]"
+    if isinstance(v, dict):
+        return json.dumps(v, separators=(",", ":"), sort_keys=True)
+    return str(v)
+
+
+@dataclass
+class Curve:
+    """One drawn curve: its label, its runs (with their seeds) and the x range it covers.
+
+    Attributes:
+        label: the legend text without the ``(mean ± s.e., n seeds)`` suffix.
+        runs: the run folders pooled in it, in the order given.
+        seeds: each run's seed (``None`` where config.json is unreadable).
+        x_range: ``(first, last)`` x value drawn.
+        cut_from: the largest x any of its runs reached, when the curve was cut to the runs'
+            common range (``None`` when nothing was cut).
+        differs: fields whose values differ between its runs (only with ``labels`` or
+            ``group_by``, which may pool them on purpose).
+    """
+
+    label: str
+    runs: list[Path]
+    seeds: list[int | None]
+    x_range: tuple[float, float] = (math.nan, math.nan)
+    cut_from: float | None = None
+    differs: list[str] = field(default_factory=list)
+
+    def describe(self, x: str) -> str:
+        """One line: ``curve 'LABEL': 3 runs (seeds 0, 1, 2): A, B, C; env_steps 200..2000``."""
+        seeds = ", ".join("?" if s is None else str(s) for s in self.seeds)
+        n = len(self.runs)
+        text = (
+            f"curve {self.label!r}: {n} run{'s' if n != 1 else ''} (seed{'s' if n != 1 else ''} "
+            f"{seeds}): {', '.join(map(str, self.runs))}; {x} "
+            f"{_num(self.x_range[0])}..{_num(self.x_range[1])}"
+        )
+        if self.cut_from is not None:
+            text += f" (cut from {_num(self.cut_from)} to the range all its runs reached)"
+        if self.differs:
+            text += f"; its runs differ in {', '.join(self.differs)}"
+        return text
+
+
+def _num(v: float) -> str:
+    return str(int(v)) if math.isfinite(v) and v == int(v) else f"{v:g}"
+
+
+@dataclass
+class PlotResult:
+    """What :func:`plot_runs` drew: the image and its curves."""
+
+    path: Path
+    curves: list[Curve]
+
+
+def group_runs(
+    run_dirs: Sequence[str | Path],
+    labels: Sequence[str] | None = None,
+    group_by: Sequence[str] | None = None,
+) -> list[Curve]:
+    """Group run folders into curves (see the module docstring); refuse what would mislead.
+
+    Args:
+        run_dirs: the run folders, in legend order (a curve appears where its first run is).
+        labels: one label per run folder; runs with the same label form one curve.
+        group_by: config fields; runs agreeing on these fields form one curve.
+
+    Raises:
+        ConfigError: a folder given twice, the same seed twice in one curve, a bad
+            ``group_by`` field or a ``labels`` list of the wrong length.
+    """
+    dirs = [Path(d) for d in run_dirs]
+    if labels is not None and group_by is not None:
+        raise ConfigError("give --label or --group-by, not both")
+    if labels is not None and len(labels) != len(dirs):
+        raise ConfigError(
+            f"--label needs one label per run folder: got {len(labels)} labels for "
+            f"{len(dirs)} folders"
+        )
+    if group_by is not None:
+        bad = [g for g in group_by if g not in FIELD_NAMES]
+        if bad or not group_by:
+            raise ConfigError(
+                f"--group-by {bad[0] if bad else '(nothing)'!r} is not a config field: use "
+                "config keys, e.g. --group-by env algo sampling"
+            )
+    seen: dict[Path, Path] = {}
+    for d in dirs:
+        key = d.resolve()
+        if key in seen:
+            raise ConfigError(f"run folder {str(d)!r} is given twice: give each run once")
+        seen[key] = d
+    configs = [_config(d) for d in dirs]
+    setting = [f for f in FIELD_NAMES if f not in NOT_SETTING]
+
+    def key_of(i: int) -> Any:
+        c = configs[i]
+        if labels is not None:
+            return ("label", labels[i])
+        if c is None:
+            return ("folder", str(dirs[i]))
+        fields_ = list(group_by) if group_by is not None else setting
+        return tuple(json.dumps(c[f], sort_keys=True) for f in fields_)
+
+    members: dict[Any, list[int]] = {}
+    for i in range(len(dirs)):
+        members.setdefault(key_of(i), []).append(i)
+
+    def common(idx: list[int]) -> dict[str, Any]:
+        """The setting fields on which all runs of ``idx`` agree."""
+        cs = [configs[i] for i in idx]
+        if any(c is None for c in cs):
+            return {}
+        first = cs[0]
+        assert first is not None
+        return {f: first[f] for f in setting if all(c[f] == first[f] for c in cs)}  # type: ignore[index]
+
+    shared = [common(idx) for idx in members.values()]
+    # fields that tell the curves apart: agreed on inside each curve, different between them
+    telling = [
+        f
+        for f in setting
+        if f not in ("env", "algo")
+        and all(f in s for s in shared)
+        and len({json.dumps(s[f], sort_keys=True) for s in shared}) > 1
+    ]
+    curves = []
+    for (key, idx), s in zip(members.items(), shared, strict=True):
+        seeds = [None if configs[i] is None else configs[i]["seed"] for i in idx]  # type: ignore[index]
+        if key[0] == "label":
+            label = key[1]
+        elif key[0] == "folder":
+            label = dirs[idx[0]].name
+        else:
+            head = [str(s.get("env", "(several envs)")), str(s.get("algo", "(several algos)"))]
+            label = " ".join(head + [f"{f}={_show(s[f])}" for f in telling])
+        dup = {x for x in seeds if x is not None and seeds.count(x) > 1}
+        if dup:
+            twice = [str(dirs[i]) for i in idx if seeds[idx.index(i)] in dup]
+            raise ConfigError(
+                f"curve {label!r} would hold seed {min(dup)} more than once ({', '.join(twice)}): "
+                "copies of one seed are not independent runs; plot each seed once, or give "
+                "them different --label"
+            )
+        differs = [f for f in setting if f not in s] if configs[idx[0]] is not None else []
+        if key[0] == "folder":
+            differs = []
+        curves.append(Curve(label, [dirs[i] for i in idx], seeds, differs=differs))
+    return curves
 
 
 def plot_runs(
@@ -80,12 +254,16 @@ def plot_runs(
     x: str = "env_steps",
     y: str = "return_mean",
     title: str | None = None,
-) -> Path:
-    """Plot ``y`` against ``x`` for run folders into one image; returns its path.
+    labels: Sequence[str] | None = None,
+    group_by: Sequence[str] | None = None,
+) -> PlotResult:
+    """Plot ``y`` against ``x`` for run folders into one image.
 
-    Runs with the same label (env and algorithm in config.json) form one group: a group of
-    several runs (seeds) is drawn as their mean with a ± one standard error band
-    (:func:`mean_and_stderr`), a single run as its curve.
+    Runs are grouped by :func:`group_runs`: a curve of several runs (seeds) is drawn as their
+    mean with a ± one standard error band (:func:`mean_and_stderr`) over the x range all of
+    them reached (the cut is stated in the legend and in :attr:`Curve.cut_from`), a single
+    run as its curve. Curves pooling runs whose settings differ (only possible with
+    ``labels``/``group_by``) get a warning on stderr.
     """
     import matplotlib
 
@@ -93,8 +271,9 @@ def plot_runs(
     import matplotlib.pyplot as plt
 
     out = check_plot_out(out)
-    groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-    for d in map(Path, run_dirs):
+    curves = group_runs(run_dirs, labels, group_by)
+    data: dict[Path, tuple[np.ndarray, np.ndarray]] = {}
+    for d in (r for c in curves for r in c.runs):
         rows = read_progress(d / "progress.csv")
         if rows:
             for col in (x, y):
@@ -105,23 +284,39 @@ def plot_runs(
                     )
         rows = [r for r in rows if not math.isnan(r[y]) and not math.isnan(r[x])]
         if rows:
-            xy = (np.array([r[x] for r in rows]), np.array([r[y] for r in rows]))
-            groups.setdefault(_label(d), []).append(xy)
+            data[d] = (np.array([r[x] for r in rows]), np.array([r[y] for r in rows]))
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
-    for i, (label, curves) in enumerate(groups.items()):
+    drawn = []
+    for i, curve in enumerate(curves):
         colour = f"C{i % 10}"
-        if len(curves) == 1:
-            ax.plot(*curves[0], color=colour, label=label)
+        xy = [data[r] for r in curve.runs if r in data]
+        if not xy:
             continue
-        gx, mean, se = mean_and_stderr([c[0] for c in curves], [c[1] for c in curves])
-        ax.plot(gx, mean, color=colour, label=f"{label} (mean ± s.e., {len(curves)} runs)")
+        drawn.append(curve)
+        if curve.differs:
+            sys.stderr.write(
+                f"optexp: warning: curve {curve.label!r} pools runs whose settings differ in "
+                f"{', '.join(curve.differs)}\n"
+            )
+        if len(xy) == 1:
+            curve.x_range = (float(xy[0][0][0]), float(xy[0][0][-1]))
+            ax.plot(*xy[0], color=colour, label=curve.label)
+            continue
+        gx, mean, se = mean_and_stderr([c[0] for c in xy], [c[1] for c in xy])
+        reach = max(float(c[0][-1]) for c in xy)
+        curve.x_range = (float(gx[0]), float(gx[-1]))
+        text = f"{curve.label} (mean ± s.e., {len(xy)} seeds"
+        if reach > gx[-1]:
+            curve.cut_from = reach
+            text += f"; cut at {_num(float(gx[-1]))} {x.replace('_', ' ')}"
+        ax.plot(gx, mean, color=colour, label=text + ")")
         ax.fill_between(gx, mean - se, mean + se, color=colour, alpha=0.25, linewidth=0)
     ax.set_xlabel(x.replace("_", " "))
     ax.set_ylabel(y.replace("_", " "))
     if title:
         ax.set_title(title)
     ax.grid(alpha=0.3)
-    if groups:
+    if drawn:
         ax.legend(fontsize=8)
     fig.tight_layout()
     try:
@@ -131,4 +326,4 @@ def plot_runs(
         raise ConfigError(f"cannot write plot {str(out)!r}: {e.strerror}") from None
     finally:
         plt.close(fig)
-    return out
+    return PlotResult(out, drawn)
