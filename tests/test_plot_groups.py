@@ -56,7 +56,10 @@ def test_different_settings_are_different_curves(runs, tmp_path, monkeypatch):
     dirs = [runs[k] for k in ("0.01-0", "0.02-0", "0.01-1", "0.02-1")]
     res = plots.plot_runs(dirs, tmp_path / "p.png")
     labels = [c.label for c in res.curves]
-    assert labels == ["ContinuousCartPole-v0 trpo max_kl=0.01", "ContinuousCartPole-v0 trpo max_kl=0.02"]
+    assert labels == [
+        "ContinuousCartPole-v0 trpo max_kl=0.01",
+        "ContinuousCartPole-v0 trpo max_kl=0.02",
+    ]
     assert [c.runs for c in res.curves] == [[dirs[0], dirs[2]], [dirs[1], dirs[3]]]
     assert [c.seeds for c in res.curves] == [[0, 1], [0, 1]]
     for kl, label in zip(("0.01", "0.02"), labels, strict=True):
