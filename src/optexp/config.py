@@ -266,6 +266,18 @@ def _doc(text: str, *, check: Constraint | None = None, **kw: Any) -> Any:
     return field(metadata={"help": text, "check": check}, **kw)
 
 
+def _torsos() -> tuple[str, ...]:
+    from optexp.models.torsos import torso_names
+
+    return torso_names()
+
+
+def _vec_envs() -> tuple[str, ...]:
+    from optexp.envs.backends import backend_names
+
+    return backend_names()
+
+
 def _algorithms() -> tuple[str, ...]:
     from optexp.algos import ALGORITHMS, REGISTRY
 
@@ -311,6 +323,12 @@ class TrainConfig:
     )
     num_envs: int = _doc(
         "parallel environments in the vector env", check=Int(lo=1, hi=1024), default=20
+    )
+    vec_env: str = _doc(
+        "vector-env backend (optexp.envs.backends): auto picks the best registered one for "
+        "the task",
+        check=Choice(options=_vec_envs, what="vector-env backend"),
+        default="auto",
     )
     seed: int = _doc(
         "one seed for environments, sampling and initialization",
@@ -424,6 +442,16 @@ class TrainConfig:
         "initial log std of the Gaussian policy", check=Real(lo=-20.0, hi=5.0), default=0.0
     )
     vf_hidden: tuple[int, ...] = _doc("value-function hidden sizes", check=Sizes(), default=(20,))
+    policy_torso: str = _doc(
+        "policy network torso (optexp.models.torsos): mlp, or a registered one such as a CNN",
+        check=Choice(options=_torsos, what="torso"),
+        default="mlp",
+    )
+    vf_torso: str = _doc(
+        "value-function network torso (optexp.models.torsos)",
+        check=Choice(options=_torsos, what="torso"),
+        default="mlp",
+    )
     vf_target: str = _doc(
         "value-fit targets: td_lambda (V + GAE, sec. 4.5's footnote) or monte_carlo (the "
         "discounted return, Eq. 32)",

@@ -88,7 +88,13 @@ class PolicyGradientAlgorithm:
         if vine and no_vf:
             raise ValueError("baseline 'time' is for single_path sampling; vine uses no baseline")
         if not vine and not no_vf:
-            vf = ValueFunction(obs_size(env.single_observation_space), hidden=cfg.vf_hidden)
+            space = env.single_observation_space
+            vf = ValueFunction(
+                obs_size(space),
+                hidden=cfg.vf_hidden,
+                torso=cfg.vf_torso,
+                obs_shape=tuple(int(d) for d in space.shape),
+            )
         reward_gamma = cfg.gamma if cfg.normalize_rewards else None
         source: SampleSource
         if vine:

@@ -12,8 +12,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from optexp.envs.base import EnvError, StepResult, VecEnv
+from optexp.envs.backends import register_backend, resolve_backend
+from optexp.envs.base import StepResult, VecEnv
 from optexp.envs.cartpole import ContinuousCartPole
+from optexp.errors import EnvError
 
 ENV_ALIASES = {
     "ContinuousCartPole-v0": "ContinuousCartPole-v0",
@@ -237,63 +239,88 @@ def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> Non
         raise EnvError(f"{env_id}: action space {act_space} is not supported: need a flat Box")
 
 
-def make_env(env_id: str, num_envs: int = 1, seed: int | None = None, **opts: Any) -> VecEnv:
+NATIVE_CARTPOLE = "ContinuousCartPole-v0"
+
+
+def _native_only(env_id: str) -> str | None:
+    return None if env_id == NATIVE_CARTPOLE else "it runs only ContinuousCartPole-v0"
+
+
+def _not_native(env_id: str) -> str | None:
+    return "use --vec-env native (or auto)" if env_id == NATIVE_CARTPOLE else None
+
+
+@register_backend(
+    "native", supports=_native_only, auto=lambda env_id: env_id == NATIVE_CARTPOLE, priority=100
+)
+def make_native(env_id: str, num_envs: int, opts: dict[str, Any]) -> VecEnv:
+    """The thesis's cart-pole, vectorized in numpy (:mod:`optexp.envs.cartpole`)."""
+    try:
+        return ContinuousCartPole(num_envs=num_envs, **opts)
+    except TypeError as e:
+        raise EnvError(f"bad option for ContinuousCartPole-v0: {e}") from None
+
+
+@register_backend("gymnasium", supports=_not_native)
+def make_gymnasium(canonical: str, num_envs: int, opts: dict[str, Any]) -> VecEnv:
+    """Any Gymnasium id (or ``module:callable``) in a same-step-autoreset ``SyncVectorEnv``."""
+    make: Callable[[], gym.Env]
+    name = canonical
+    if ":" in canonical and canonical not in gym.registry:
+        kind, target = _resolve_module_attr(canonical)
+        if kind == "callable":
+            make = lambda: _checked_env(canonical, target(**opts))
+        else:
+            name = target
+            make = lambda: gym.make(name, **opts)
+    else:
+        make = lambda: gym.make(name, **opts)
+    try:
+        return GymVecEnv(make=make, num_envs=num_envs)
+    except gym.error.DependencyNotInstalled as e:
+        msg = str(e).splitlines()[0]
+        raise EnvError(f"{name} needs an optional dependency ({msg}); {_extra_for(name)}") from None
+    except (ModuleNotFoundError, ImportError) as e:
+        raise EnvError(f"{name} needs a missing module ({e}); {_extra_for(name)}") from None
+    except TypeError as e:
+        raise EnvError(f"bad option for {name}: {e}") from None
+    except EnvError:
+        raise
+    except Exception as e:  # e.g. a broken GL backend fails MuJoCo's import
+        first = str(e).splitlines()[0] if str(e) else ""
+        hint = ""
+        if "GL" in first or os.environ.get("MUJOCO_GL"):
+            hint = f"; MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}: try MUJOCO_GL=egl"
+        raise EnvError(f"{name} could not be created ({type(e).__name__}: {first}){hint}") from None
+
+
+def make_env(
+    env_id: str,
+    num_envs: int = 1,
+    seed: int | None = None,
+    *,
+    backend: str = "auto",
+    **opts: Any,
+) -> VecEnv:
     """Build ``num_envs`` copies of ``env_id`` as one :class:`VecEnv`, reset with ``seed``.
 
     Args:
         env_id: see :func:`check_env_id`.
         num_envs: number of parallel copies ``N``.
         seed: seeds the reset (copy i of a Gymnasium vector env gets ``seed + i``).
+        backend: the vector-env backend (:mod:`optexp.envs.backends`; ``auto`` picks one).
         **opts: passed to the environment's constructor (e.g. ``max_steps``, ``hide_velocities``
             for the cart-pole, or Gymnasium keyword arguments; ``--env-kwargs`` on the CLI).
     """
     if num_envs < 1:
         raise EnvError(f"num_envs must be a positive integer, got {num_envs}")
     canonical = check_env_id(env_id)
-    env: VecEnv
-    if canonical == "ContinuousCartPole-v0":
-        try:
-            env = ContinuousCartPole(num_envs=num_envs, **opts)
-        except TypeError as e:
-            raise EnvError(f"bad option for ContinuousCartPole-v0: {e}") from None
-    else:
-        make: Callable[[], gym.Env]
-        name = canonical
-        if ":" in canonical and canonical not in gym.registry:
-            kind, target = _resolve_module_attr(canonical)
-            if kind == "callable":
-                make = lambda: _checked_env(canonical, target(**opts))
-            else:
-                name = target
-                make = lambda: gym.make(name, **opts)
-        else:
-            make = lambda: gym.make(name, **opts)
-        try:
-            env = GymVecEnv(make=make, num_envs=num_envs)
-        except gym.error.DependencyNotInstalled as e:
-            msg = str(e).splitlines()[0]
-            raise EnvError(
-                f"{name} needs an optional dependency ({msg}); {_extra_for(name)}"
-            ) from None
-        except (ModuleNotFoundError, ImportError) as e:
-            raise EnvError(f"{name} needs a missing module ({e}); {_extra_for(name)}") from None
-        except TypeError as e:
-            raise EnvError(f"bad option for {name}: {e}") from None
-        except EnvError:
-            raise
-        except Exception as e:  # e.g. a broken GL backend fails MuJoCo's import
-            first = str(e).splitlines()[0] if str(e) else ""
-            hint = ""
-            if "GL" in first or os.environ.get("MUJOCO_GL"):
-                hint = f"; MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}: try MUJOCO_GL=egl"
-            raise EnvError(
-                f"{name} could not be created ({type(e).__name__}: {first}){hint}"
-            ) from None
-        try:
-            check_spaces(canonical, env.single_observation_space, env.single_action_space)
-        except EnvError:
-            env.close()
-            raise
+    env = resolve_backend(canonical, backend).make(canonical, num_envs, opts)
+    try:
+        check_spaces(canonical, env.single_observation_space, env.single_action_space)
+    except EnvError:
+        env.close()
+        raise
     env.reset(seed=seed)
     return env
 

@@ -25,9 +25,10 @@ def make_actor(
     log_std_init: float = 0.0,
     normalize_obs: bool = True,
     obs_clip: float = 10.0,
+    torso: str = "mlp",
 ) -> tuple[nn.Module, Normalizer]:
     """The policy network for the spaces and its observation normalizer (Identity when off)."""
-    policy = make_policy(observation_space, action_space, hidden, log_std_init)
+    policy = make_policy(observation_space, action_space, hidden, log_std_init, torso=torso)
     shape = tuple(int(d) for d in (observation_space.shape or ()))
     normalizer: Normalizer = (
         RunningNormalizer(shape if len(shape) != 1 else shape[0], clip=obs_clip)
@@ -39,7 +40,8 @@ def make_actor(
 
 def actor_from_config(cfg: object, env: object) -> tuple[nn.Module, Normalizer]:
     """:func:`make_actor` for a vector env and any object with the policy options as attributes
-    (``policy_hidden``, ``log_std_init``, ``normalize_obs``, ``obs_clip``)."""
+    (``policy_hidden``, ``log_std_init``, ``normalize_obs``, ``obs_clip``,
+    ``policy_torso``)."""
     return make_actor(
         env.single_observation_space,  # type: ignore[attr-defined]
         env.single_action_space,  # type: ignore[attr-defined]
@@ -47,4 +49,5 @@ def actor_from_config(cfg: object, env: object) -> tuple[nn.Module, Normalizer]:
         log_std_init=cfg.log_std_init,  # type: ignore[attr-defined]
         normalize_obs=cfg.normalize_obs,  # type: ignore[attr-defined]
         obs_clip=cfg.obs_clip,  # type: ignore[attr-defined]
+        torso=getattr(cfg, "policy_torso", "mlp"),
     )

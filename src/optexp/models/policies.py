@@ -10,7 +10,12 @@ import torch
 from torch import Tensor, nn
 
 from optexp.core.distributions import Categorical, DiagGaussian, FactoredCategorical
-from optexp.core.networks import mlp
+from optexp.models.torsos import head
+
+
+def _prep(obs: Tensor, flatten: bool) -> Tensor:
+    """``[B, *obs_shape]`` as the torso reads it: flattened for the MLP, as is otherwise."""
+    return obs.reshape(obs.shape[0], -1) if flatten else obs
 
 
 class GaussianPolicy(nn.Module):
@@ -26,39 +31,62 @@ class GaussianPolicy(nn.Module):
         act_dim: int,
         hidden: Sequence[int] = (64, 64),
         log_std: float = 0.0,
+        torso: str = "mlp",
+        obs_shape: tuple[int, ...] | None = None,
     ) -> None:
         super().__init__()
-        self.mean_net = mlp(obs_dim, act_dim, hidden, out_gain=0.01)
+        self.flatten = torso == "mlp"
+        self.mean_net = head(torso, obs_shape or (obs_dim,), hidden, act_dim, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std)))
 
     def forward(self, obs: Tensor) -> DiagGaussian:
         """``obs [B, *obs_shape]`` -> a distribution with mean ``[B, act_dim]``."""
-        return DiagGaussian(self.mean_net(obs.reshape(obs.shape[0], -1)), self.log_std)
+        return DiagGaussian(self.mean_net(_prep(obs, self.flatten)), self.log_std)
 
 
 class CategoricalPolicy(nn.Module):
     """π(a|s) = softmax(NeuralNet(s)) over ``n`` discrete actions."""
 
-    def __init__(self, *, obs_dim: int, n: int, hidden: Sequence[int] = (64, 64)) -> None:
+    def __init__(
+        self,
+        *,
+        obs_dim: int,
+        n: int,
+        hidden: Sequence[int] = (64, 64),
+        torso: str = "mlp",
+        obs_shape: tuple[int, ...] | None = None,
+    ) -> None:
         super().__init__()
-        self.logits_net = mlp(obs_dim, n, hidden, out_gain=0.01)
+        self.flatten = torso == "mlp"
+        self.logits_net = head(torso, obs_shape or (obs_dim,), hidden, n, out_gain=0.01)
 
     def forward(self, obs: Tensor) -> Categorical:
-        return Categorical(self.logits_net(obs.reshape(obs.shape[0], -1)))
+        """``obs [B, *obs_shape]`` -> logits ``[B, n]``."""
+        return Categorical(self.logits_net(_prep(obs, self.flatten)))
 
 
 class FactoredCategoricalPolicy(nn.Module):
     """Independent categorical factors (e.g. Atari's 3 + 3 + 2 = 8 outputs, sec. 3.13)."""
 
     def __init__(
-        self, *, obs_dim: int, sizes: Sequence[int], hidden: Sequence[int] = (64, 64)
+        self,
+        *,
+        obs_dim: int,
+        sizes: Sequence[int],
+        hidden: Sequence[int] = (64, 64),
+        torso: str = "mlp",
+        obs_shape: tuple[int, ...] | None = None,
     ) -> None:
         super().__init__()
         self.sizes = tuple(int(s) for s in sizes)
-        self.logits_net = mlp(obs_dim, sum(self.sizes), hidden, out_gain=0.01)
+        self.flatten = torso == "mlp"
+        self.logits_net = head(
+            torso, obs_shape or (obs_dim,), hidden, sum(self.sizes), out_gain=0.01
+        )
 
     def forward(self, obs: Tensor) -> FactoredCategorical:
-        return FactoredCategorical(self.logits_net(obs.reshape(obs.shape[0], -1)), self.sizes)
+        """``obs [B, *obs_shape]`` -> logits ``[B, Σ sizes]`` (one block per factor)."""
+        return FactoredCategorical(self.logits_net(_prep(obs, self.flatten)), self.sizes)
 
 
 def make_policy(
@@ -66,22 +94,27 @@ def make_policy(
     action_space: gym.Space,
     hidden: Sequence[int] = (64, 64),
     log_std: float = 0.0,
+    torso: str = "mlp",
 ) -> nn.Module:
-    """Pick the policy class that matches a Gymnasium action space."""
+    """Pick the policy class that matches a Gymnasium action space (``torso``: a name in
+    :mod:`optexp.models.torsos`)."""
     if not isinstance(observation_space, gym.spaces.Box) or not observation_space.shape:
         raise ValueError(
             f"observation space {observation_space} is not supported: use a Box (of any shape; "
             "the MLP flattens it)"
         )
     obs_dim = int(np.prod(observation_space.shape))
+    net = {"torso": torso, "obs_shape": tuple(int(d) for d in observation_space.shape)}
     if isinstance(action_space, gym.spaces.Box):
         act_dim = int(np.prod(action_space.shape))
-        return GaussianPolicy(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std=log_std)
+        return GaussianPolicy(
+            obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std=log_std, **net
+        )
     if isinstance(action_space, gym.spaces.Discrete):
-        return CategoricalPolicy(obs_dim=obs_dim, n=int(action_space.n), hidden=hidden)
+        return CategoricalPolicy(obs_dim=obs_dim, n=int(action_space.n), hidden=hidden, **net)
     if isinstance(action_space, gym.spaces.MultiDiscrete):
         sizes = [int(n) for n in action_space.nvec]
-        return FactoredCategoricalPolicy(obs_dim=obs_dim, sizes=sizes, hidden=hidden)
+        return FactoredCategoricalPolicy(obs_dim=obs_dim, sizes=sizes, hidden=hidden, **net)
     raise ValueError(
         f"action space {action_space} is not supported: use Box, Discrete or MultiDiscrete"
     )

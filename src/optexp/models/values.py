@@ -22,20 +22,34 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from optexp.core.networks import flat_grad, mlp, trainable
+from optexp.core.networks import flat_grad, trainable
 from optexp.core.optim.trust_region import trust_region_step
+from optexp.models.torsos import head
 
 
 class ValueFunction(nn.Module):
-    """V_φ: ``[B, *obs_shape] -> [B]``, a tanh MLP with a linear scalar output (observations
-    of more than one dimension are flattened)."""
+    """V_φ: ``[B, *obs_shape] -> [B]``, a torso (default the tanh MLP, which flattens
+    observations of more than one dimension) with a linear scalar output.
 
-    def __init__(self, obs_dim: int, *, hidden: Sequence[int] = (64, 64)) -> None:
+    ``obs_shape`` gives the observation's shape for torsos that read it (a CNN); by default
+    ``(obs_dim,)``.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        *,
+        hidden: Sequence[int] = (64, 64),
+        torso: str = "mlp",
+        obs_shape: tuple[int, ...] | None = None,
+    ) -> None:
         super().__init__()
-        self.net = mlp(obs_dim, 1, hidden, out_gain=1.0)
+        self.flatten = torso == "mlp"
+        self.net = head(torso, obs_shape or (obs_dim,), hidden, 1, out_gain=1.0)
 
     def forward(self, obs: Tensor) -> Tensor:
-        return self.net(obs.reshape(obs.shape[0], -1)).squeeze(-1)
+        x = obs.reshape(obs.shape[0], -1) if self.flatten else obs
+        return self.net(x).squeeze(-1)
 
 
 @dataclass(frozen=True)

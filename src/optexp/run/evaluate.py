@@ -51,7 +51,7 @@ def evaluate(
         round_seed = seed
         while remaining > 0:
             n = min(remaining, 16)
-            env = make_env(cfg.env, n, **cfg.env_kwargs)
+            env = make_env(cfg.env, n, backend=cfg.vec_env, **cfg.env_kwargs)
             obs = env.reset(seed=round_seed)
             round_seed += n
             ret, length = np.zeros(n), np.zeros(n, dtype=np.int64)

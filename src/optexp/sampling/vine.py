@@ -147,7 +147,9 @@ class VineSampler:
                 "use --fisher analytic or hessian"
             )
         per_round = max(1, cfg.vine_branch_envs // k)
-        branch = check_restorable(make_env(cfg.env, k * per_round, seed=cfg.seed + 3), cfg.env)
+        branch = check_restorable(
+            make_env(cfg.env, k * per_round, seed=cfg.seed + 3, backend=cfg.vec_env), cfg.env
+        )
         return cls(
             env=trunk,
             branch_env=branch,
