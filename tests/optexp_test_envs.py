@@ -113,10 +113,21 @@ class ShapedObs(Drift):
         return (np.repeat(obs[:, None], 3, 1), *rest)
 
 
+class AtMax(Drift):
+    """A solved task: reward 1 every step whatever the action, never terminated, cut by the time
+    limit at 50 steps; every episode has the maximum return 50, so a batch holds no information
+    about the actions (the advantages are the value function's residual error only)."""
+
+    def step(self, action):
+        obs, _, term, trunc, info = super().step(action)
+        return obs, 1.0, term, trunc, info
+
+
 gym.register("optexp_test_envs/Drift-v0", entry_point=Drift, max_episode_steps=50)
 gym.register("optexp_test_envs/DictActions-v0", entry_point=DictActions)
 gym.register("optexp_test_envs/ImageObs-v0", entry_point=ImageObs)
 gym.register("optexp_test_envs/ShapedObs-v0", entry_point=ShapedObs, max_episode_steps=50)
+gym.register("optexp_test_envs/AtMax-v0", entry_point=AtMax, max_episode_steps=50)
 
 
 def make_opaque() -> gym.Env:

@@ -369,6 +369,13 @@ class TrainConfig:
         default=0.8,
     )
     max_backtracks: int = _doc("line-search tries", check=Int(lo=1, hi=100), default=10)
+    adv_scale_floor: float = _doc(
+        "trpo: below this spread of the advantages (std(Â) over the discounted return's running "
+        "std) δ shrinks as (spread / floor)², so a batch without information (every episode at "
+        "the maximum) barely moves the policy; 0 = off",
+        check=Real(lo=0.0, hi=10.0),
+        default=0.02,
+    )
     normalize_advantages: bool = _doc(
         "standardize advantages per batch (a deviation from Eq. 35: centering changes the "
         "direction)",
@@ -611,7 +618,7 @@ class Inert:
 
 _PG = ("trpo", "npg", "vpg")
 _POP = ("cem", "cma")
-_LINE_SEARCH = ("kl", "max_kl", "backtrack_ratio", "max_backtracks")
+_LINE_SEARCH = ("kl", "max_kl", "backtrack_ratio", "max_backtracks", "adv_scale_floor")
 _FISHER = ("fisher", "cg_iters", "cg_damping")
 _CEM_ONLY = ("elite_frac", "cem_extra_var", "cem_extra_decay_iters")
 _VINE = tuple(f"vine_{k}" for k in ("rollout_len", "actions_per_state", "q_values", "trunk_len"))

@@ -83,6 +83,8 @@ class UpdateBatch:
             ``importance`` — (1/B) Σ w_n π_θ(a_n|s_n)/π_old(a_n|s_n) Â_n (Eq. 35);
             ``self_normalized`` — per state Σ_k r_k Q̂_k / Σ_k r_k, r_k = π_θ/π_old (sec. 3.5.2);
             ``exact_sum`` — per state Σ_k π_θ(a_k|s) Q̂_k over all K actions (sec. 3.5.2).
+        score_scale: the running standard deviation of the discounted return, in the units of
+            ``scores`` (None: unknown); TRPO's step compares the scores' spread with it.
     """
 
     obs: Tensor
@@ -92,6 +94,7 @@ class UpdateBatch:
     behavior_log_prob: Tensor | None = None
     group_size: int = 1
     estimator: Estimator = "importance"
+    score_scale: float | None = None
 
     def __post_init__(self) -> None:
         B = self.obs.shape[0]

@@ -106,7 +106,11 @@ class PolicyGradientAlgorithm:
             source = VineSampler.from_config(cfg, env, normalizer)
         else:
             sampler = SinglePathSampler(
-                env=env, normalizer=normalizer, seed=cfg.seed, reward_scale_gamma=reward_gamma
+                env=env,
+                normalizer=normalizer,
+                seed=cfg.seed,
+                reward_scale_gamma=reward_gamma,
+                return_gamma=cfg.gamma,
             )
             source = SinglePathGAE(
                 sampler=sampler,

@@ -135,6 +135,15 @@ class PolicyGradientProblem:
             self.dist_old = policy(batch.obs).detach()
             self.logp_old = self.dist_old.log_prob(batch.actions)
 
+    def advantage_scale(self) -> float | None:
+        """The spread of the raw scores (Â before any standardization) in units of the
+        discounted return's running std: std(Â) / batch.score_scale; None when the sampler does
+        not know that scale (vine) or the batch has one sample."""
+        b = self.batch
+        if b.score_scale is None or not b.score_scale > 0 or b.size < 2:
+            return None
+        return float(b.scores.std()) / b.score_scale
+
     def surrogate(self, dist: Distribution) -> Tensor:
         """L_θold(θ) for the batch's estimator, a scalar to maximize."""
         b = self.batch

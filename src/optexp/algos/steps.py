@@ -41,6 +41,8 @@ class PolicyStepStats:
         cg_iterations: CG iterations run.
         cg_nonpositive_curvature: 1 if CG met pᵀAp ≤ 0 and stopped there.
         time_fvp_setup: seconds building the Fisher-vector product.
+        kl_limit: the trust region δ this step used (TRPO: ``max_kl``, shrunk when the batch's
+            advantages are small against the return's scale; NaN for the other rules).
     """
 
     kl: float
@@ -55,6 +57,7 @@ class PolicyStepStats:
     cg_iterations: float = math.nan
     cg_nonpositive_curvature: float = 0.0
     time_fvp_setup: float = 0.0
+    kl_limit: float = math.nan
 
 
 class StepRule(Protocol):
@@ -75,7 +78,10 @@ def _after(problem: PolicyGradientProblem) -> tuple[float, float, float]:
 
 
 def _from_result(
-    problem: PolicyGradientProblem, res: TrustRegionResult, t_setup: float
+    problem: PolicyGradientProblem,
+    res: TrustRegionResult,
+    t_setup: float,
+    kl_limit: float = math.nan,
 ) -> PolicyStepStats:
     kl, kl_max, ent = _after(problem)
     return PolicyStepStats(
@@ -91,7 +97,24 @@ def _from_result(
         cg_iterations=float(res.cg_iterations),
         cg_nonpositive_curvature=float(res.nonpositive_curvature),
         time_fvp_setup=t_setup,
+        kl_limit=kl_limit,
     )
+
+
+def evidence_kl_limit(max_kl: float, adv_scale: float | None, floor: float) -> float:
+    """δ' = δ · min(1, (a / κ)²): the trust region for a batch whose advantages have spread
+    ``a`` (std(Â) over the discounted return's running std), ``κ`` = ``floor``.
+
+    TRPO's step is scale-free: β = sqrt(2δ / sᵀAs) spends the whole δ whatever the size of g,
+    so a batch that holds no information (every episode cut by the time limit at the maximum
+    return, Â only the value function's residual error, a ≈ 0.003) moves the policy as far as
+    one full of it (a ≈ 0.1-0.6), and the policy random-walks off the maximum. Below κ the step
+    is instead the natural-gradient step of sec. 3.7 with its length ∝ a (KL ∝ a²), continuous
+    with the trust-region step at a = κ. ``floor`` 0 or an unknown scale: δ unchanged.
+    """
+    if floor <= 0 or adv_scale is None or not math.isfinite(adv_scale):
+        return max_kl
+    return max_kl * min(1.0, (adv_scale / floor) ** 2)
 
 
 def _gradient_and_fisher(problem: PolicyGradientProblem) -> tuple[torch.Tensor, Any, float]:
@@ -120,13 +143,18 @@ class TrustRegionRule(_Stateless):
         cg_iters: int = 10,
         backtrack_ratio: float = 0.8,
         max_backtracks: int = 10,
+        adv_scale_floor: float = 0.0,
     ) -> None:
         self.max_kl = max_kl
         self.cg_iters = cg_iters
         self.backtrack_ratio = backtrack_ratio
         self.max_backtracks = max_backtracks
+        self.adv_scale_floor = adv_scale_floor
 
     def step(self, problem: PolicyGradientProblem) -> PolicyStepStats:
+        kl_limit = evidence_kl_limit(
+            self.max_kl, problem.advantage_scale(), self.adv_scale_floor
+        )  # δ' ≤ δ of Eq. (14)
         g, fvp, t_setup = _gradient_and_fisher(problem)
         t0 = time.perf_counter()
         scale = problem.step_scale()
@@ -136,14 +164,14 @@ class TrustRegionRule(_Stateless):
             problem.evaluate,
             g,
             fvp,
-            self.max_kl,
+            kl_limit,
             max(self.cg_iters, problem.min_cg_iters),
             self.backtrack_ratio,
             self.max_backtracks,
             params=problem.params,
             step_scale=scale,
         )
-        return _from_result(problem, res, t_setup)
+        return _from_result(problem, res, t_setup, kl_limit)
 
 
 class NaturalGradientRule(_Stateless):

@@ -33,4 +33,5 @@ class TRPO(PolicyGradientAlgorithm):
             cg_iters=cfg.cg_iters,
             backtrack_ratio=cfg.backtrack_ratio,
             max_backtracks=cfg.max_backtracks,
+            adv_scale_floor=cfg.adv_scale_floor,
         )

@@ -29,6 +29,7 @@ COLUMNS = (
     "line_search_steps",
     "step_accepted",
     "step_fraction",
+    "kl_limit",
     "cg_residual",
     "cg_iterations",
     "cg_nonpositive_curvature",

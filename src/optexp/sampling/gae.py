@@ -129,7 +129,12 @@ class SinglePathGAE:
             targets = returns.reshape(-1)  # Monte Carlo targets, Eq. (32)
         obs = batch.flat(batch.obs)
         return Sample(
-            batch=UpdateBatch(obs=obs, actions=batch.flat(batch.actions), scores=adv.reshape(-1)),
+            batch=UpdateBatch(
+                obs=obs,
+                actions=batch.flat(batch.actions),
+                scores=adv.reshape(-1),
+                score_scale=self.sampler.return_scale,
+            ),
             env_steps=batch.num_steps,
             episodes=EpisodeStats.of(batch.episode_returns, batch.episode_lengths),
             value_obs=obs,
@@ -153,7 +158,12 @@ class SinglePathGAE:
         k = batch.timesteps[keep].view(-1, 1)
         adv = return_advantages(self.baseline, r, timesteps=k).view(-1)  # Q̂ − b(k) or Q̂
         return Sample(
-            batch=UpdateBatch(obs=batch.obs[keep], actions=batch.actions[keep], scores=adv),
+            batch=UpdateBatch(
+                obs=batch.obs[keep],
+                actions=batch.actions[keep],
+                scores=adv,
+                score_scale=self.sampler.return_scale,
+            ),
             env_steps=batch.num_steps,
             episodes=EpisodeStats.of(batch.episode_returns, batch.episode_lengths),
         )

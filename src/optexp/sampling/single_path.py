@@ -30,6 +30,8 @@ class SinglePathSampler:
         reward_scale_gamma: if set, rewards handed to learning are divided by the running
             standard deviation of the discounted return Σ γ^k r (Stable-Baselines3's
             VecNormalize does the same); ``episode_returns`` stay raw.
+        return_gamma: without ``reward_scale_gamma``, the γ of the discounted return whose
+            running standard deviation :attr:`return_scale` reports (None: not tracked).
         numpy_inference: act with a numpy copy of the policy when it is a plain tanh MLP
             (several times faster per vector step; see :mod:`optexp.sampling.numpy_actor`).
     """
@@ -42,6 +44,7 @@ class SinglePathSampler:
         seed: int = 0,
         numpy_inference: bool = True,
         reward_scale_gamma: float | None = None,
+        return_gamma: float | None = None,
     ) -> None:
         self.env = env
         self.normalizer = normalizer if normalizer is not None else Identity()
@@ -52,6 +55,7 @@ class SinglePathSampler:
         self.raw_obs = env.reset(seed=seed)
         self.normalizer.update(self.raw_obs)
         self.reward_scale_gamma = reward_scale_gamma
+        self.return_gamma = reward_scale_gamma if reward_scale_gamma is not None else return_gamma
         self.disc_return = np.zeros(env.num_envs)
         self.return_stats = RunningNormalizer(1)
         self.ep_return = np.zeros(n)
@@ -99,12 +103,14 @@ class SinglePathSampler:
                 done = res.terminated | res.truncated
                 o = norm(res.obs)
                 next_obs[t] = norm(res.final_obs) if done.any() else o
+                if self.return_gamma is not None:
+                    self.disc_return = self.disc_return * self.return_gamma + res.rewards
+                    self.return_stats.update(self.disc_return[:, None])
                 if self.reward_scale_gamma is None:
                     rewards[t] = res.rewards
                 else:
-                    self.disc_return = self.disc_return * self.reward_scale_gamma + res.rewards
-                    self.return_stats.update(self.disc_return[:, None])
                     rewards[t] = res.rewards / np.sqrt(self.return_stats.var[0] + 1e-8)
+                if self.return_gamma is not None:
                     self.disc_return[res.terminated | res.truncated] = 0.0
                 terminated[t] = res.terminated
                 truncated[t] = res.truncated
@@ -129,6 +135,17 @@ class SinglePathSampler:
             episode_returns=ep_returns,
             episode_lengths=ep_lengths,
         )
+
+    @property
+    def return_scale(self) -> float | None:
+        """The running standard deviation of the discounted return Σ γ^k r in the units of the
+        rewards handed to learning: 1 when they are scaled by it (``reward_scale_gamma``), else
+        that of the raw rewards (``return_gamma``); None when not tracked or not yet known."""
+        if self.return_gamma is None or self.return_stats.count < 2:
+            return None
+        if self.reward_scale_gamma is not None:
+            return 1.0
+        return float(np.sqrt(self.return_stats.var[0]))
 
     def get_state(self) -> dict[str, Any]:
         """The sampler's whole state: env physics and RNGs, current observations, episode

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Issue #24, stability after the peak: InvertedPendulum-v5 and InvertedDoublePendulum-v5 with
+# the fix (adv_scale_floor 0.02, the default; tag -fix) and without it (adv_scale_floor 0, -base),
+# 5,000-step batches (8 envs) for 300k steps, then the preset's 2,048-step batches for 1M steps.
+# Resumable: a cell is skipped once its final.json exists.
+#   nice -n 19 bash benchmarks/queue_pendulum.sh > benchmarks/out_queue_pendulum.log 2>&1 &
+#   python benchmarks/stability.py      (first iteration at the maximum, the lowest return after it)
+set -u
+cd "$(dirname "$0")/.."
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+B="python benchmarks/trpo_returns.py run --lib optexp"
+BIG="steps_per_iter=5000 num_envs=8"
+cells=()
+for s in 1 2 3 4 5; do cells+=("-fix5k InvertedPendulum-v5 $s 300000 $BIG adv_scale_floor=0.02"); done
+for s in 1 2 3 4 5; do cells+=("-base5k InvertedPendulum-v5 $s 300000 $BIG adv_scale_floor=0"); done
+for s in 1 2 3 4 5; do cells+=("-fix5k InvertedDoublePendulum-v5 $s 300000 $BIG adv_scale_floor=0.02"); done
+for s in 1 2 3 4 5; do cells+=("-base5k InvertedDoublePendulum-v5 $s 300000 $BIG adv_scale_floor=0"); done
+for env in InvertedPendulum-v5 InvertedDoublePendulum-v5; do
+  for s in 1 2 3 4 5; do cells+=("-fix $env $s 1000000 adv_scale_floor=0.02"); done
+  for s in 1 2 3 4 5; do cells+=("-base $env $s 1000000 adv_scale_floor=0"); done
+done
+i=0
+for c in "${cells[@]}"; do
+  i=$((i + 1))
+  if [ -n "${QUEUE_PART:-}" ] && [ $((i % 2)) -ne "$QUEUE_PART" ]; then continue; fi
+  # shellcheck disable=SC2086
+  set -- $c
+  tag=$1; env=$2; seed=$3; steps=$4; shift 4
+  dir="benchmarks/out/$env/optexp$tag-s$seed"
+  [ -f "$dir/final.json" ] && continue
+  mkdir -p "benchmarks/out/$env"
+  echo "$(date +%T) start $tag $env seed $seed"
+  $B --env "$env" --seed "$seed" --steps "$steps" --tag="$tag" --set "$@" > "$dir.log" 2>&1 \
+    || echo "failed: $dir"
+  echo "$(date +%T) done  $tag $env seed $seed"
+done

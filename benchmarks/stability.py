@@ -1,0 +1,50 @@
+"""Stability after the peak (issue #24): for each InvertedPendulum-v5 / InvertedDoublePendulum-v5
+run of benchmarks/queue_pendulum.sh, the first iteration whose training return reaches the
+task's maximum, the lowest return after it and how many later iterations fell below 95% of it.
+
+    python benchmarks/stability.py
+
+The maximum: 1000 on InvertedPendulum-v5 (reward 1 a step, 1,000-step limit); 9,300 on
+InvertedDoublePendulum-v5 (reward ≈ 9.35 a step when balanced: 10 minus distance and velocity
+penalties).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+OUT = Path(__file__).parent / "out"
+CAP = {"InvertedPendulum-v5": 1000.0, "InvertedDoublePendulum-v5": 9300.0}
+
+
+def one(d: Path, cap: float) -> str:
+    with (d / "curve.csv").open() as f:
+        r = [float(x["return_mean"] or "nan") for x in csv.DictReader(f)]
+    first = next((i for i, v in enumerate(r) if v >= cap), None)
+    final = json.loads((d / "final.json").read_text())
+    ev = final["eval_deterministic"]
+    if first is None:
+        return f"never reached (best {max(v for v in r if not math.isnan(v)):.0f}), eval {ev:.0f}"
+    after = r[first:]
+    low = sum(v < 0.95 * cap for v in after)
+    return (
+        f"reached at iteration {first}, lowest after {min(after):.0f}, "
+        f"{low}/{len(after)} iterations below 95%, last {r[-1]:.0f}, eval {ev:.0f}"
+    )
+
+
+def main() -> None:
+    print("| task | setting | seed | after the peak |")
+    print("|---|---|---|---|")
+    for task, cap in CAP.items():
+        for tag in ("optexp-base5k", "optexp-fix5k", "optexp-base", "optexp-fix"):
+            for d in sorted((OUT / task).glob(f"{tag}-s*")):
+                if d.name.rsplit("-s", 1)[0] == tag and (d / "final.json").is_file():
+                    print(f"| {task} | {tag} | {d.name.rsplit('-s', 1)[1]} | {one(d, cap)} |")
+
+
+if __name__ == "__main__":
+    main()
