@@ -54,3 +54,36 @@ def test_presets_command_prints_each_file_path(capsys, tmp_path):
     main(["train", "--config", str(copy), "--print-config"])
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["env"] == "ThesisHopper-v0" and cfg["iters"] == 3
+
+
+@pytest.mark.parametrize(
+    "env,kind",
+    [
+        ("Pusher-v5", "mujoco"),  # no entry of its own: the shared MuJoCo default
+        ("Walker2d-v5", "mujoco"),  # an entry equal to the shared default
+        ("Hopper-v5", "own"),
+        ("Swimmer-v5", "own"),
+        ("CartPole-v1", "own"),
+        ("Acrobot-v1", "generic"),
+    ],
+)
+def test_which_preset_a_task_gets(env, kind, capsys):
+    """Issue #24: a MuJoCo task without a preset gets the shared MuJoCo default (not the generic
+    one), and ``optexp presets ID`` says which preset a task gets."""
+    from optexp.cli import main
+    from optexp.config import GENERIC_PRESET, MUJOCO_PRESET, preset_for, preset_kind
+
+    assert preset_kind(env) == kind
+    if kind == "mujoco":
+        assert preset_for(env) == MUJOCO_PRESET
+        assert make_config({"env": env}).steps_per_iter == MUJOCO_PRESET["steps_per_iter"]
+    if kind == "generic":
+        assert preset_for(env) == GENERIC_PRESET
+    main(["presets", env])
+    out = capsys.readouterr().out
+    words = {
+        "own": "its own preset",
+        "mujoco": "the shared MuJoCo default",
+        "generic": "the generic preset",
+    }
+    assert out.startswith(f"{env} gets {words[kind]}"), out

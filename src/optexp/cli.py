@@ -16,6 +16,7 @@ from typing import Any, NoReturn
 from optexp.config import (
     FIELD_NAMES,
     GENERIC_PRESET,
+    MUJOCO_PRESET,
     PRESETS,
     ConfigError,
     TrainConfig,
@@ -23,6 +24,8 @@ from optexp.config import (
     constraint,
     make_config,
     named_presets,
+    preset_for,
+    preset_kind,
 )
 from optexp.errors import OptexpError
 
@@ -196,7 +199,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="config fields: runs that agree on these form one curve (e.g. env algo "
         "sampling; pooled runs whose other settings differ are named in a warning)",
     )
-    sub.add_parser("presets", help="list the per-environment presets and the named preset files")
+    pp = sub.add_parser(
+        "presets", help="list the per-environment presets and the named preset files"
+    )
+    pp.add_argument(
+        "env", nargs="?", help="an environment id: say which preset it gets and its values"
+    )
     x = sub.add_parser(
         "export", help="export a run's deterministic policy (normalizer included) for deployment"
     )
@@ -304,14 +312,30 @@ def _plot(args: argparse.Namespace) -> None:
     print(res.path)
 
 
+_KIND = {
+    "own": "its own preset",
+    "mujoco": "the shared MuJoCo default",
+    "generic": "the generic preset (not a MuJoCo task, no preset of its own)",
+}
+
+
 def _presets(args: argparse.Namespace) -> None:
-    print(
-        "Per-environment presets (applied under --config and flags; any other id gets the "
-        "generic one):"
-    )
-    for env, p in [*PRESETS.items(), ("(any other Gymnasium id)", GENERIC_PRESET)]:
+    if getattr(args, "env", None):
+        cfg_env = make_config({"env": args.env}).env  # checks the id, resolves an alias
+        p = preset_for(cfg_env)
         keys = " ".join(f"{k}={_short(v)}" for k, v in p.items()) or "(field defaults)"
-        print(f"  {env:<28} {keys}")
+        print(f"{cfg_env} gets {_KIND[preset_kind(cfg_env)]}: {keys}")
+        return
+    print(
+        "Per-environment presets (applied under --config and flags; a MuJoCo task without "
+        "one gets the shared MuJoCo default, any other id the generic one; optexp presets ID "
+        "says which a task gets):"
+    )
+    rows = [*PRESETS.items(), ("(any other MuJoCo task)", MUJOCO_PRESET)]
+    for env, p in [*rows, ("(any other Gymnasium id)", GENERIC_PRESET)]:
+        keys = " ".join(f"{k}={_short(v)}" for k, v in p.items()) or "(field defaults)"
+        shared = env in PRESETS and preset_kind(env) == "mujoco"
+        print(f"  {env:<28} {'(the shared MuJoCo default) ' if shared else ''}{keys}")
     named = named_presets()
     print("\nNamed presets (optexp train --config NAME; copy a file to edit it):")
     if not named:

@@ -845,11 +845,38 @@ GENERIC_PRESET: dict[str, Any] = {
 }
 
 
-def preset_for(env: str) -> dict[str, Any]:
-    """The preset of an environment id (``GENERIC_PRESET`` for ids without their own)."""
+MUJOCO_PRESET: dict[str, Any] = _MUJOCO  # the shared MuJoCo default (issue #24)
+
+
+def is_mujoco(env: str) -> bool:
+    """Whether a Gymnasium id is one of Gymnasium's MuJoCo tasks (by its entry point)."""
+    import gymnasium as gym
+
+    spec = gym.registry.get(env)
+    entry = getattr(spec, "entry_point", "")
+    return isinstance(entry, str) and entry.startswith("gymnasium.envs.mujoco")
+
+
+def preset_kind(env: str) -> str:
+    """Which preset an id gets: ``own`` (a preset differing from the shared MuJoCo default),
+    ``mujoco`` (the shared MuJoCo default) or ``generic`` (:data:`GENERIC_PRESET`)."""
     from optexp.envs.make import canonical_env_id
 
-    return PRESETS.get(canonical_env_id(env), GENERIC_PRESET)
+    env = canonical_env_id(env)
+    if env in PRESETS:
+        return "mujoco" if PRESETS[env] == _MUJOCO else "own"
+    return "mujoco" if is_mujoco(env) else "generic"
+
+
+def preset_for(env: str) -> dict[str, Any]:
+    """The preset of an environment id: its own, else the shared MuJoCo default for a MuJoCo
+    task (Pusher-v5 ...), else ``GENERIC_PRESET``."""
+    from optexp.envs.make import canonical_env_id
+
+    env = canonical_env_id(env)
+    if env in PRESETS:
+        return PRESETS[env]
+    return dict(_MUJOCO) if is_mujoco(env) else GENERIC_PRESET
 
 
 def named_presets() -> dict[str, tuple[Path, str]]:
