@@ -27,7 +27,7 @@ from optexp.errors import EnvError
 MakeFn = Callable[[str, int, dict[str, Any]], VecEnv]
 
 # modules whose import registers the built-in backends (one line per backend file)
-BUILTIN_MODULES: tuple[str, ...] = ("optexp.envs.make",)
+BUILTIN_MODULES: tuple[str, ...] = ("optexp.envs.make", "optexp.envs.mujoco_batch")
 
 
 def _always(env_id: str) -> str | None:
