@@ -64,3 +64,56 @@ def test_subsample_fraction():
     assert subsample_indices(3, 0.01, g).numel() == 1
     with pytest.raises(ValueError, match="fvp_subsample"):
         subsample_indices(10, 0.0, g)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: GaussianPolicy(obs_dim=3, act_dim=2, hidden=(5, 4), log_std=-0.3),
+        lambda: GaussianPolicy(obs_dim=3, act_dim=2, hidden=(), log_std=0.2),
+        lambda: CategoricalPolicy(obs_dim=3, n=4, hidden=(5,)),
+    ],
+)
+def test_fused_fvp_is_taken_and_equals_autograd(make):
+    """The layer-by-layer Eq. (21) product equals autograd's double-vjp construction."""
+    torch.manual_seed(1)
+    torch.set_default_dtype(torch.float64)
+    try:
+        from optexp.core.optim.fisher import fused_analytic_fvp
+
+        policy = make()
+        with torch.no_grad():
+            for p in policy.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+        obs = torch.randn(9, 3)
+        fused = fused_analytic_fvp(policy, obs, damping=0.05)
+        assert fused is not None
+        ref = analytic_fvp(policy, obs, damping=0.05, fused=False)
+        for seed in range(3):
+            v = torch.randn(
+                sum(p.numel() for p in policy.parameters()),
+                generator=torch.Generator().manual_seed(seed),
+            )
+            torch.testing.assert_close(fused(v), ref(v), rtol=1e-12, atol=1e-14)
+        if hasattr(policy, "log_std"):  # a frozen log σ is left out of v and of the product
+            policy.log_std.requires_grad_(False)
+            fz = fused_analytic_fvp(policy, obs, damping=0.05)
+            assert fz is not None
+            v = torch.randn(sum(p.numel() for p in policy.parameters() if p.requires_grad))
+            torch.testing.assert_close(fz(v), analytic_fvp(policy, obs, 0.05, fused=False)(v))
+    finally:
+        torch.set_default_dtype(torch.float32)
+
+
+def test_fused_fvp_declines_other_networks():
+    from torch import nn
+
+    from optexp.core.optim.fisher import fused_analytic_fvp
+
+    policy = GaussianPolicy(obs_dim=3, act_dim=2, hidden=(5,))
+    policy.mean_net[1] = nn.ReLU()
+    assert fused_analytic_fvp(policy, torch.randn(4, 3)) is None
+    assert (
+        fused_analytic_fvp(FactoredCategoricalPolicy(obs_dim=3, sizes=(2, 2)), torch.randn(4, 3))
+        is None
+    )

@@ -129,11 +129,22 @@ class PolicyGradientProblem:
         self._grad: Tensor | None = None
         self._state_matrices: Tensor | None = None
         self.max_kl_solution: MaxKLSolution | None = None
+        # One forward pass at θ_old serves π_old (a snapshot: detach copies a parameter-aliased
+        # log σ, since the step rules move θ in place) and, kept with its graph, the gradient
+        # (the same values as a separate pass, so the same g bit for bit).
+        dist = policy(batch.obs)
+        self._graph_at_old: Distribution | None = dist if torch.is_grad_enabled() else None
+        self._versions_old = self._versions()
         with torch.no_grad():
-            # a snapshot (detach copies a parameter-aliased log σ): the step rules move θ in
-            # place, and π_old must not move with it
-            self.dist_old = policy(batch.obs).detach()
+            self.dist_old = dist.detach()
             self.logp_old = self.dist_old.log_prob(batch.actions)
+        # L(θ_old), set by gradient() from its forward pass (the line search's reference)
+        self.objective_old: float | None = None
+        self._last_eval: tuple[tuple[int, ...], Distribution] | None = None
+
+    def _versions(self) -> tuple[int, ...]:
+        """The parameters' in-place-modification counters: equal means θ has not moved."""
+        return tuple(p._version for p in self.params)
 
     def surrogate(self, dist: Distribution) -> Tensor:
         """L_θold(θ) for the batch's estimator, a scalar to maximize."""
@@ -162,11 +173,28 @@ class PolicyGradientProblem:
     def evaluate(self) -> tuple[Tensor, Tensor]:
         """(L(θ), D(θ_old, θ)) at the policy's current parameters, from one forward pass."""
         dist = self.policy(self.batch.obs)
+        if not torch.is_grad_enabled():  # kept for dist_at_current(): the step's statistics
+            self._last_eval = (self._versions(), dist)
         return self.surrogate(dist), self.divergence(dist)
 
+    def dist_at_current(self) -> Distribution:
+        """π_θ on the batch's states at the current θ, without grad: the last evaluate()'s if θ
+        has not moved since (the line search's accepted step), else a new forward pass."""
+        if self._last_eval is not None and self._last_eval[0] == self._versions():
+            return self._last_eval[1]
+        with torch.no_grad():
+            return self.policy(self.batch.obs)
+
     def gradient(self) -> Tensor:
-        """g = ∇_θ L(θ) at θ_old, flat ``[P]``."""
-        self._grad = flat_grad(self.surrogate(self.policy(self.batch.obs)), self.params)
+        """g = ∇_θ L(θ) at θ_old, flat ``[P]``; also sets :attr:`objective_old` = L(θ_old)."""
+        dist = self._graph_at_old
+        self._graph_at_old = None
+        if dist is None or self._versions() != self._versions_old:
+            dist = self.policy(self.batch.obs)
+        surr = self.surrogate(dist)
+        self._grad = flat_grad(surr, self.params)
+        if self._versions() == self._versions_old:
+            self.objective_old = float(surr.detach())
         return self._grad
 
     def fisher_product(self) -> FVP:

@@ -69,7 +69,7 @@ class StepRule(Protocol):
 
 def _after(problem: PolicyGradientProblem) -> tuple[float, float, float]:
     with torch.no_grad():
-        dist_new = problem.policy(problem.batch.obs)
+        dist_new = problem.dist_at_current()  # the line search's last pass, where θ is there
         kl = problem.dist_old.kl(dist_new)
         return float(kl.mean()), float(kl.max()), float(dist_new.entropy().mean())
 
@@ -142,6 +142,7 @@ class TrustRegionRule(_Stateless):
             self.max_backtracks,
             params=problem.params,
             step_scale=scale,
+            objective_old=problem.objective_old,
         )
         return _from_result(problem, res, t_setup)
 
@@ -163,6 +164,7 @@ class NaturalGradientRule(_Stateless):
             self.step_size,
             self.cg_iters,
             params=problem.params,
+            objective_old=problem.objective_old,
         )
         return _from_result(problem, res, t_setup)
 

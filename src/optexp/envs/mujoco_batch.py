@@ -445,7 +445,12 @@ class MujocoBatchVecEnv:
     """
 
     def __init__(
-        self, env_id: str, num_envs: int, opts: dict[str, Any], nthread: int | None = None
+        self,
+        *,
+        env_id: str,
+        num_envs: int,
+        opts: dict[str, Any] | None = None,
+        nthread: int | None = None,
     ) -> None:
         import mujoco
         from mujoco.batch import Batch
@@ -454,7 +459,7 @@ class MujocoBatchVecEnv:
             raise EnvError(f"--vec-env batch cannot run {env_id}: {_why_not(env_id)}")
         cls_path, task_cls = TASKS[env_id]
         try:
-            ref = gym.make(env_id, **opts)
+            ref = gym.make(env_id, **(opts or {}))
         except TypeError as e:
             raise EnvError(f"bad option for {env_id}: {e}") from None
         u = ref.unwrapped
@@ -626,4 +631,4 @@ def _auto(env_id: str) -> bool:
 @register_backend("batch", supports=_why_not, auto=_auto, priority=50)
 def make_batch(env_id: str, num_envs: int, opts: dict[str, Any]) -> VecEnv:
     """Gymnasium's MuJoCo v5 tasks on a threaded ``mujoco.batch.Batch``."""
-    return MujocoBatchVecEnv(env_id, num_envs, dict(opts))
+    return MujocoBatchVecEnv(env_id=env_id, num_envs=num_envs, opts=dict(opts))

@@ -2,9 +2,11 @@
 
 Three constructions, each returning ``A v + damping · v`` for a flat vector ``v [P]``:
 
-* :func:`analytic_fvp` — Eq. (21): A = Jᵀ M J with J = ∂μ/∂θ. J v by tangent propagation
-  (computed with the double-vjp identity, which was 2× faster here than ``torch.func.jvp``
-  for policy-sized networks), M analytic in μ-space, Jᵀ by backpropagation.
+* :func:`analytic_fvp` — Eq. (21): A = Jᵀ M J with J = ∂μ/∂θ. J v by tangent propagation,
+  M analytic in μ-space, Jᵀ by backpropagation. For the tanh-MLP policies (Gaussian or
+  categorical) both passes are written out layer by layer over activations kept from one
+  forward pass (:func:`fused_analytic_fvp`: about 20 tensor operations per product, no autograd
+  graph); for any other policy J v comes from the double-vjp identity on autograd's graph.
 * :func:`kl_hessian_fvp` — the Hessian of the mean KL by double backprop ([WN99] ch. 8): slightly
   more work, since it does not drop Eq. (21)'s second term (zero at θ = θ_old anyway).
 * :func:`empirical_fvp` — the empirical FIM of sec. 3.6, (1/N) Σ ∇log π(a_n|s_n) ∇log π(a_n|s_n)ᵀ,
@@ -52,13 +54,21 @@ def _flatten(ts: tuple[Tensor, ...]) -> Tensor:
     return torch.cat([t.reshape(-1) for t in ts])
 
 
-def analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
+def analytic_fvp(
+    policy: nn.Module, obs: Tensor, damping: float = 0.1, *, fused: bool = True
+) -> FVP:
     """Eq. (21): ``v -> Jᵀ M J v / B + damping·v`` on the states ``obs [B, obs_dim]``.
 
-    The network is evaluated once. J v (tangent propagation, the R-op) is computed in reverse
-    mode by the double-vjp identity J v = ∂/∂u [(Jᵀu)·v]; Jᵀ(M J v) is one backpropagation; M is
-    analytic in μ-space. No second derivatives of μ enter, unlike :func:`kl_hessian_fvp`.
+    The network is evaluated once. With ``fused`` and a tanh-MLP policy, J v and Jᵀ w are
+    explicit layer-by-layer passes (:func:`fused_analytic_fvp`). Otherwise J v (tangent
+    propagation, the R-op) is computed in reverse mode by the double-vjp identity
+    J v = ∂/∂u [(Jᵀu)·v] and Jᵀ(M J v) is one backpropagation. M is analytic in μ-space. No
+    second derivatives of μ enter, unlike :func:`kl_hessian_fvp`.
     """
+    if fused:
+        fast = fused_analytic_fvp(policy, obs, damping)
+        if fast is not None:
+            return fast
     params = trainable(policy)
     dist = policy(obs)
     with torch.no_grad():
@@ -70,6 +80,116 @@ def analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
         Jv = jv(v)  # J v
         MJv = dist_old.fisher_product(Jv)  # M in μ-space, analytic (sec. 3.12.1)
         return _flatten(jtv(tuple(t / n for t in MJv))) + damping * v  # Jᵀ (M J v)
+
+    return fvp
+
+
+def _mlp_layers(net: nn.Module) -> list[tuple[Tensor, Tensor]] | None:
+    """(W, b) per layer if ``net`` is Linear (Tanh Linear)*, else None."""
+    if not isinstance(net, nn.Sequential):
+        return None
+    mods = list(net)
+    if not mods or len(mods) % 2 == 0:
+        return None
+    out = []
+    for i, m in enumerate(mods):
+        if i % 2 == 0:
+            if not isinstance(m, nn.Linear) or m.bias is None:
+                return None
+            out.append((m.weight, m.bias))
+        elif not isinstance(m, nn.Tanh):
+            return None
+    return out
+
+
+_FUSED_POLICIES = {
+    "optexp.models.policies.GaussianPolicy": "mean_net",
+    "optexp.models.policies.CategoricalPolicy": "logits_net",
+}
+
+
+def fused_analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP | None:
+    """Eq. (21) for a tanh MLP, ``v -> Jᵀ M J v / B + damping·v``, without autograd; None for
+    any other policy.
+
+    One forward pass keeps each layer's input h_l and tanh derivative 1 − h_l². Then J v is the
+    tangent pass δz_l = h_{l−1} δW_lᵀ + δb_l + δh_{l−1} W_lᵀ, δh_l = (1 − h_l²) ⊙ δz_l (the R-op,
+    sec. 3.12.1), M is analytic in μ-space (1/σ² on the means, 2 on the log stds; diag(p) − ppᵀ
+    for logits), and Jᵀ w is backpropagation: ∂W_l = g_lᵀ h_{l−1}, ∂b_l = Σ_n g_l,
+    g_{l−1} = (g_l W_l) ⊙ (1 − h_{l−1}²). The state-independent log σ has J = 1 per state, so its
+    block of A is 2·I and it has no cross terms with the network. Equal to the autograd
+    construction up to floating-point rounding (``tests/test_fisher.py``).
+    """
+    name = f"{type(policy).__module__}.{type(policy).__qualname__}"
+    attr = _FUSED_POLICIES.get(name)
+    if attr is None or not getattr(policy, "flatten", False):
+        return None
+    layers = _mlp_layers(getattr(policy, attr))
+    if layers is None:
+        return None
+    gaussian = attr == "mean_net"
+    params = trainable(policy)
+    net_params = [t for wb in layers for t in wb]
+    if not all(t.requires_grad for t in net_params):
+        return None
+    log_std = getattr(policy, "log_std", None) if gaussian else None
+    known = {id(t) for t in net_params} | ({id(log_std)} if log_std is not None else set())
+    if not {id(p) for p in params} <= known:  # a parameter the passes below do not know
+        return None
+    offsets: dict[int, slice] = {}
+    i = 0
+    for p in params:
+        offsets[id(p)] = slice(i, i + p.numel())
+        i += p.numel()
+    order = [id(p) for p in params]
+    n = obs.shape[0]
+    with torch.no_grad():
+        h = [obs.reshape(n, -1)]
+        deriv: list[Tensor] = []
+        for k, (w, b) in enumerate(layers):
+            z = torch.nn.functional.linear(h[-1], w, b)
+            if k + 1 < len(layers):
+                a = torch.tanh(z)
+                h.append(a)
+                deriv.append(1.0 - a * a)  # tanh' = 1 − tanh²
+        if gaussian:
+            assert log_std is not None
+            inv_var = torch.exp(-2.0 * log_std.detach())  # M on the means: 1/σ² (Eq. 21)
+        else:
+            p_old = torch.softmax(z, dim=-1)
+    ls_trainable = log_std is not None and log_std.requires_grad
+    shapes = [(w.shape, b.shape) for w, b in layers]
+
+    def fvp(v: Tensor) -> Tensor:
+        with torch.no_grad():
+            vw = [
+                (v[offsets[id(w)]].view(sw), v[offsets[id(b)]].view(sb))
+                for (w, b), (sw, sb) in zip(layers, shapes, strict=True)
+            ]
+            t: Tensor | None = None
+            dz = v  # set in the loop
+            for k, ((w, _), (dw, db)) in enumerate(zip(layers, vw, strict=True)):
+                dz = torch.nn.functional.linear(h[k], dw, db)  # h δWᵀ + δb
+                if t is not None:
+                    dz = dz.addmm_(t, w.t())  # + δh W_lᵀ
+                if k + 1 < len(layers):
+                    t = deriv[k] * dz
+            if gaussian:
+                g = dz * inv_var / n  # M J v on the means, over B
+            else:
+                pdz = p_old * dz
+                g = (pdz - p_old * pdz.sum(-1, keepdim=True)) / n  # (diag(p) − ppᵀ) J v
+            out: dict[int, Tensor] = {}
+            for k in range(len(layers) - 1, -1, -1):
+                w, b = layers[k]
+                out[id(w)] = (g.t() @ h[k]).reshape(-1)  # ∂W = gᵀ h
+                out[id(b)] = g.sum(0)
+                if k > 0:
+                    g = (g @ w) * deriv[k - 1]
+            if ls_trainable:
+                assert log_std is not None
+                out[id(log_std)] = 2.0 * v[offsets[id(log_std)]]  # M = 2 on log σ, J = 1
+            return torch.cat([out[j] for j in order]) + damping * v
 
     return fvp
 

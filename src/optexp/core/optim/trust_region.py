@@ -64,6 +64,7 @@ def trust_region_step(
     *,
     params: Sequence[Tensor] | None = None,
     step_scale: Callable[[Tensor], float] | None = None,
+    objective_old: float | None = None,
 ) -> TrustRegionResult:
     """Take one constrained step on ``module``'s parameters in place.
 
@@ -81,6 +82,8 @@ def trust_region_step(
         params: the parameters to move (default: the module's trainable ones).
         step_scale: s -> the quadratic form q(s) that the maximal step is scaled against,
             β = sqrt(2δ / q(s)); default sᵀAs. The max-KL variant passes max_n sᵀA_n s.
+        objective_old: L(θ_old) if the caller has it (from the gradient's forward pass), to
+            save the line search one forward pass; else ``evaluate()`` at θ_old.
 
     Returns:
         A :class:`TrustRegionResult`. A step that fails the search leaves θ = θ_old exactly.
@@ -106,8 +109,10 @@ def trust_region_step(
     beta = math.sqrt(2.0 * max_divergence / sAs)  # β = sqrt(2δ / sᵀAs), sec. 3.12
     full_step = beta * s
     expected_full = float(grad @ full_step)
-    with torch.no_grad():
-        l_old = float(evaluate()[0])
+    if objective_old is None:
+        with torch.no_grad():
+            objective_old = float(evaluate()[0])
+    l_old = objective_old
     # Line search on L(θ) − X[D(θ_old, θ) ≤ δ] (sec. 3.12): shrink until L improves and D ≤ δ.
     for k in range(max_backtracks):
         frac = backtrack_ratio**k
@@ -135,6 +140,7 @@ def natural_step(
     cg_iters: int = 10,
     *,
     params: Sequence[Tensor] | None = None,
+    objective_old: float | None = None,
 ) -> TrustRegionResult:
     """θ_new = θ_old + (1/λ) A⁻¹ g (sec. 3.7), with ``step_size`` = 1/λ fixed: no constraint, no
     line search (the "natural gradient" of sec. 3.8.1, a fixed penalty coefficient λ).
@@ -148,8 +154,10 @@ def natural_step(
     if not torch.isfinite(grad).all():
         raise FloatingPointError("the objective's gradient has non-finite entries")
     cg = conjugate_gradient(fvp, grad, iters=cg_iters)
-    with torch.no_grad():
-        l_old = float(evaluate()[0])
+    if objective_old is None:
+        with torch.no_grad():
+            objective_old = float(evaluate()[0])
+    l_old = objective_old
     step = step_size * cg.x  # (1/λ) A⁻¹ g, sec. 3.7
     set_flat_params(module, theta_old + step, params)
     with torch.no_grad():
