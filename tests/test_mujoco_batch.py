@@ -12,7 +12,7 @@ from optexp.errors import EnvError
 
 pytest.importorskip("mujoco.batch")
 
-from optexp.envs.mujoco_batch import TASKS  # noqa: E402
+from optexp.envs.mujoco_batch import TASKS
 
 # (id, gym.make kwargs, steps): short time limits where random actions never terminate, so every
 # task sees several resets; 2 threads so the thread pool is exercised
@@ -41,7 +41,9 @@ def _assert_same(a, b, what: str) -> None:
     np.testing.assert_array_equal(a, b, err_msg=what, strict=True)
 
 
-@pytest.mark.parametrize(("env_id", "kw", "steps"), CASES, ids=[f"{c[0]}{c[1] or ''}" for c in CASES])
+@pytest.mark.parametrize(
+    ("env_id", "kw", "steps"), CASES, ids=[f"{c[0]}{c[1] or ''}" for c in CASES]
+)
 def test_batch_equals_gymnasium(env_id: str, kw: dict, steps: int) -> None:
     n = 3
     ref, bat = _pair(env_id, kw, n, seed=7)

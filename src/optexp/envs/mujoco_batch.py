@@ -565,9 +565,7 @@ class MujocoBatchVecEnv:
             rows = np.flatnonzero(done)
             obs[rows] = self._reset_rows(rows)
         self._obs = obs
-        return StepResult(
-            obs, np.asarray(reward, dtype=np.float64), term, trunc & ~term, final_obs
-        )
+        return StepResult(obs, np.asarray(reward, dtype=np.float64), term, trunc & ~term, final_obs)
 
     # -- state -----------------------------------------------------------------------------
     def supports_state_restore(self) -> bool:
