@@ -1,24 +1,29 @@
-"""Speed benchmark: sampling, policy update and value fit, each against a reference measured in
-the same process.
+"""Speed benchmark (issue #20's goals): every figure a ratio to a reference of the same run.
 
-    python benchmarks/speed.py --env Hopper-v5 --repeats 5 [--sb3] [--json out.json]
+    python benchmarks/speed.py --env Hopper-v5 --num-envs 16 --repeats 5 --sb3 --json out.json
 
-Reports (medians over repeats):
-  (b) time per iteration split into sampling, policy update and value fit;
-  (c) the policy update's cost as a multiple of one plain gradient evaluation of the surrogate
-      on the same batch, for several Fisher-vector-product settings;
-  (d) the sampling rate, policy inference included, as a fraction of the raw vector-env step
-      rate with random actions;
-  (e) end-to-end steps per second against Stable-Baselines3-contrib's TRPO at the same batch
-      size (with --sb3).
+Reports (medians over interleaved repeats):
+  (d) sampling: the TRPO sampler's rate, policy inference included, on ``--vec-env`` (default
+      ``auto``: the threaded MuJoCo batch) with ``--num-envs`` environments, and that backend's
+      random-action rate, each ÷ the random-action rate of Gymnasium's ``SyncVectorEnv`` × 8
+      (goal ≥ 2.4);
+  (b) time per training iteration split into sampling, policy update and value fit;
+  (c) one TRPO policy update ÷ one plain gradient of the surrogate on the same batch, at the
+      iteration's batch and at ``--big-batch`` (goal ≤ 2), for the preset's Fisher settings and
+      the thesis's (analytic, 10% of the states, CG 10) and 5% of the states with CG 10;
+  (e) with ``--sb3``: end-to-end steps/s ÷ Stable-Baselines3-contrib's TRPO (one environment, its
+      default) with the same network (64-64 tanh), batch, CG iterations and damping, value epochs
+      and minibatch, KL limit and Fisher subsampling (goal ≥ 10).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,9 +37,9 @@ from optexp.envs import make_env
 from optexp.run.trainer import build, iteration
 
 
-def raw_env_rate(env_id: str, num_envs: int, steps: int, seed: int) -> float:
-    """Steps/s of the vector env alone, uniformly random actions, resets included."""
-    env = make_env(env_id, num_envs, seed=seed)
+def random_rate(env_id: str, num_envs: int, steps: int, seed: int, backend: str) -> float:
+    """Steps/s of a vector env alone, uniformly random actions, resets included."""
+    env = make_env(env_id, num_envs, seed=seed, backend=backend)
     space = env.single_action_space
     rng = np.random.default_rng(seed)
     n = -(-steps // num_envs)
@@ -50,48 +55,80 @@ def raw_env_rate(env_id: str, num_envs: int, steps: int, seed: int) -> float:
     return n * num_envs / dt
 
 
-def update_cost(cfg, batch_obs, batch_act, adv, settings, repeats):
-    """Median seconds of one TRPO update per FVP setting, and of one plain gradient."""
-    c = build(cfg)
-    policy = c.policy
-    params = [p for p in policy.parameters()]
+def update_cost(cfg, obs, act, adv, settings: dict[str, dict[str, Any]], repeats: int) -> dict:
+    """Median seconds of one plain gradient and of one TRPO update per setting, interleaved
+    (gradient, update, gradient, ...) so that load changes hit both alike; and the median of
+    the per-repeat ratios."""
+    policy = build(cfg).policy
+    params = list(policy.parameters())
     with torch.no_grad():
-        logp_old = policy(batch_obs).log_prob(batch_act)
-    grad_times = []
-    for _ in range(repeats * 3):
-        t0 = time.perf_counter()
-        flat_grad(surrogate_loss(policy(batch_obs), logp_old, batch_act, adv), params)
-        grad_times.append(time.perf_counter() - t0)
-    out = {"plain_gradient_s": statistics.median(grad_times)}
+        logp_old = policy(obs).log_prob(act)
     state = {k: v.clone() for k, v in policy.state_dict().items()}
-    for name, kw in settings.items():
-        times = []
-        for _ in range(repeats):
-            policy.load_state_dict(state)
-            rule = TrustRegionRule(max_kl=cfg.max_kl, cg_iters=kw.get("cg_iters", cfg.cg_iters))
-            t0 = time.perf_counter()
-            problem = PolicyGradientProblem(
-                policy=policy,
-                batch=UpdateBatch(obs=batch_obs, actions=batch_act, scores=adv),
-                fisher=kw["fisher"],
-                damping=cfg.cg_damping,
-                fvp_subsample=kw["fvp_subsample"],
-                generator=torch.Generator().manual_seed(0),
-            )
-            rule.step(problem)
-            times.append(time.perf_counter() - t0)
-        out[name] = statistics.median(times)
+
+    def grad() -> float:
+        t0 = time.perf_counter()
+        flat_grad(surrogate_loss(policy(obs), logp_old, act, adv), params)
+        return time.perf_counter() - t0
+
+    def update(kw: dict[str, Any]) -> float:
+        policy.load_state_dict(state)
+        rule = TrustRegionRule(max_kl=cfg.max_kl, cg_iters=kw["cg_iters"])
+        t0 = time.perf_counter()
+        problem = PolicyGradientProblem(
+            policy=policy,
+            batch=UpdateBatch(obs=obs, actions=act, scores=adv),
+            fisher=kw["fisher"],
+            damping=cfg.cg_damping,
+            fvp_subsample=kw["fvp_subsample"],
+            generator=torch.Generator().manual_seed(0),
+        )
+        rule.step(problem)
+        return time.perf_counter() - t0
+
+    for kw in settings.values():  # warm-up
+        grad(), update(kw)
+    g_times: list[float] = []
+    u_times: dict[str, list[float]] = {k: [] for k in settings}
+    ratios: dict[str, list[float]] = {k: [] for k in settings}
+    for _ in range(repeats):
+        for name, kw in settings.items():
+            g = grad()
+            u = update(kw)
+            g_times.append(g)
+            u_times[name].append(u)
+            ratios[name].append(u / g)
     policy.load_state_dict(state)
+    out: dict[str, float] = {"plain_gradient_s": statistics.median(g_times)}
+    for name in settings:
+        out[f"update_{name}_s"] = statistics.median(u_times[name])
+        out[f"update_{name}_x_grad"] = statistics.median(ratios[name])
     return out
 
 
-def sb3_rate(env_id: str, total: int, n_steps: int, seed: int) -> float:
-    """Steps/s of SB3-contrib TRPO (its defaults, 1 env, n_steps as given)."""
+def sb3_rate(cfg, total: int, seed: int) -> float:
+    """Steps/s of SB3-contrib TRPO with optexp's settings (one environment, SB3's default)."""
     import gymnasium as gym
     from sb3_contrib import TRPO as SB3TRPO
 
     torch.set_num_threads(1)
-    model = SB3TRPO("MlpPolicy", gym.make(env_id), n_steps=n_steps, seed=seed, verbose=0)
+    model = SB3TRPO(
+        "MlpPolicy",
+        gym.make(cfg.env),
+        n_steps=cfg.steps_per_iter,
+        batch_size=cfg.vf_batch_size,
+        gamma=cfg.gamma,
+        gae_lambda=cfg.lam,
+        cg_max_steps=cfg.cg_iters,
+        cg_damping=cfg.cg_damping,
+        n_critic_updates=cfg.vf_iters,
+        learning_rate=cfg.vf_lr,
+        target_kl=cfg.max_kl,
+        sub_sampling_factor=max(1, round(1.0 / cfg.fvp_subsample)),
+        policy_kwargs={"net_arch": {"pi": list(cfg.policy_hidden), "vf": list(cfg.vf_hidden)}},
+        seed=seed,
+        verbose=0,
+        device="cpu",
+    )
     t0 = time.perf_counter()
     model.learn(total_timesteps=total)
     return total / (time.perf_counter() - t0)
@@ -105,77 +142,83 @@ def main() -> None:
     ap.add_argument("--sb3", action="store_true", help="also time SB3-contrib TRPO (e)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--num-envs", type=int, default=0, help="override the preset's num_envs")
-    ap.add_argument("--big-batch", type=int, default=50_000, help="batch size for (c')")
+    ap.add_argument("--vec-env", default="auto", help="vector-env backend for optexp")
+    ap.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="more config overrides"
+    )
+    ap.add_argument("--big-batch", type=int, default=50_000, help="batch size for (c) at scale")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    extra = {"num_envs": args.num_envs} if args.num_envs else {}
-    cfg = make_config({"env": args.env, "progress": False, **extra})
+    extra: dict[str, Any] = dict(kv.split("=", 1) for kv in args.set)
+    if args.num_envs:
+        extra["num_envs"] = args.num_envs
+    cfg = make_config({"env": args.env, "progress": False, "vec_env": args.vec_env, **extra})
+    probe = make_env(args.env, cfg.num_envs, backend=args.vec_env)
     res: dict[str, object] = {
         "env": args.env,
         "steps_per_iter": cfg.steps_per_iter,
         "num_envs": cfg.num_envs,
+        "vec_env": f"{args.vec_env} -> {type(probe).__name__}",
+        "fvp_subsample": cfg.fvp_subsample,
+        "cg_iters": cfg.cg_iters,
+        "cpus": len(os.sched_getaffinity(0)),
+        "load_average_1min": os.getloadavg()[0],
     }
+    probe.close()
 
-    # (d) raw vector env vs our sampler (policy inference included), interleaved
-    raw, samp, samp_torch = [], [], []
+    # (d) SyncVectorEnv x 8, random actions (the reference) / our backend, random actions /
+    # our sampler with policy inference, interleaved
+    ref, raw, samp = [], [], []
     c = build(cfg)
-    c_torch = build(cfg)
-    c_torch.algo.source.sampler.numpy_inference = False  # act through PyTorch, for comparison
+    steps = max(cfg.steps_per_iter, 4096)
     for r in range(args.repeats):
-        raw.append(raw_env_rate(args.env, cfg.num_envs, cfg.steps_per_iter, seed=r))
-        for comp, out in ((c, samp), (c_torch, samp_torch)):
-            t0 = time.perf_counter()
-            comp.algo.source.sampler.collect(comp.policy, cfg.steps_per_iter)
-            out.append(cfg.steps_per_iter / (time.perf_counter() - t0))
-    res["raw_env_steps_per_s"] = statistics.median(raw)
+        ref.append(random_rate(args.env, 8, steps, seed=r, backend="gymnasium"))
+        raw.append(random_rate(args.env, cfg.num_envs, steps, seed=r, backend=args.vec_env))
+        t0 = time.perf_counter()
+        c.algo.source.sampler.collect(c.policy, steps)
+        samp.append(steps / (time.perf_counter() - t0))
+    res["sync8_random_steps_per_s"] = statistics.median(ref)
+    res["backend_random_steps_per_s"] = statistics.median(raw)
     res["sampler_steps_per_s"] = statistics.median(samp)
-    res["sampling_fraction_of_raw"] = statistics.median(
-        s / r for s, r in zip(samp, raw, strict=True)
-    )
-    res["sampling_fraction_of_raw_torch_inference"] = statistics.median(
-        s / r for s, r in zip(samp_torch, raw, strict=True)
-    )
+    res["backend_random_x_sync8"] = statistics.median(a / b for a, b in zip(raw, ref, strict=True))
+    res["sampler_x_sync8"] = statistics.median(a / b for a, b in zip(samp, ref, strict=True))
 
     # (b) time split over training iterations
     c = build(cfg)
-    rows = [iteration(c) for _ in range(args.iters)]
-    rows = rows[2:]  # warm-up
+    rows = [iteration(c) for _ in range(args.iters)][2:]  # 2 warm-up iterations
     for k in ("time_sampling", "time_policy", "time_value"):
         res[k] = statistics.median(r[k] for r in rows)
     tot = [r["time_sampling"] + r["time_policy"] + r["time_value"] for r in rows]
     res["time_iteration"] = statistics.median(tot)
     res["optexp_steps_per_s"] = statistics.median(cfg.steps_per_iter / t for t in tot)
 
-    # (c) update cost vs one plain gradient on the same batch
+    # (c) update cost vs one plain gradient on the same batch, then at the thesis's scale
+    # (sec. 3.14: 50k-1M steps per iteration) on a synthetic batch of the same shapes
     batch = c.algo.source.sampler.collect(c.policy, cfg.steps_per_iter)
     obs, act = batch.flat(batch.obs), batch.flat(batch.actions)
     adv = torch.randn(obs.shape[0], generator=torch.Generator().manual_seed(0))
     settings = {
-        "update_analytic_sub0.1_s": {"fisher": "analytic", "fvp_subsample": 0.1, "cg_iters": 10},
-        "update_hessian_sub0.1_s": {"fisher": "hessian", "fvp_subsample": 0.1, "cg_iters": 10},
-        "update_analytic_sub1.0_s": {"fisher": "analytic", "fvp_subsample": 1.0, "cg_iters": 10},
-        "update_hessian_sub1.0_s": {"fisher": "hessian", "fvp_subsample": 1.0, "cg_iters": 10},
+        "preset": {
+            "fisher": cfg.fisher,
+            "fvp_subsample": cfg.fvp_subsample,
+            "cg_iters": cfg.cg_iters,
+        },
+        "thesis": {"fisher": "analytic", "fvp_subsample": 0.1, "cg_iters": 10},
+        "sub0.05_cg10": {"fisher": "analytic", "fvp_subsample": 0.05, "cg_iters": 10},
     }
-    costs = update_cost(cfg, obs, act, adv, settings, args.repeats)
-    res.update(costs)
-    for k in settings:
-        res[k.removesuffix("_s") + "_x_grad"] = costs[k] / costs["plain_gradient_s"]
-
-    # (c') the same at the thesis's batch sizes (sec. 3.14: 50k-1M steps per iteration), on a
-    # synthetic batch of the same shapes
+    for k, v in update_cost(cfg, obs, act, adv, settings, 3 * args.repeats).items():
+        res[k] = v
     big = args.big_batch
     g = torch.Generator().manual_seed(1)
-    obs_b = torch.randn(big, obs.shape[1], generator=g)
+    obs_b = torch.randn(big, *obs.shape[1:], generator=g)
     act_b = torch.randn(big, *act.shape[1:], generator=g)
     adv_b = torch.randn(big, generator=g)
-    costs_b = update_cost(cfg, obs_b, act_b, adv_b, settings, max(2, args.repeats // 2))
     res["big_batch"] = big
-    for k in settings:
-        res[k.removesuffix("_s") + f"_x_grad_at_{big}"] = costs_b[k] / costs_b["plain_gradient_s"]
+    for k, v in update_cost(cfg, obs_b, act_b, adv_b, settings, max(3, args.repeats)).items():
+        res[f"{k}_at_{big}"] = v
 
     if args.sb3:
-        total = cfg.steps_per_iter * 6
-        res["sb3_steps_per_s"] = sb3_rate(args.env, total, cfg.steps_per_iter, 0)
+        res["sb3_steps_per_s"] = sb3_rate(cfg, cfg.steps_per_iter * 6, 0)
         res["speedup_vs_sb3"] = res["optexp_steps_per_s"] / res["sb3_steps_per_s"]
 
     width = max(len(k) for k in res)
