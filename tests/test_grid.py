@@ -71,3 +71,19 @@ def test_curves_average_the_seeds_with_episodes_and_join_the_gaps():
     xs, m, se = curves(one)
     np.testing.assert_array_equal(xs, [0.0])
     np.testing.assert_array_equal(se, [0.0])
+
+
+def test_curves_interpolate_runs_with_different_step_grids():
+    """CEM's iterations take different numbers of steps: curves against env_steps interpolate
+    every run onto the range all of them cover."""
+    from optexp.experiments.grid import curves
+
+    a = {"rows": [{"env_steps": x, "return_mean": y} for x, y in [(0, 0.0), (100, 10.0)]]}
+    b = {"rows": [{"env_steps": x, "return_mean": y} for x, y in [(20, 4.0), (60, 8.0), (90, 2.0)]]}
+    xs, m, se = curves([a, b], "env_steps")
+    assert xs[0] == 20 and xs[-1] == 90 and len(xs) == 100
+    i = int(np.argmin(abs(xs - 60)))
+    ya = xs[i] / 10
+    yb = 8.0 - (xs[i] - 60) * 0.2 if xs[i] >= 60 else 4.0 + (xs[i] - 20) * 0.1
+    assert m[i] == pytest.approx((ya + yb) / 2)
+    assert se[i] == pytest.approx(abs(ya - yb) / 2)  # two values: std/√2 = |a − b|/2

@@ -104,6 +104,8 @@ def test_figure9_thesis_scale_starts_with_a_tiny_override(tmp_path, capsys):
         (["figure9", "--tasks", "standup"], "unknown figure9 task 'standup': use biped, quadruped"),
         (["figure10", "--algos", "lam-0.5"], "unknown figure10 setting 'lam-0.5'"),
         (["figure8", "--envs", "3", "--steps", "100"], "cannot be split over 3"),
+        (["figure8", "--scale", "medium"], "--scale medium is for figure4 only"),
+        (["figure4", "--vf-target", "td_lambda"], "--vf-target does not apply to figure4"),
     ],
 )
 def test_reproduce_bad_flags_are_one_line(argv, msg, tmp_path, capsys):
@@ -112,3 +114,20 @@ def test_reproduce_bad_flags_are_one_line(argv, msg, tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert msg in err and len(err.splitlines()) == 1
+
+
+def test_value_targets_are_eq32_by_default_and_td_lambda_a_variant(tmp_path):
+    """Figures 8-10 fit V to Eq. (32)'s Monte Carlo returns; TD(λ) is the labelled variant."""
+    assert {c.config["vf_target"] for c in figure8.cells()} == {"monte_carlo"}
+    assert {c.config["vf_target"] for c in figure8.cells(vf_target="td_lambda")} == {"td_lambda"}
+    with pytest.raises(ValueError, match="unknown vf_target 'mc'"):
+        figure8.cells(vf_target="mc")
+    by = {c.setting: c.config for c in figure9.cells(figure="figure9")}
+    assert {by[s]["vf_target"] for s in ("lam-0", "lam-0.96", "lam-1")} == {"monte_carlo"}
+    td = {c.setting: c.config for c in figure9.cells(figure="figure10", vf_target="td_lambda")}
+    assert td["lam-0"]["vf_target"] == "td_lambda" and "vf_target" not in td["no-vf"]
+    out = tmp_path / "f8"
+    main(["reproduce", "figure8", *TINY8, "--vf-target", "td_lambda", "--out", str(out)])
+    assert "TD(λ) V targets" in (out / "summary.md").read_text()
+    cfg = json.loads((out / "cartpole" / "g0.9-l0" / "s0" / "run" / "config.json").read_text())
+    assert cfg["vf_target"] == "td_lambda"

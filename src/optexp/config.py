@@ -316,6 +316,12 @@ class TrainConfig:
         check=Int(lo=1, hi=10**12, optional=True),
         default=None,
     )
+    max_env_steps: int | None = _doc(
+        "stop after the iteration in which the run's environment steps reach this budget "
+        "(iters stays the cap; for cem/cma, whose iterations take a varying number of steps)",
+        check=Int(lo=1, hi=10**12, optional=True),
+        default=None,
+    )
     steps_per_iter: int = _doc(
         "environment steps per iteration (batch size; a multiple of num_envs)",
         check=Int(lo=1, hi=10**7),
@@ -434,6 +440,12 @@ class TrainConfig:
         "cem: iterations over which the extra variance falls to 0 [SL06]",
         check=Int(lo=1, hi=10**8),
         default=50,
+    )
+    cem_extra_decay_steps: int | None = _doc(
+        "cem: environment steps over which the extra variance falls to 0 (replaces "
+        "cem_extra_decay_iters when set: a schedule that ends within a step budget)",
+        check=Int(lo=1, hi=10**12, optional=True),
+        default=None,
     )
     policy_hidden: tuple[int, ...] = _doc(
         "policy hidden sizes; empty = linear", check=Sizes(), default=()
@@ -613,7 +625,7 @@ _PG = ("trpo", "npg", "vpg")
 _POP = ("cem", "cma")
 _LINE_SEARCH = ("kl", "max_kl", "backtrack_ratio", "max_backtracks")
 _FISHER = ("fisher", "cg_iters", "cg_damping")
-_CEM_ONLY = ("elite_frac", "cem_extra_var", "cem_extra_decay_iters")
+_CEM_ONLY = ("elite_frac", "cem_extra_var", "cem_extra_decay_iters", "cem_extra_decay_steps")
 _VINE = tuple(f"vine_{k}" for k in ("rollout_len", "actions_per_state", "q_values", "trunk_len"))
 # An explicit non-default value of one of these in its context is a ConfigError (it would do
 # nothing). Left out on purpose: the value-function fields with cem/cma or vine and

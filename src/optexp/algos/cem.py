@@ -3,7 +3,10 @@ Szita and Lőrincz [SL06].
 
 Each iteration: draw n candidates θ_i ~ N(μ, diag(σ²)), run one episode with each, keep the top
 p% (the elite set), refit μ and σ² to it, and add the extra variance Z_t = Z_0 · max(1 − t/T, 0)
-so σ does not collapse early ([SL06] used Z_t = max(5 − t/10, 0): Z_0 = 5, T = 50).
+so σ does not collapse early ([SL06] used Z_t = max(5 − t/10, 0): Z_0 = 5, T = 50). With
+``extra_decay_steps`` S the schedule runs on environment steps instead,
+Z_t = Z_0 · max(1 − s_t/S, 0) with s_t the steps of the iterations before t, so that it ends
+within a step budget whatever the episode lengths are.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ class CrossEntropyMethod(PopulationAlgorithm):
         init_std: float = 1.0,
         extra_var: float = 1.0,
         extra_decay_iters: int = 50,
+        extra_decay_steps: int | None = None,
         **kw: Any,
     ) -> None:
         super().__init__(**kw)
@@ -39,6 +43,9 @@ class CrossEntropyMethod(PopulationAlgorithm):
         self.n_elite = max(1, math.ceil(elite_frac * self.population))
         self.extra_var = extra_var
         self.extra_decay_iters = extra_decay_iters
+        if extra_decay_steps is not None and extra_decay_steps < 1:
+            raise ValueError(f"extra_decay_steps must be >= 1, got {extra_decay_steps}")
+        self.extra_decay_steps = extra_decay_steps
         self.std = np.full(self.evaluator.dim, float(init_std))
 
     @classmethod
@@ -48,10 +55,14 @@ class CrossEntropyMethod(PopulationAlgorithm):
             "init_std": cfg.dfo_init_std,
             "extra_var": cfg.cem_extra_var,
             "extra_decay_iters": cfg.cem_extra_decay_iters,
+            "extra_decay_steps": cfg.cem_extra_decay_steps,
         }
 
     def extra_noise(self) -> float:
-        """Z_t of [SL06], linear decrease to 0 over ``extra_decay_iters`` iterations."""
+        """Z_t of [SL06], linear decrease to 0 over ``extra_decay_iters`` iterations (or over
+        ``extra_decay_steps`` environment steps)."""
+        if self.extra_decay_steps is not None:
+            return self.extra_var * max(1.0 - self.env_steps / self.extra_decay_steps, 0.0)
         return self.extra_var * max(1.0 - self.iter / self.extra_decay_iters, 0.0)
 
     def propose(self) -> np.ndarray:

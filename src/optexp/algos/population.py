@@ -137,6 +137,7 @@ class PopulationAlgorithm:
         self.params = [p for _, p in search_parameters(policy)]
         self.rng = np.random.default_rng(seed)
         self.iter = 0
+        self.env_steps = 0  # environment steps of the iterations before this one
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, env: VecEnv) -> PopulationAlgorithm:
@@ -175,6 +176,7 @@ class PopulationAlgorithm:
         t1 = time.perf_counter()
         stats = self.learn(thetas, returns)
         self.iter += 1
+        self.env_steps += int(steps)
         t2 = time.perf_counter()
         return IterationStats(
             env_steps=steps,
@@ -191,7 +193,11 @@ class PopulationAlgorithm:
         return {
             "policy": self.policy.state_dict(),
             "sampler": {"normalizer": self.normalizer.state_dict(), "env": self.env.get_state()},
-            "algo": {"rng": self.rng.bit_generator.state, "iter": self.iter},
+            "algo": {
+                "rng": self.rng.bit_generator.state,
+                "iter": self.iter,
+                "env_steps": self.env_steps,
+            },
         }
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
@@ -200,3 +206,4 @@ class PopulationAlgorithm:
         self.env.set_state(s["sampler"]["env"])
         self.rng.bit_generator.state = s["algo"]["rng"]
         self.iter = int(s["algo"]["iter"])
+        self.env_steps = int(s["algo"].get("env_steps", 0))

@@ -43,10 +43,17 @@ def _positive(text: str) -> int:
     return v
 
 
-def _check_subset(kind: str, given: tuple[str, ...] | None, allowed: tuple[str, ...], fig: str):
-    """``given`` if every item is allowed (None: all), else a one-line ConfigError."""
+def _check_subset(
+    kind: str,
+    given: tuple[str, ...] | None,
+    allowed: tuple[str, ...],
+    fig: str,
+    default: tuple[str, ...] | None = None,
+):
+    """``given`` if every item is allowed (None: ``default``, else all), else a one-line
+    ConfigError."""
     if given is None:
-        return allowed
+        return allowed if default is None else default
     bad = [s for s in given if s not in allowed]
     if bad:
         raise ConfigError(f"unknown {fig} {kind} {bad[0]!r}: use {', '.join(allowed)}")
@@ -69,9 +76,17 @@ def add_reproduce_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--scale",
         default="small",
-        choices=("small", "thesis"),
+        choices=("small", "medium", "thesis"),
         help="small: sized to this 2-core machine (figure8 about 40 min, the others about 2 "
-        "hours each); thesis: the thesis's batches, iterations and seeds (default: small)",
+        "hours each); medium (figure4 only): 4× small's budget; thesis: the thesis's batches, "
+        "iterations and seeds (default: small)",
+    )
+    r.add_argument(
+        "--vf-target",
+        default=None,
+        choices=("monte_carlo", "td_lambda"),
+        help="figure8/9/10: the value fit's targets, monte_carlo (Eq. 32, the default) or "
+        "td_lambda (sec. 4.5's footnote, a labelled variant; default --out gets a -td suffix)",
     )
     r.add_argument(
         "--seeds",
@@ -124,7 +139,8 @@ def add_reproduce_parser(sub: argparse._SubParsersAction) -> None:
         type=_csv,
         default=None,
         help="comma-separated subset of the figure's settings (figure4: trpo, vine, npg, "
-        "empirical, max-kl, cem, cma; figure9/10: lam-0, lam-0.96, lam-1, no-vf; default: all)",
+        "empirical, max-kl, cem, cma, trpo-gae, and the extras trpo-time, trpo-vf; figure9/10: "
+        "lam-0, lam-0.96, lam-1, no-vf; default: all but figure4's extras)",
     )
     r.add_argument("--out", default=None, help="grid folder (default: figures/<figure>-<scale>)")
     r.add_argument(
@@ -152,19 +168,24 @@ def run_reproduce(args: argparse.Namespace) -> None:
 
 def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
     fig = args.figure
-    out = Path(args.out or f"figures/{fig}-{args.scale}")
+    td = getattr(args, "vf_target", None) == "td_lambda"
+    out = Path(args.out or f"figures/{fig}-{args.scale}" + ("-td" if td else ""))
+    if args.scale == "medium" and fig != "figure4":
+        raise ConfigError(f"--scale medium is for figure4 only ({fig}: small or thesis)")
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {str(out)!r} is an existing file, not a folder")
     given = {
         "--gammas": args.gammas, "--lams": args.lams, "--envs": args.envs,
         "--steps": args.steps, "--tasks": args.tasks, "--algos": args.algos,
+        "--vf-target": getattr(args, "vf_target", None),
     }  # fmt: skip
     allowed = {
         "figure4": ("--tasks", "--algos"),
-        "figure8": ("--gammas", "--lams", "--envs", "--steps"),
-        "figure9": ("--steps", "--tasks", "--algos"),
-        "figure10": ("--steps", "--tasks", "--algos"),
+        "figure8": ("--gammas", "--lams", "--envs", "--steps", "--vf-target"),
+        "figure9": ("--steps", "--tasks", "--algos", "--vf-target"),
+        "figure10": ("--steps", "--tasks", "--algos", "--vf-target"),
     }[fig]
+    vf_target = getattr(args, "vf_target", None) or "monte_carlo"
     for flag, v in given.items():
         if v is not None and flag not in allowed:
             raise ConfigError(f"{flag} does not apply to {fig} (it takes {', '.join(allowed)})")
@@ -178,7 +199,13 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             scale=args.scale,
             seeds=args.seeds or 5,
             tasks=_check_subset("task", args.tasks, figure4.TASKS, fig),
-            settings=_check_subset("setting", args.algos, figure4.SETTINGS, fig),
+            settings=_check_subset(
+                "setting",
+                args.algos,
+                (*figure4.SETTINGS, *figure4.EXTRA_SETTINGS),
+                fig,
+                default=figure4.SETTINGS,
+            ),
             workers=args.workers,
             retry_failed=args.retry_failed,
         )
@@ -194,6 +221,7 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             lams=args.lams or figure8.LAMBDAS,
             envs=args.envs,
             steps=args.steps,
+            vf_target=vf_target,
             workers=args.workers,
             retry_failed=args.retry_failed,
         )
@@ -209,6 +237,7 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             settings=_check_subset("setting", args.algos, figure9.SETTINGS, fig),
             iters=args.iters,
             steps=args.steps,
+            vf_target=vf_target,
             workers=args.workers,
             retry_failed=args.retry_failed,
         )

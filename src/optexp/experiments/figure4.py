@@ -3,22 +3,41 @@
 Tasks: the cart-pole (linear policy), and the swimmer, hopper and walker with the thesis's
 rewards (``ThesisSwimmer-v0`` …, :mod:`optexp.envs.locomotion`). Settings (the curves):
 
-============  =======================================================================
-``trpo``      single-path TRPO (sec. 3.5.1)
-``vine``      vine TRPO (sec. 3.5.2)
-``npg-<s>``   natural gradient with fixed step size s, swept in factors of three
-``empirical`` TRPO with the empirical FIM (sec. 3.6)
-``max-kl``    TRPO with the max-KL constraint of Eq. (13) (cart-pole only, as the thesis)
-``cem``       cross-entropy method, Algorithm 1 with [SL06]'s extra noise
-``cma``       CMA-ES
-============  =======================================================================
+==============  =====================================================================
+``trpo``        single-path TRPO (sec. 3.5.1): Q̂ the discounted return along the trajectory
+``vine``        vine TRPO (sec. 3.5.2)
+``npg-<s>``     natural gradient with fixed step size s, swept in factors of about three
+``empirical``   TRPO with the empirical FIM (sec. 3.6)
+``max-kl``      TRPO with the max-KL constraint of Eq. (13) (cart-pole only, as the thesis)
+``cem``         cross-entropy method, Algorithm 1 with [SL06]'s extra noise
+``cma``         CMA-ES
+``trpo-gae``    extra, labelled: chapter 4's TRPO, GAE(γ, λ) from a fitted V (standardized Â)
+``trpo-time``   extra (``--algos``): Q̂ minus sec. 4.6.3's time-dependent baseline
+``trpo-vf``     extra (``--algos``): Q̂ minus a fitted V (Algorithm 2; V fitted to Q̂, Eq. 32)
+==============  =====================================================================
+
+Chapter 3's set-up (the default rows): every single-path method (trpo, npg, empirical, max-kl)
+uses ``advantage = returns`` with no baseline and no advantage standardization, i.e. Eq. (16)
+with the raw Monte Carlo Q̂, and the natural gradient's fixed step is on that raw objective (so
+its sweep is on another scale than a standardized one). Segments the batch's end cuts are left
+out of the update (they have no complete return).
+
+Equal budgets: every method but the vine (whose simulator steps Table 2 sets through H and the
+Q-values) gets the same environment steps per task, ``iters × steps``. The single-path methods
+take ``steps`` per iteration; CEM and CMA, whose iterations take a varying number of steps
+(one episode per candidate), run until their steps reach the budget (``max_env_steps``), and
+CEM's extra noise falls to zero over the first half of the budget (``cem_extra_decay_steps``),
+so it ends within the run. The plot is against environment steps; the summary gives each
+setting's steps used, its median KL per step and its return over the last 10% of the budget.
 
 ``--scale thesis`` uses Table 2's batch sizes and 200 iterations (a many-core job);
-``--scale small`` shrinks batches and iterations so the whole grid finishes in about two hours
-on a 2-core machine. Both keep δ = 0.01, γ = 0.99, Table 2's network sizes and vine parameters
-(H, K) and five seeds. The plot shows, per task, mean ± standard error over seeds of each
-iteration's mean episode return (the natural gradient's best step size per task, as the thesis
-"took the best value according to the final performance"); the table lists every setting.
+``--scale small`` shrinks batches and iterations so that the cart-pole panel takes minutes and
+the whole grid a few hours on a 2-core machine; ``--scale medium`` runs 4× small's budget
+(100 iterations of 5000 steps), about 6 h for the locomotion tasks' main rows on this
+machine's two workers. All keep δ = 0.01, γ = 0.99, Table 2's network sizes and vine
+parameters (H, K) and five seeds. The plot shows, per task, mean ± standard error over seeds
+(the natural gradient at its best step size per task, as the thesis "took the best value
+according to the final performance"); the table lists every setting.
 """
 
 from __future__ import annotations
@@ -26,11 +45,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from optexp.experiments.grid import Cell, collect, plot_panels, run_grid, summary_table
+from optexp.experiments.grid import Cell, collect, plot_panels, run_grid
 
 TASKS = ("cartpole", "swimmer", "hopper", "walker")
-SETTINGS = ("trpo", "vine", "npg", "empirical", "max-kl", "cem", "cma")
-NPG_STEPS = (0.1, 0.3, 1.0, 3.0, 9.0, 27.0)  # factors of three (sec. 3.8.1)
+SETTINGS = ("trpo", "vine", "npg", "empirical", "max-kl", "cem", "cma", "trpo-gae")
+EXTRA_SETTINGS = ("trpo-time", "trpo-vf")
+# factors of about three (sec. 3.8.1), on the raw objective: Q̂ is not standardized
+NPG_STEPS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
 ENV_IDS = {
     "cartpole": "ContinuousCartPole-v0",
     "swimmer": "ThesisSwimmer-v0",
@@ -52,6 +73,12 @@ SCALES: dict[str, dict[str, dict[str, Any]]] = {
         "hopper": {"iters": 25, "steps": 5_000, "envs": 5, "trunk": 400, "q": 100, "pop": 10},
         "walker": {"iters": 25, "steps": 5_000, "envs": 5, "trunk": 400, "q": 100, "pop": 10},
     },
+    "medium": {
+        "cartpole": {"iters": 100, "steps": 5_000, "envs": 5, "trunk": 400, "q": 200, "pop": 20},
+        "swimmer": {"iters": 100, "steps": 5_000, "envs": 5, "trunk": 400, "q": 100, "pop": 20},
+        "hopper": {"iters": 100, "steps": 5_000, "envs": 5, "trunk": 400, "q": 100, "pop": 20},
+        "walker": {"iters": 100, "steps": 5_000, "envs": 5, "trunk": 400, "q": 100, "pop": 20},
+    },
     "thesis": {
         t: {
             "iters": 200,
@@ -64,6 +91,12 @@ SCALES: dict[str, dict[str, dict[str, Any]]] = {
         for t in TASKS
     },
 }
+
+
+def budget(task: str, scale: str) -> int:
+    """The environment steps every method but the vine gets on ``task``: iters × steps."""
+    sc = SCALES[scale][task]
+    return int(sc["iters"] * sc["steps"])
 
 
 def setting_config(task: str, setting: str, scale: str) -> dict[str, Any]:
@@ -84,9 +117,21 @@ def setting_config(task: str, setting: str, scale: str) -> dict[str, Any]:
         base.update(normalize_obs=True, vf_hidden=(64, 64), lam=0.97, fvp_subsample=0.1)
     if task == "walker":  # recorded in each run's config.json: the reward's impact clip
         base["env_kwargs"] = {"impact_clip": 1.0}
+    # chapter 3 (sec. 3.5.1): Q̂ the discounted return along the trajectory, no baseline, the
+    # raw objective of Eq. (16) (no standardization: npg's fixed step is on this scale)
+    ch3 = {"advantage": "returns", "baseline": "none", "normalize_advantages": False}
     algo, _, arg = setting.partition("-")
     if setting == "trpo":
+        return {**base, **ch3, "algo": "trpo"}
+    if setting == "trpo-gae":  # chapter 4's estimator (Eq. 26), standardized Â
         return {**base, "algo": "trpo"}
+    if setting == "trpo-time":  # Q̂ − b(k_t), sec. 4.6.3's time-dependent baseline
+        return {**base, **ch3, "algo": "trpo", "baseline": "time"}
+    if setting == "trpo-vf":  # Q̂ − V(s_t), V fitted to Q̂ (Algorithm 2, Eq. 32)
+        return {
+            **base, **ch3, "algo": "trpo", "baseline": "value_function",
+            "vf_target": "monte_carlo",
+        }  # fmt: skip
     if setting == "vine":
         return {
             **base,
@@ -99,19 +144,28 @@ def setting_config(task: str, setting: str, scale: str) -> dict[str, Any]:
             "vine_q_values": sc["q"],
         }
     if algo == "npg":
-        return {**base, "algo": "npg", "npg_step_size": float(arg)}
+        return {**base, **ch3, "algo": "npg", "npg_step_size": float(arg)}
     if setting == "empirical":
-        return {**base, "algo": "trpo", "fisher": "empirical"}
+        return {**base, **ch3, "algo": "trpo", "fisher": "empirical"}
     if setting == "max-kl":
-        return {**base, "algo": "trpo", "kl": "max"}
+        return {**base, **ch3, "algo": "trpo", "kl": "max"}
     if setting in ("cem", "cma"):
-        return {
+        b = budget(task, scale)
+        out = {
             **base,
             "algo": setting,
             "population": sc["pop"],
             "dfo_init_std": 0.5 if task != "cartpole" else 1.0,
+            # a cap that cannot bind: an iteration takes >= 1 step per candidate
+            "iters": -(-b // sc["pop"]),
+            "max_env_steps": b,  # the same environment steps as the single-path methods
+            "checkpoint_every": 10,
         }
-    raise ValueError(f"unknown Figure 4 setting {setting!r}: use {', '.join(SETTINGS)}")
+        if setting == "cem":
+            out["cem_extra_decay_steps"] = b // 2  # [SL06]'s noise ends within the budget
+        return out
+    known = ", ".join((*SETTINGS, *EXTRA_SETTINGS))
+    raise ValueError(f"unknown Figure 4 setting {setting!r}: use {known}")
 
 
 def expand_settings(settings: tuple[str, ...], task: str) -> list[str]:
@@ -137,7 +191,7 @@ def cells(
         if t not in TASKS:
             raise ValueError(f"unknown Figure 4 task {t!r}: use {', '.join(TASKS)}")
     if scale not in SCALES:
-        raise ValueError(f"unknown scale {scale!r}: use small or thesis")
+        raise ValueError(f"unknown scale {scale!r}: use {', '.join(SCALES)}")
     out = []
     for t in tasks:
         for s in expand_settings(settings, t):
@@ -152,17 +206,80 @@ def cells(
     return out
 
 
+def run_figures(run: dict[str, Any]) -> dict[str, float]:
+    """One finished run's summary figures: ``env_steps`` used, ``median_kl`` (the median over
+    iterations of the mean KL between successive policies; NaN for cem/cma, which take no
+    trust-region step) and ``budget_return`` (the mean of the iterations' mean returns over the
+    last 10% of the run's environment steps: the same window for every method on an equal
+    budget, whatever its steps per iteration)."""
+    import math
+
+    import numpy as np
+
+    rows = run["rows"]
+    if not rows:
+        return {"env_steps": 0.0, "median_kl": math.nan, "budget_return": math.nan}
+    steps = float(rows[-1]["env_steps"])
+    kl = np.array([r.get("kl", math.nan) for r in rows], dtype=float)
+    med = float(np.nanmedian(kl)) if np.isfinite(kl).any() else math.nan
+    tail = [
+        r["return_mean"] for r in rows
+        if r["env_steps"] > 0.9 * steps and math.isfinite(r["return_mean"])
+    ]  # fmt: skip
+    ret = float(np.mean(tail)) if tail else float(run["final_return"])
+    return {"env_steps": steps, "median_kl": med, "budget_return": ret}
+
+
 def best_npg(groups: dict, task: str) -> str | None:
-    """The natural-gradient step size with the best mean final return on ``task``."""
+    """The natural-gradient step size with the best mean return over the last 10% of the
+    budget on ``task``."""
     import numpy as np
 
     best, best_v = None, -np.inf
     for (t, s), runs in groups.items():
         if t == task and s.startswith("npg-"):
-            v = float(np.nanmean([r["final_return"] for r in runs]))
+            v = float(np.nanmean([run_figures(r)["budget_return"] for r in runs]))
             if v > best_v:
                 best, best_v = s, v
     return best
+
+
+def budget_table(
+    groups: dict[tuple[str, str], list[dict[str, Any]]],
+    tasks: tuple[str, ...],
+    settings: list[str],
+    scale: str,
+) -> str:
+    """Markdown: per task and setting, seeds, environment steps used, median KL per step and
+    the return over the last 10% of the steps (mean ± s.e., every seed)."""
+    import math
+
+    import numpy as np
+
+    from optexp.experiments.grid import mean_se
+
+    lines = []
+    for t in tasks:
+        lines.append(f"- {t}: budget {budget(t, scale):,} environment steps (vine: Table 2's H, K)")
+    lines += [
+        "",
+        "| task | setting | seeds | env steps used | median KL per step | return, last 10% of "
+        "steps, mean ± s.e. | every seed |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for t in tasks:
+        for s in settings:
+            runs = sorted(groups.get((t, s), []), key=lambda r: r["seed"])
+            if not runs:
+                continue
+            figs = [run_figures(r) for r in runs]
+            m, se, n = mean_se([f["budget_return"] for f in figs])
+            steps = float(np.mean([f["env_steps"] for f in figs]))
+            kls = [f["median_kl"] for f in figs if math.isfinite(f["median_kl"])]
+            kl = f"{float(np.mean(kls)):.3g}" if kls else "—"
+            each = ", ".join(f"{f['budget_return']:.1f}" for f in figs)
+            lines.append(f"| {t} | {s} | {n} | {steps:,.0f} | {kl} | {m:.1f} ± {se:.1f} | {each} |")
+    return "\n".join(lines)
 
 
 def reproduce(
@@ -190,10 +307,13 @@ def reproduce(
         log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
 
     run_grid(grid, out, workers=workers, retry_failed=retry_failed, on_done=done)
-    return summarize(grid, out, tasks, settings)
+    return summarize(grid, out, tasks, settings, scale)
 
 
-def summarize(grid: list[Cell], out: Path, tasks: tuple[str, ...], settings: tuple[str, ...]):
+def summarize(
+    grid: list[Cell], out: Path, tasks: tuple[str, ...], settings: tuple[str, ...],
+    scale: str = "small",
+):  # fmt: skip
     import json
 
     groups = collect(grid, out)
@@ -202,7 +322,12 @@ def summarize(grid: list[Cell], out: Path, tasks: tuple[str, ...], settings: tup
         for s in expand_settings(settings, t):
             if s not in all_settings:
                 all_settings.append(s)
-    table = summary_table(groups, tasks, all_settings)
+    table = (
+        "Figure 4 (optexp): chapter 3's single-path estimator (Q̂ the discounted return, no "
+        "baseline, raw objective) for trpo, npg, empirical and max-kl; trpo-gae is chapter 4's "
+        "GAE with a fitted V. Every method but the vine on the same environment-step budget.\n\n"
+    )
+    table += budget_table(groups, tasks, all_settings, scale)
     notes = []
     for t in tasks:
         b = best_npg(groups, t)
@@ -222,13 +347,19 @@ def summarize(grid: list[Cell], out: Path, tasks: tuple[str, ...], settings: tup
         )
         table += "\n".join(notes)
     (out / "summary.md").write_text(table + "\n")
-    (out / "summary.json").write_text(
-        json.dumps(
-            {f"{t}/{s}": [r["final_return"] for r in runs] for (t, s), runs in groups.items()},
-            indent=2,
-        )
-    )
-    # the plot: natural gradient at its best step size per task
+    summary = {}
+    for (t, s), runs in groups.items():
+        runs = sorted(runs, key=lambda r: r["seed"])
+        figs = [run_figures(r) for r in runs]
+        summary[f"{t}/{s}"] = {
+            "seeds": [r["seed"] for r in runs],
+            "budget_return": [f["budget_return"] for f in figs],
+            "env_steps": [f["env_steps"] for f in figs],
+            "median_kl": [None if f["median_kl"] != f["median_kl"] else f["median_kl"]
+                          for f in figs],
+        }  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    # the plot: natural gradient at its best step size per task, against environment steps
     plot_groups = {}
     best = {t: best_npg(groups, t) for t in tasks}
     for (t, s), runs in groups.items():
@@ -241,6 +372,8 @@ def summarize(grid: list[Cell], out: Path, tasks: tuple[str, ...], settings: tup
     paths = {"table": out / "summary.md", "json": out / "summary.json"}
     if plot_groups:
         paths["plot"] = plot_panels(
-            plot_groups, tasks, curve_names, out / "figure4.png", title="Figure 4 (optexp)"
-        )
+            plot_groups, tasks, curve_names, out / "figure4.png",
+            title="Figure 4 (optexp): chapter 3's estimator, equal step budgets",
+            x="env_steps",
+        )  # fmt: skip
     return paths

@@ -9,7 +9,10 @@ last progress row is the batch of the policy after ``iters`` updates (row 0 is t
 policy). The curves are the γ = 0.99 row of the grid; the heat map reads row ``iters``.
 
 Setup (sec. 4.6.2): linear policy, one 20-unit tanh hidden layer for V fitted by the trust
-region of Eq. (33-34) on TD(λ) targets, TRPO with δ = 0.01. Batches are ``num_envs`` × 1000
+region of Eq. (33-34) on Eq. (32)'s Monte Carlo targets (the discounted return; the default,
+``vf_target = monte_carlo``; TD(λ) targets, ``td_lambda``, are a labelled variant: the
+thesis's footnote says they made no difference, but at λ = 0 they fit V by TD(0)), TRPO with
+δ = 0.01. Batches are ``num_envs`` × 1000
 steps: ``--scale thesis`` uses 20 × 1000 (the thesis's "20 trajectories of at most 1000 steps"
 once the pole balances for the whole 1000 steps; our sampler collects a fixed number of steps,
 so early batches hold more, shorter, episodes than the thesis's) and 21 seeds; ``small``, the
@@ -51,8 +54,23 @@ def setting(gamma: float, lam: float) -> str:
     return f"g{gamma:g}-l{lam:g}"
 
 
+VF_TARGETS = ("monte_carlo", "td_lambda")
+TARGET_LABEL = {"monte_carlo": "Monte Carlo V targets (Eq. 32)", "td_lambda": "TD(λ) V targets"}
+
+
+def _check_target(vf_target: str) -> None:
+    if vf_target not in VF_TARGETS:
+        raise ValueError(f"unknown vf_target {vf_target!r}: use {', '.join(VF_TARGETS)}")
+
+
 def cell_config(
-    gamma: float, lam: float, *, iters: int, envs: int, steps: int | None = None
+    gamma: float,
+    lam: float,
+    *,
+    iters: int,
+    envs: int,
+    steps: int | None = None,
+    vf_target: str = "monte_carlo",
 ) -> dict[str, Any]:
     """The ``TrainConfig`` keys of one (γ, λ) run: the cart-pole's thesis setup."""
     return {
@@ -67,7 +85,7 @@ def cell_config(
         "policy_hidden": (),
         "vf_hidden": (20,),
         "vf_fit": "trust_region",
-        "vf_target": "td_lambda",
+        "vf_target": vf_target,
         "torch_threads": 1,
     }
 
@@ -81,6 +99,7 @@ def cells(
     lams: tuple[float, ...] = LAMBDAS,
     envs: int | None = None,
     steps: int | None = None,
+    vf_target: str = "monte_carlo",
 ) -> list[Cell]:
     """Every run of the figure: the γ × λ grid (γ = 0.99 always included, for the curves)."""
     if scale not in SCALES:
@@ -91,6 +110,7 @@ def cells(
             raise ValueError(f"{name} values must lie in [0, 1], got {list(grid)}")
     if iters < 1:
         raise ValueError(f"iters must be >= 1, got {iters}")
+    _check_target(vf_target)
     sc = SCALES[scale]
     n_seeds = sc["seeds"] if seeds is None else seeds
     n_envs = sc["envs"] if envs is None else envs
@@ -99,7 +119,12 @@ def cells(
     gs = tuple(sorted({*gammas, CURVE_GAMMA}))
     # seed-major: a grid stopped part-way has whole heat maps for the seeds it finished
     return [
-        Cell(TASK, setting(g, lm), s, cell_config(g, lm, iters=iters, envs=n_envs, steps=steps))
+        Cell(
+            TASK,
+            setting(g, lm),
+            s,
+            cell_config(g, lm, iters=iters, envs=n_envs, steps=steps, vf_target=vf_target),
+        )
         for s in range(n_seeds)
         for g in gs
         for lm in lams
@@ -116,6 +141,7 @@ def reproduce(
     lams: tuple[float, ...] = LAMBDAS,
     envs: int | None = None,
     steps: int | None = None,
+    vf_target: str = "monte_carlo",
     workers: int = 1,
     retry_failed: bool = False,
     log: Any = print,
@@ -124,9 +150,10 @@ def reproduce(
     ``summary.md`` and ``summary.json`` to ``out``. Returns the written paths."""
     out = Path(out)
     grid = cells(
-        scale=scale, seeds=seeds, iters=iters, gammas=gammas, lams=lams, envs=envs, steps=steps
-    )
-    log(f"figure8 ({scale}): {len(grid)} runs in {out}")
+        scale=scale, seeds=seeds, iters=iters, gammas=gammas, lams=lams, envs=envs, steps=steps,
+        vf_target=vf_target,
+    )  # fmt: skip
+    log(f"figure8 ({scale}, {TARGET_LABEL[vf_target]}): {len(grid)} runs in {out}")
     n_done = [0]
 
     def done(r: dict[str, Any]) -> None:
@@ -158,9 +185,10 @@ def heat_values(
 def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...]):
     groups = collect(grid, out)
     gammas = tuple(sorted({float(c.config["gamma"]) for c in grid}))
+    label = TARGET_LABEL[str(grid[0].config["vf_target"])]
     m, se, n = heat_values(groups, gammas, lams, iters)
     lines = [
-        f"Mean episode return after {iters} iterations (mean ± s.e. over seeds; n seeds).",
+        f"Mean episode return after {iters} iterations (mean ± s.e. over seeds; n seeds); {label}.",
         "",
         "| γ \\ λ | " + " | ".join(f"{lm:g}" for lm in lams) + " |",
         "|---|" + "---|" * len(lams),
@@ -207,7 +235,7 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
             ["λ sweep"],
             [f"λ={lm:g}" for lm in lams],
             out / "figure8-curves.png",
-            title=f"Figure 8 left (optexp): cart-pole, γ = {CURVE_GAMMA:g}",
+            title=f"Figure 8 left (optexp): cart-pole, γ = {CURVE_GAMMA:g}, {label}",
         )
     if np.isfinite(m).any():
         paths["heatmap"] = plot_heatmap(
@@ -217,6 +245,6 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
             out / "figure8-heatmap.png",
             row_label="γ",
             col_label="λ",
-            title=f"Figure 8 right (optexp): mean return after {iters} iterations",
+            title=f"Figure 8 right (optexp): return after {iters} iterations, {label}",
         )
     return paths

@@ -59,8 +59,16 @@ SCALES: dict[str, dict[str, dict[str, int]]] = {
 }
 
 
-def setting_config(task: str, setting: str, scale: str) -> dict[str, Any]:
-    """The ``TrainConfig`` keys of one curve at ``scale``."""
+VF_TARGETS = ("monte_carlo", "td_lambda")
+
+
+def setting_config(
+    task: str, setting: str, scale: str, vf_target: str = "monte_carlo"
+) -> dict[str, Any]:
+    """The ``TrainConfig`` keys of one curve at ``scale``; V is fitted to ``vf_target``
+    (Eq. 32's Monte Carlo returns by default; ``td_lambda`` is the labelled variant)."""
+    if vf_target not in VF_TARGETS:
+        raise ValueError(f"unknown vf_target {vf_target!r}: use {', '.join(VF_TARGETS)}")
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}: use {', '.join(TASKS)}")
     if scale not in SCALES:
@@ -86,7 +94,7 @@ def setting_config(task: str, setting: str, scale: str) -> dict[str, Any]:
         return {**base, "baseline": "time", "lam": 1.0}
     kind, _, lam = setting.partition("-")
     if kind == "lam" and setting in SETTINGS:
-        return {**base, "lam": float(lam)}
+        return {**base, "lam": float(lam), "vf_target": vf_target}
     raise ValueError(f"unknown setting {setting!r}: use {', '.join(SETTINGS)}")
 
 
@@ -99,6 +107,7 @@ def cells(
     settings: tuple[str, ...] = SETTINGS,
     iters: int | None = None,
     steps: int | None = None,
+    vf_target: str = "monte_carlo",
 ) -> list[Cell]:
     """Every run of ``figure``; ``seeds``, ``iters`` and ``steps`` (per batch) override the
     scale's (``steps`` keeps the scale's environments where it divides evenly, else uses one)."""
@@ -112,7 +121,7 @@ def cells(
     out = []
     for t in tasks:
         for s in settings:
-            cfg = setting_config(t, s, scale)
+            cfg = setting_config(t, s, scale, vf_target)
             if iters is not None:
                 cfg["iters"] = iters
             if steps is not None:
@@ -134,6 +143,7 @@ def reproduce(
     settings: tuple[str, ...] = SETTINGS,
     iters: int | None = None,
     steps: int | None = None,
+    vf_target: str = "monte_carlo",
     workers: int = 1,
     retry_failed: bool = False,
     log: Any = print,
@@ -143,9 +153,10 @@ def reproduce(
     out = Path(out)
     grid = cells(
         figure=figure, scale=scale, seeds=seeds, tasks=tasks, settings=settings, iters=iters,
-        steps=steps,
+        steps=steps, vf_target=vf_target,
     )  # fmt: skip
-    log(f"{figure} ({scale}): {len(grid)} runs in {out}")
+    label = "Monte Carlo V targets (Eq. 32)" if vf_target == "monte_carlo" else "TD(λ) V targets"
+    log(f"{figure} ({scale}, {label}): {len(grid)} runs in {out}")
     n_done = [0]
 
     def done(r: dict[str, Any]) -> None:
@@ -156,7 +167,8 @@ def reproduce(
     run_grid(grid, out, workers=workers, retry_failed=retry_failed, on_done=done)
     shown = tuple(dict.fromkeys(c.task for c in grid))
     groups = collect(grid, out)
-    (out / "summary.md").write_text(summary_table(groups, shown, settings) + "\n")
+    head = f"{figure}, γ = {GAMMA:g}, {label} (no-vf fits no V).\n\n"
+    (out / "summary.md").write_text(head + summary_table(groups, shown, settings) + "\n")
     (out / "summary.json").write_text(
         json.dumps(
             {f"{t}/{s}": [r["final_return"] for r in runs] for (t, s), runs in groups.items()},
@@ -167,6 +179,6 @@ def reproduce(
     if groups:
         paths["plot"] = plot_panels(
             groups, shown, settings, out / f"{figure}.png",
-            title=f"{figure.capitalize()} (optexp): γ = {GAMMA:g}, mean return ± s.e.",
+            title=f"{figure.capitalize()} (optexp): γ = {GAMMA:g}, {label}, mean ± s.e.",
         )  # fmt: skip
     return paths

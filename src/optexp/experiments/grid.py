@@ -268,6 +268,11 @@ def curves(runs: list[dict[str, Any]], x: str = "iteration") -> tuple[np.ndarray
         return np.zeros(0), np.zeros(0), np.zeros(0)
     xs = np.array([row[x] for row in runs[0]["rows"][:n]], dtype=float)
     Y = np.array([[row["return_mean"] for row in r["rows"][:n]] for r in runs], dtype=float)
+    each_x = [np.array([row[x] for row in r["rows"]], dtype=float) for r in runs]
+    if x != "iteration" and not all(
+        len(e) == len(each_x[0]) and np.array_equal(e, each_x[0]) for e in each_x
+    ):
+        xs, Y = _on_common_x(runs, each_x)
     keep = np.isfinite(Y).any(0)
     Y = Y[:, keep]  # [seeds, n']
     ok = np.isfinite(Y)
@@ -276,6 +281,25 @@ def curves(runs: list[dict[str, Any]], x: str = "iteration") -> tuple[np.ndarray
     var = np.where(ok, (Y - m) ** 2, 0.0).sum(0) / np.maximum(k - 1, 1)
     se = np.where(k > 1, np.sqrt(var / k), 0.0)
     return xs[keep], m, se
+
+
+def _on_common_x(
+    runs: list[dict[str, Any]], each_x: list[np.ndarray], points: int = 100
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each run's ``return_mean`` linearly interpolated onto ``points`` x values spanning the
+    range every run covers (runs whose iterations take different numbers of environment
+    steps, as CEM's): (x ``[points]``, Y ``[runs, points]``, NaN where a run has no finite
+    value on both sides)."""
+    lo = max(float(e[0]) for e in each_x)
+    hi = min(float(e[-1]) for e in each_x)
+    grid = np.linspace(lo, hi, points) if hi > lo else np.array([hi])
+    Y = np.full((len(runs), grid.size), np.nan)
+    for i, (r, e) in enumerate(zip(runs, each_x, strict=True)):
+        y = np.array([row["return_mean"] for row in r["rows"]], dtype=float)
+        ok = np.isfinite(y)
+        if ok.any():
+            Y[i] = np.interp(grid, e[ok], y[ok], left=np.nan, right=np.nan)
+    return grid, Y
 
 
 def plot_panels(

@@ -90,7 +90,8 @@ class RunResult:
         run_dir: the run folder.
         rows: its progress rows.
         status: ``"completed"`` (all iterations), ``"target_reached"`` (stopped at
-            ``target_return``) or ``"already_finished"`` (a resume with nothing left to do).
+            ``target_return``), ``"budget_reached"`` (stopped at ``max_env_steps``) or
+            ``"already_finished"`` (a resume with nothing left to do).
     """
 
     run_dir: Path
@@ -194,10 +195,13 @@ def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
             st = loaded.state
             start, steps, wall = st["next_iter"], st["env_steps"], st["wall_time"]
             stopped = st.get("stopped")
-        if start >= cfg.iters or (stopped == "target_return" and not changes):
+        spent = cfg.max_env_steps is not None and steps >= cfg.max_env_steps
+        if start >= cfg.iters or (stopped == "target_return" and not changes) or spent:
             why = (
                 f"reached target_return {cfg.target_return} at iteration {start - 1}"
                 if stopped == "target_return"
+                else f"{steps} environment steps reach max_env_steps {cfg.max_env_steps}"
+                if spent
                 else f"{start} of {cfg.iters} iterations done"
             )
             print(
@@ -263,7 +267,8 @@ def _loop(
             logger.log(row)
             last = it + 1 == cfg.iters
             reached = cfg.target_return is not None and row["return_mean"] >= cfg.target_return
-            if (it + 1) % cfg.checkpoint_every == 0 or last or reached:
+            spent = cfg.max_env_steps is not None and env_steps >= cfg.max_env_steps
+            if (it + 1) % cfg.checkpoint_every == 0 or last or reached or spent:
                 save_checkpoint(
                     run_dir,
                     it + 1,
@@ -274,13 +279,20 @@ def _loop(
                         "components": c.state_dict(),
                         "torch_rng": torch.get_rng_state(),
                         "config": cfg.to_dict(),
-                        "stopped": "target_return" if reached else None,
+                        "stopped": "target_return"
+                        if reached
+                        else "max_env_steps"
+                        if spent
+                        else None,
                     },
                     keep=cfg.keep_checkpoints,
                 )
                 last_saved = it + 1
             if reached:
                 status = "target_reached"
+                break
+            if spent:
+                status = "budget_reached"
                 break
     except KeyboardInterrupt:
         logger.close()  # stop the progress bar before the message
