@@ -42,3 +42,25 @@ def test_cem_extra_noise_on_environment_steps():
     cem.load_state_dict(st)
     assert cem.env_steps > 1500
     c.env.close()
+
+
+def test_config_json_names_no_machine_path(tmp_path, monkeypatch):
+    """Item 7 of issue 21: a committed run folder must not store the absolute path of the
+    machine that ran it; resuming from another place still works."""
+    import json
+    import shutil
+
+    from optexp.run.run_dir import portable_out
+
+    monkeypatch.chdir(tmp_path)
+    kw = {"iters": 1, "steps_per_iter": 200, "num_envs": 2, "progress": False}
+    optexp.train(out=str(tmp_path / "a" / "run"), **kw)
+    assert json.loads((tmp_path / "a" / "run" / "config.json").read_text())["out"] == "a/run"
+    optexp.train(out="b/run", **kw)
+    assert json.loads((tmp_path / "b" / "run" / "config.json").read_text())["out"] == "b/run"
+    assert portable_out("/elsewhere/x/run") == "run" and portable_out("") == ""
+    moved = tmp_path / "moved"
+    shutil.move(str(tmp_path / "a" / "run"), moved)
+    res = optexp.train(resume=str(moved), iters=2, progress=False)
+    assert len(res.rows) == 2
+    assert str(tmp_path) not in (moved / "config.json").read_text()

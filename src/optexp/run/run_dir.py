@@ -96,7 +96,24 @@ def read_config_json(path: Path) -> dict[str, Any]:
     return data
 
 
+def portable_out(out: str) -> str:
+    """``out`` as ``config.json`` stores it: relative to the current directory when the folder
+    lies under it, else the folder's name only, so that a committed run folder names no
+    machine's paths (``out`` is never read back: a resume uses the folder it is given)."""
+    if not out:
+        return out
+    p = Path(out)
+    if not p.is_absolute():
+        return p.as_posix()
+    try:
+        return p.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return p.name
+
+
 def write_config_json(path: Path, cfg: dict[str, Any]) -> None:
+    if "out" in cfg:
+        cfg = {**cfg, "out": portable_out(str(cfg["out"]))}
     atomic_write_bytes(path / CONFIG, (json.dumps(cfg, indent=2) + "\n").encode())
 
 
