@@ -32,10 +32,11 @@ def test_figure8_grid_resume_and_plots(tmp_path, monkeypatch, capsys):
     out = tmp_path / "f8"
     calls = _count_cells(monkeypatch)
     main(["reproduce", "figure8", *TINY8, "--out", str(out)])
-    # γ = 0.99 is always in the grid (the curves); 2 γ × 2 λ × 2 seeds
+    # γ = 0.99 is always in the grid (the curves); 2 γ × 2 λ × 2 seeds, and No VF's 2 seeds
     want = {(f"g{g}-l{lm}", s) for g in ("0.9", "0.99") for lm in ("0", "1") for s in (0, 1)}
-    assert set(calls) == want and len(calls) == 8
-    for setting, s in want:
+    want |= {("no-vf", 0), ("no-vf", 1)}
+    assert set(calls) == want and len(calls) == 10
+    for setting, s in want - {("no-vf", 0), ("no-vf", 1)}:
         d = out / "cartpole" / setting / f"s{s}"
         assert (d / "done.json").is_file()
         assert len(read_progress(d / "run" / "progress.csv")) == 3  # iters + 1 rows
@@ -52,6 +53,10 @@ def test_figure8_grid_resume_and_plots(tmp_path, monkeypatch, capsys):
                 np.mean([r[2]["return_mean"] for r in rows])
             )
     assert "| 0.99 |" in (out / "summary.md").read_text()
+    nv = [read_progress(out / "cartpole" / "no-vf" / f"s{s}" / "run" / "progress.csv")
+          for s in (0, 1)]  # fmt: skip
+    assert summary["no_vf"] == [r[2]["return_mean"] for r in nv]
+    assert "No VF (sec. 4.6.3's time-dependent baseline" in (out / "summary.md").read_text()
     # a second run skips every finished cell; a cell whose done.json is gone is rerun alone
     calls.clear()
     main(["reproduce", "figure8", *TINY8, "--out", str(out)])
@@ -63,7 +68,9 @@ def test_figure8_grid_resume_and_plots(tmp_path, monkeypatch, capsys):
 
 def test_figure8_default_grid():
     cells = figure8.cells()
-    assert len(cells) == len(figure8.GAMMAS) * len(figure8.LAMBDAS) * 5
+    assert len(cells) == (len(figure8.GAMMAS) * len(figure8.LAMBDAS) + 1) * 5  # + No VF
+    nv = [c.config for c in cells if c.setting == "no-vf"]
+    assert len(nv) == 5 and nv[0]["baseline"] == "time" and nv[0]["gamma"] == 0.99
     curve = {c.config["lam"] for c in cells if c.config["gamma"] == 0.99}
     assert curve == set(figure8.LAMBDAS) == {0, 0.5, 0.8, 0.9, 0.92, 0.96, 0.98, 0.99, 1}
     c = cells[0].config
@@ -71,6 +78,7 @@ def test_figure8_default_grid():
         21, 5000, (), (20,),
     )  # fmt: skip
     assert len(figure8.cells(scale="thesis")) == len(cells) // 5 * 21
+    assert len(figure8.cells(no_vf=False)) == len(cells) - 5
 
 
 def test_figure9_and_10_settings():
@@ -118,8 +126,9 @@ def test_reproduce_bad_flags_are_one_line(argv, msg, tmp_path, capsys):
 
 def test_value_targets_are_eq32_by_default_and_td_lambda_a_variant(tmp_path):
     """Figures 8-10 fit V to Eq. (32)'s Monte Carlo returns; TD(λ) is the labelled variant."""
-    assert {c.config["vf_target"] for c in figure8.cells()} == {"monte_carlo"}
-    assert {c.config["vf_target"] for c in figure8.cells(vf_target="td_lambda")} == {"td_lambda"}
+    grid, td8 = figure8.cells(no_vf=False), figure8.cells(vf_target="td_lambda", no_vf=False)
+    assert {c.config["vf_target"] for c in grid} == {"monte_carlo"}
+    assert {c.config["vf_target"] for c in td8} == {"td_lambda"}
     with pytest.raises(ValueError, match="unknown vf_target 'mc'"):
         figure8.cells(vf_target="mc")
     by = {c.setting: c.config for c in figure9.cells(figure="figure9")}

@@ -50,6 +50,9 @@ SCALES: dict[str, dict[str, int]] = {
 DEFAULT_ITERS = 20  # "performance after 20 iterations of policy optimization"
 
 
+NO_VF = "no-vf"  # sec. 4.6.3's "No VF" at γ = 0.99: the time-dependent baseline, no V
+
+
 def setting(gamma: float, lam: float) -> str:
     return f"g{gamma:g}-l{lam:g}"
 
@@ -90,6 +93,14 @@ def cell_config(
     }
 
 
+def no_vf_config(*, iters: int, envs: int, steps: int | None = None) -> dict[str, Any]:
+    """The "No VF" curve (sec. 4.6.3): returns minus the time-dependent baseline, no value
+    function, at the curves' γ."""
+    cfg = cell_config(CURVE_GAMMA, 1.0, iters=iters, envs=envs, steps=steps)
+    cfg.pop("vf_target")
+    return {**cfg, "baseline": "time"}
+
+
 def cells(
     *,
     scale: str = "small",
@@ -100,8 +111,10 @@ def cells(
     envs: int | None = None,
     steps: int | None = None,
     vf_target: str = "monte_carlo",
+    no_vf: bool = True,
 ) -> list[Cell]:
-    """Every run of the figure: the γ × λ grid (γ = 0.99 always included, for the curves)."""
+    """Every run of the figure: the γ × λ grid (γ = 0.99 always included, for the curves) and,
+    with ``no_vf``, the "No VF" curve."""
     if scale not in SCALES:
         raise ValueError(f"unknown scale {scale!r}: use {', '.join(SCALES)}")
     for name, grid in (("gamma", gammas), ("lambda", lams)):
@@ -118,7 +131,7 @@ def cells(
         raise ValueError(f"steps {steps} per batch cannot be split over {n_envs} environments")
     gs = tuple(sorted({*gammas, CURVE_GAMMA}))
     # seed-major: a grid stopped part-way has whole heat maps for the seeds it finished
-    return [
+    out = [
         Cell(
             TASK,
             setting(g, lm),
@@ -129,6 +142,10 @@ def cells(
         for g in gs
         for lm in lams
     ]
+    if no_vf:
+        cfg = no_vf_config(iters=iters, envs=n_envs, steps=steps)
+        out += [Cell(TASK, NO_VF, s, cfg) for s in range(n_seeds)]
+    return out
 
 
 def reproduce(
@@ -184,7 +201,7 @@ def heat_values(
 
 def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...]):
     groups = collect(grid, out)
-    gammas = tuple(sorted({float(c.config["gamma"]) for c in grid}))
+    gammas = tuple(sorted({float(c.config["gamma"]) for c in grid if c.setting != NO_VF}))
     label = TARGET_LABEL[str(grid[0].config["vf_target"])]
     m, se, n = heat_values(groups, gammas, lams, iters)
     lines = [
@@ -209,6 +226,13 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
             if np.isfinite(m[r]).any():
                 jj = int(np.nanargmax(m[r]))
                 lines.append(f"Best λ at γ = {CURVE_GAMMA:g}: {lams[jj]:g} ({m[r, jj]:.0f}).")
+    nv = groups.get((TASK, NO_VF))
+    if nv:
+        a, b, k = mean_se(value_at(nv, iters))
+        lines.append(
+            f"No VF (sec. 4.6.3's time-dependent baseline, no V) at γ = {CURVE_GAMMA:g}: "
+            f"{a:.0f} ± {b:.0f} ({k})."
+        )
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(
         json.dumps(
@@ -219,6 +243,7 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
                 "mean": [[None if math.isnan(x) else x for x in row] for row in m.tolist()],
                 "se": [[None if math.isnan(x) else x for x in row] for row in se.tolist()],
                 "seeds": n.tolist(),
+                "no_vf": value_at(nv, iters) if nv else [],
             },
             indent=2,
         )
@@ -229,11 +254,13 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
         for lm in lams
         if (TASK, setting(CURVE_GAMMA, lm)) in groups
     }
+    if nv:
+        curve_groups[("λ sweep", "No VF")] = nv
     if curve_groups:
         paths["curves"] = plot_panels(
             curve_groups,
             ["λ sweep"],
-            [f"λ={lm:g}" for lm in lams],
+            [*(f"λ={lm:g}" for lm in lams), "No VF"],
             out / "figure8-curves.png",
             title=f"Figure 8 left (optexp): cart-pole, γ = {CURVE_GAMMA:g}, {label}",
         )
