@@ -1,0 +1,103 @@
+"""Issue 21, item 5: the contact-force term per step, clipped and unclipped.
+
+For the walker, the biped and the quadruped (``ThesisWalker2d-v0``, ``ThesisHumanoid-v0``,
+``ThesisAnt-v0``) under the zero action (standing/falling still) and uniformly random actions,
+records every step's ‖f‖² = Σ_bodies ‖F_b‖² (N²) raw and with each component clipped to ±1 N
+(the default ``impact_clip``), the largest force component |F| (N), and the term as the reward
+pays it (weight × clipped ‖f‖²), and prints quantiles over steps.
+
+    python benchmarks/contact_forces.py --steps 3000 --json benchmarks/contact_forces.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import gymnasium as gym
+import numpy as np
+
+import optexp.envs  # noqa: F401  (registers the Thesis* ids)
+from optexp.envs import locomotion_envs
+
+TASKS = {"walker": "ThesisWalker2d-v0", "biped": "ThesisHumanoid-v0", "quadruped": "ThesisAnt-v0"}
+
+
+def measure(env_id: str, policy: str, steps: int, seed: int) -> dict[str, list[float]]:
+    rec: dict[str, list[float]] = {"raw": [], "clipped": [], "max_component": [], "paid": []}
+    real = locomotion_envs.impact_penalty
+
+    def spy(forces: np.ndarray, weight: float, clip: float | None) -> float:
+        f = np.asarray(forces, dtype=float)
+        rec["raw"].append(float((f**2).sum()))
+        rec["clipped"].append(float((np.clip(f, -1.0, 1.0) ** 2).sum()))
+        rec["max_component"].append(float(np.abs(f).max()) if f.size else 0.0)
+        out = real(forces, weight, clip)
+        rec["paid"].append(-out)
+        return out
+
+    locomotion_envs.impact_penalty = spy
+    try:
+        env = gym.make(env_id)
+        rng = np.random.default_rng(seed)
+        env.reset(seed=seed)
+        lengths, n = [], 0
+        for _ in range(steps):
+            a = (
+                np.zeros(env.action_space.shape)
+                if policy == "zero"
+                else rng.uniform(env.action_space.low, env.action_space.high)
+            )
+            _, _, term, trunc, _ = env.step(a)
+            n += 1
+            if term or trunc:
+                lengths.append(n)
+                n = 0
+                env.reset()
+        env.close()
+    finally:
+        locomotion_envs.impact_penalty = real
+    rec["episode_length_mean"] = [float(np.mean(lengths)) if lengths else float(steps)]
+    return rec
+
+
+def quantiles(x: list[float]) -> str:
+    q = np.quantile(np.asarray(x), [0.5, 0.9, 0.99, 1.0])
+    return " / ".join(f"{v:.3g}" for v in q)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    out = {}
+    print(
+        "| task | policy | ep. length | raw ‖f‖² (N²) median / 90% / 99% / max | clipped ‖f‖² "
+        "median / 90% / 99% / max | largest |F| (N) median / 99% | term paid per step, mean |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for task, env_id in TASKS.items():
+        for policy in ("zero", "uniform"):
+            r = measure(env_id, policy, args.steps, args.seed)
+            out[f"{task}/{policy}"] = {
+                "episode_length_mean": r["episode_length_mean"][0],
+                **{k: np.quantile(r[k], [0.5, 0.9, 0.99, 1.0]).tolist()
+                   for k in ("raw", "clipped", "max_component", "paid")},
+                "paid_mean": float(np.mean(r["paid"])),
+                "clipped_saturated_frac": float(np.mean(np.asarray(r["max_component"]) >= 1.0)),
+            }  # fmt: skip
+            mc = np.quantile(r["max_component"], [0.5, 0.99])
+            print(
+                f"| {task} | {policy} | {r['episode_length_mean'][0]:.0f} | {quantiles(r['raw'])} "
+                f"| {quantiles(r['clipped'])} | {mc[0]:.3g} / {mc[1]:.3g} | "
+                f"{np.mean(r['paid']):.3g} |"
+            )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"steps": args.steps, "seed": args.seed, "rows": out}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
