@@ -377,6 +377,8 @@ def _other_value(name: str):
     if isinstance(c, Flag):
         return not d
     if isinstance(c, Int):
+        if d is None:  # an optional count, off by default
+            return max(c.lo, 1000)
         return d + 1 if d + 1 <= c.hi else d - 1
     return c.coerce(name, d * 0.5)
 
