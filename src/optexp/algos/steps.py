@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import torch
@@ -57,7 +57,7 @@ class PolicyStepStats:
     cg_iterations: float = math.nan
     cg_nonpositive_curvature: float = 0.0
     time_fvp_setup: float = 0.0
-    kl_limit: float = math.nan
+    kl_limit: float = field(default=math.nan, kw_only=True)
 
 
 class StepRule(Protocol):
