@@ -21,18 +21,29 @@ CAP = {"InvertedPendulum-v5": 1000.0, "InvertedDoublePendulum-v5": 9300.0}
 
 
 def one(d: Path, cap: float) -> str:
-    with (d / "curve.csv").open() as f:
+    done = (d / "final.json").is_file()
+    curve = d / "curve.csv" if done else d / "run" / "progress.csv"  # a run still going
+    with curve.open() as f:
         r = [float(x["return_mean"] or "nan") for x in csv.DictReader(f)]
     first = next((i for i, v in enumerate(r) if v >= cap), None)
-    final = json.loads((d / "final.json").read_text())
-    ev = final["eval_deterministic"]
-    if first is None:
-        return f"never reached (best {max(v for v in r if not math.isnan(v)):.0f}), eval {ev:.0f}"
+    ev = json.loads((d / "final.json").read_text())["eval_deterministic"] if done else math.nan
+    if not done:
+        return (
+            f"(running: {len(r)} iterations) " + _after(r, first, cap) if first is not None else ""
+        )
+    return (
+        _after(r, first, cap) + f", eval {ev:.0f}"
+        if first is not None
+        else (f"never reached (best {max(v for v in r if not math.isnan(v)):.0f}), eval {ev:.0f}")
+    )
+
+
+def _after(r: list[float], first: int, cap: float) -> str:
     after = r[first:]
     low = sum(v < 0.95 * cap for v in after)
     return (
         f"reached at iteration {first}, lowest after {min(after):.0f}, "
-        f"{low}/{len(after)} iterations below 95%, last {r[-1]:.0f}, eval {ev:.0f}"
+        f"{low}/{len(after)} iterations below 95%, last {r[-1]:.0f}"
     )
 
 
@@ -42,7 +53,7 @@ def main() -> None:
     for task, cap in CAP.items():
         for tag in ("optexp-base5k", "optexp-fix5k", "optexp-base", "optexp-fix"):
             for d in sorted((OUT / task).glob(f"{tag}-s*")):
-                if d.name.rsplit("-s", 1)[0] == tag and (d / "final.json").is_file():
+                if d.name.rsplit("-s", 1)[0] == tag and d.is_dir():
                     print(f"| {task} | {tag} | {d.name.rsplit('-s', 1)[1]} | {one(d, cap)} |")
 
 

@@ -68,6 +68,20 @@ def test_without_a_scale_or_floor_the_step_is_scale_free():
         assert st.kl_limit == D and st.kl == pytest.approx(D, rel=1e-6)
 
 
+def test_constant_scores_take_no_step():
+    """a = 0 (every Â equal, e.g. the time baseline with one trajectory per timestep): δ' = 0,
+    the policy stays exactly at θ_old, also with unstandardized scores (where g ≠ 0)."""
+    prob = _problem(1.0, 1.0)
+    b = prob.batch
+    const = UpdateBatch(obs=b.obs, actions=b.actions, scores=torch.full_like(b.scores, 3.0),
+                        score_scale=1.0)  # fmt: skip
+    prob = PolicyGradientProblem(policy=prob.policy, batch=const, normalize_scores=False)
+    before = [p.detach().clone() for p in prob.params]
+    st = TrustRegionRule(max_kl=D, adv_scale_floor=0.02).step(prob)
+    assert st.kl_limit == 0.0 and st.step_accepted == 0.0 and st.kl == 0.0
+    assert all(torch.equal(p, q) for p, q in zip(prob.params, before, strict=True))
+
+
 @pytest.mark.parametrize("normalize", [False, True])
 def test_sampler_tracks_the_return_scale(normalize):
     """return_scale is the running std of Σ γ^k r_t (reset at episode ends) over every step

@@ -155,6 +155,9 @@ class TrustRegionRule(_Stateless):
         kl_limit = evidence_kl_limit(
             self.max_kl, problem.advantage_scale(), self.adv_scale_floor
         )  # δ' ≤ δ of Eq. (14)
+        if kl_limit <= 0.0:  # a = 0: every score equal, the batch says nothing about the actions
+            none = TrustRegionResult(False, 0.0, 0, 0.0, 0.0, 0.0, math.nan, math.nan)
+            return _from_result(problem, none, 0.0, kl_limit)
         g, fvp, t_setup = _gradient_and_fisher(problem)
         t0 = time.perf_counter()
         scale = problem.step_scale()
