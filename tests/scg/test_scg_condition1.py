@@ -102,18 +102,14 @@ def test_continuous_piecewise_functions_and_validation_are_accepted() -> None:
 def test_traced_step_of_a_parameter_is_refused() -> None:
     # The traced version of f = 1[x > t]: t's gradient would silently be 0.
     t = _theta()
-    with scg.trace() as tr:
+    # refused where it happens: at the cost statement, naming the cost and the op
+    with scg.trace(), pytest.raises(scg.Condition1Error, match=r"cost 'f' .*op 'gt'.*shape \[\]"):
         x = scg.sample("x", Normal(torch.zeros(16, dtype=D), 1.0))
         scg.cost("f", (x > t).to(D))
-    with pytest.raises(scg.Condition1Error, match=r"in the trace: torch op 'gt'"):
-        tr.surrogate()
     lin = torch.nn.Linear(1, 1).double()
-    with scg.trace() as tr:
+    with scg.trace(), pytest.raises(scg.Condition1Error, match=r"sample 'y' depends on op 'gt'"):
         u = scg.sample("u", Normal(torch.zeros(16, 1, dtype=D), 1.0))
-        y = scg.sample("y", Bernoulli(logits=(lin(u) > 0).to(D)[:, 0]))
-        scg.cost("f", y)
-    with pytest.raises(scg.Condition1Error, match=r"a tensor of shape \[1\]"):
-        tr.surrogate()
+        scg.sample("y", Bernoulli(logits=(lin(u) > 0).to(D)[:, 0]))
 
 
 def test_traced_continuous_masks_are_accepted() -> None:

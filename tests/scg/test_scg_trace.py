@@ -57,7 +57,7 @@ def test_time_mode_is_a_superset_and_still_unbiased() -> None:
 
 def test_provenance_through_modules_and_discrete_ops() -> None:
     torch.manual_seed(0)
-    net = torch.nn.Linear(3, 3).double()
+    net = torch.nn.Linear(3, 3).double().requires_grad_(False)  # argmax would drop its gradient
     with scg.trace() as t:
         h = scg.sample("h", Bernoulli(logits=torch.zeros(8, 3, dtype=D)))
         u = scg.sample("u", Normal(torch.zeros(8, dtype=D), 1.0))

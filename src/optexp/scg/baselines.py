@@ -154,9 +154,17 @@ class LearnedBaseline(Baseline):
         self.module = module
         self.inputs = tuple(i if isinstance(i, str) else i.name for i in inputs)
         self.center = RunningAverage(decay=decay) if center else None
+        # names of module parameters that the estimator also uses (found by the first
+        # surrogate); the regression's gradient is kept out of them
+        self.shared: frozenset[str] | None = None
 
-    def _raw(self, inputs: tuple[Tensor, ...], n: int) -> Tensor:
-        out = self.module(*[x.detach() for x in inputs])
+    def _raw(self, inputs: tuple[Tensor, ...], n: int, *, fit: bool = False) -> Tensor:
+        xs = [x.detach() for x in inputs]
+        if fit and self.shared:
+            frozen = {k: p.detach() for k, p in self.module.named_parameters() if k in self.shared}
+            out = torch.func.functional_call(self.module, frozen, tuple(xs), strict=False)
+        else:
+            out = self.module(*xs)
         if out.dim() == 2 and out.shape[1] == 1:
             out = out[:, 0]
         if list(out.shape) != [n]:
@@ -185,7 +193,7 @@ class LearnedBaseline(Baseline):
             self.center.update(q_hat, weights=weights)
 
     def fit_prediction(self, inputs: tuple[Tensor, ...], b: Tensor) -> Tensor:
-        raw = self._raw(inputs, b.shape[0])
+        raw = self._raw(inputs, b.shape[0], fit=True)
         return raw + (b - raw.detach())  # value b, gradient into the module
 
     def fit_loss(self, prediction: Tensor, q_hat: Tensor) -> Tensor:

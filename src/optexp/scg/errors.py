@@ -20,6 +20,7 @@ __all__ = [
     "NonScalarCostError",
     "ReparamError",
     "SCGError",
+    "SCGWarning",
     "TraceError",
     "UnknownParentError",
 ]
@@ -67,3 +68,7 @@ class TraceError(SCGError):
 
 class InvalidValueError(SCGError):
     """A NaN or infinite cost, or a distribution whose arguments are invalid (NaN, out of range)."""
+
+
+class SCGWarning(UserWarning):
+    """A gradient that is correct but costlier than it looks (e.g. a cost that mixes samples)."""

@@ -14,6 +14,10 @@ and the estimate would be wrong without a word. Three checks, from cheap to thor
    :class:`DropRecorder`; each parameter (an input node or a tensor captured by the function,
    e.g. ``nn.Module`` weights) behind such an op must still reach the output — :func:`check_drops`.
 
+Ops whose derivative is zero by definition (``round``, ``floor``, ``ceil``, ``trunc``, ``sign``)
+return a tensor that requires grad, so they are recognized by their autograd node
+(:data:`ZERO_GRAD_FNS`): every check treats them as dropping the gradient.
+
 What cannot be detected: a parameter that reaches the output both through a differentiable path
 and through a step (``t·x + 1[x > t]``, or ``1[x > t[1]] + t[0]·x`` with one tensor ``t``).
 Autograd sees only the differentiable path, and a discontinuous step (``1[x > t]``) cannot be told
@@ -29,11 +33,38 @@ import torch
 from torch import Tensor
 from torch.overrides import TorchFunctionMode
 
-from .errors import Condition1Error
+from torch.distributions import Distribution
 
-__all__ = ["DropRecorder", "check_drops", "check_output", "check_parents", "grad_leaves"]
+from .errors import Condition1Error, NodeSpecError
+
+__all__ = [
+    "ZERO_GRAD_FNS",
+    "check_support",
+    "DropRecorder",
+    "check_drops",
+    "check_output",
+    "check_parents",
+    "grad_leaves",
+    "reaches",
+]
 
 _ESCAPES = frozenset({"item", "tolist", "numpy", "__float__", "__int__", "__bool__", "__index__"})
+
+
+def _zero_grad_fns() -> frozenset[type]:
+    """Autograd node types whose backward is zero by definition (integer-valued float ops)."""
+    x = torch.zeros(1, requires_grad=True)
+    ops = (torch.round, torch.floor, torch.ceil, torch.trunc, torch.sign, torch.sgn)
+    fns = {type(op(x).grad_fn) for op in ops} | {type(torch.round(x, decimals=1).grad_fn)}
+    return frozenset(fns)
+
+
+ZERO_GRAD_FNS: frozenset[type] = _zero_grad_fns()
+
+
+def _carries_grad(t: Tensor) -> bool:
+    """``t`` carries a gradient that is not structurally zero."""
+    return t.requires_grad and type(t.grad_fn) not in ZERO_GRAD_FNS
 
 
 def _tensors(obj: Any) -> list[Tensor]:
@@ -61,7 +92,7 @@ class DropRecorder(TorchFunctionMode):
             if ins:
                 name = getattr(func, "__name__", repr(func))
                 outs = _tensors(out)
-                if (outs and not any(t.requires_grad for t in outs)) or name in _ESCAPES:
+                if (outs and not all(_carries_grad(t) for t in outs)) or name in _ESCAPES:
                     self.drops.append((name, ins))
         return out
 
@@ -70,12 +101,16 @@ def _needs_grad(x: Any) -> bool:
     return isinstance(x, Tensor) and x.requires_grad
 
 
+def _live(x: Any) -> bool:
+    return isinstance(x, Tensor) and _carries_grad(x)
+
+
 def check_output(
     name: str, parents: tuple[str, ...], args: list[Any], out: Any, what: str = "output"
 ) -> None:
     """Check 1: parents carrying gradients, output carrying none."""
     grad_parents = [p for p, a in zip(parents, args, strict=True) if _needs_grad(a)]
-    if grad_parents and not _needs_grad(out):
+    if grad_parents and not _live(out):
         raise Condition1Error(
             f"Condition 1 fails: node {name!r} drops the gradient of its parents {grad_parents}"
             f" (its {what} does not depend differentiably on them: a step such as (x > t),"
@@ -103,11 +138,20 @@ def _reached(out: Tensor, targets: list[Tensor], stop: set[int]) -> list[bool]:
         var = getattr(fn, "variable", None)
         if var is not None and id(var) in leaf_ids:
             hit[leaf_ids[id(var)]] = True
-        if id(fn) in stop:
+        if id(fn) in stop or type(fn) in ZERO_GRAD_FNS:
             continue
         stack.extend(f for f, _ in fn.next_functions)
     del keep
     return hit
+
+
+def reaches(out: Tensor, targets: list[Tensor]) -> list[bool]:
+    """Which ``targets`` (leaves or intermediate tensors) ``out`` depends on differentiably.
+
+    Walks ``out``'s autograd graph; structurally zero derivatives (:data:`ZERO_GRAD_FNS`) are
+    dead ends.
+    """
+    return _reached(out, targets, set())
 
 
 def check_parents(
@@ -147,7 +191,8 @@ def grad_leaves(roots: list[Tensor]) -> dict[int, Tensor]:
         var = getattr(fn, "variable", None)
         if var is not None:
             found[id(var)] = var
-        stack.extend(f for f, _ in fn.next_functions)
+        if type(fn) not in ZERO_GRAD_FNS:
+            stack.extend(f for f, _ in fn.next_functions)
     return found
 
 
@@ -164,7 +209,7 @@ def check_drops(
     """
     if not drops:
         return
-    reached = grad_leaves(_tensors(out)) if _needs_grad(out) else {}
+    reached = grad_leaves(_tensors(out)) if _live(out) else {}
     for op, ins in drops:
         lost = [t for k, t in grad_leaves(ins).items() if k not in reached]
         if lost:
@@ -175,3 +220,37 @@ def check_drops(
                 " unblocked path); block the path with a stochastic node or make the step"
                 " differentiable"
             )
+
+
+def _support_tensors(c: Any, depth: int = 0) -> list[Tensor]:
+    if depth > 4 or not hasattr(c, "__dict__"):
+        return []
+    out: list[Tensor] = []
+    for v in vars(c).values():
+        if isinstance(v, Tensor):
+            out.append(v)
+        elif hasattr(v, "check"):  # a nested constraint (independent, transformed, ...)
+            out += _support_tensors(v, depth + 1)
+    return out
+
+
+def check_support(what: str, dist: Distribution) -> None:
+    """Refuse a score-function node whose support depends on a parameter.
+
+    The score-function identity ``∇E[f] = E[f ∇log p]`` differentiates under the integral; when
+    the support moves with θ (``Uniform(0, θ)``, ``Uniform(θ, θ + 1)``, ``Pareto(θ, ·)``) the
+    boundary term is missing and the estimate is wrong (wrong sign, or 0). The pathwise
+    derivative (``reparam=True``) of such a distribution is correct.
+    """
+    try:
+        support = dist.support
+    except NotImplementedError:
+        return
+    bound = [t for t in _support_tensors(support) if t.requires_grad]
+    if bound:
+        raise NodeSpecError(
+            f"{what}: the support of {type(dist).__name__} depends on parameters (bounds of"
+            f" shape {list(bound[0].shape)} require grad); the score-function estimator misses"
+            " the boundary term there. Use reparam=True (pathwise) or a support that does not"
+            " move with θ"
+        )

@@ -39,6 +39,9 @@ class StochasticRecord:
             copied when ``v`` was sampled.
         baseline_state: the baseline's state when ``v`` was sampled (:meth:`Baseline.state`).
         shared: one draw shared by all ``n`` samples (a traced log-prob of shape ``[]``).
+        pooled_costs: the costs among ``influenced_costs`` that mix this node's samples (a
+            batch-level cost such as ``x.mean()``, or ``x − x.mean()``): each sample's ``Q̂``
+            takes their sum over the batch, as the joint sample's score function requires.
     """
 
     name: str
@@ -50,6 +53,7 @@ class StochasticRecord:
     baseline_inputs: tuple[Tensor, ...] = ()
     baseline_state: Any = None
     shared: bool = False
+    pooled_costs: tuple[str, ...] = field(default=(), kw_only=True)
 
     @property
     def is_score(self) -> bool:
@@ -73,6 +77,8 @@ class Sample:
         rng_states: torch RNG state before each pathwise node's ``rsample`` (for replays).
         baseline_values: each baseline's ``b`` ``[n]``, fixed by the first ``surrogate()``.
         baselines_done: whether ``baseline_values`` are computed (and the baselines updated).
+        versions: ``(what, tensor, version)`` of every recorded value: an in-place write after
+            recording is refused by :meth:`check_unchanged`.
     """
 
     n: int
@@ -86,6 +92,21 @@ class Sample:
     baseline_values: dict[str, Tensor] = field(default_factory=dict)
     baselines_done: bool = False
     _q_cache: dict[str, Tensor] = field(default_factory=dict, repr=False)
+    versions: list[tuple[str, Tensor, int]] = field(default_factory=list, kw_only=True)
+    _fresh: dict[str, Tensor] = field(default_factory=dict, repr=False, kw_only=True)
+
+    def check_unchanged(self) -> None:
+        """Refuse a sample whose recorded values were written in place after recording.
+
+        The log-probabilities and ``Q̂`` were computed from the values as recorded; a later
+        ``c += z`` or ``y.add_(z)`` into one of them would silently make them disagree.
+        """
+        for what, t, version in self.versions:
+            if t._version != version:
+                raise NodeSpecError(
+                    f"{what} was modified in place after it was recorded (version {version} →"
+                    f" {t._version}); compute a new tensor instead (c = c + z, not c += z)"
+                )
 
     @property
     def costs(self) -> Tensor:
@@ -100,7 +121,13 @@ class Sample:
         """``Q̂_v``: sum of the sampled costs influenced by ``v``, detached, shape ``[n]``."""
         q = self._q_cache.get(name)
         if q is None:
-            costs = [self.cost_values[c].detach() for c in self.stochastic[name].influenced_costs]
+            rec = self.stochastic[name]
+            costs = [
+                self.cost_values[c].detach()
+                if c not in rec.pooled_costs
+                else self.cost_values[c].detach().sum().expand(self.n)  # a batch-level cost
+                for c in rec.influenced_costs
+            ]
             if not costs:
                 ref = next(iter(self.cost_values.values()))
                 q = torch.zeros(self.n, dtype=ref.dtype, device=ref.device)

@@ -19,10 +19,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .baselines import BatchAverage
+from .baselines import BatchAverage, LearnedBaseline
 from .errors import BaselineError, MMBoundError, NodeSpecError
+from .gradcheck import grad_leaves
 from .nodes import NodeKind
 from .record import Sample
+from .tracked import outside_trace
 
 __all__ = ["FORMS", "importance_surrogate", "magic_box", "mm_bound", "surrogate"]
 
@@ -63,6 +65,12 @@ def baseline_values(sample: Sample, *, fit: bool = True) -> tuple[dict[str, Tens
     if not sample.baselines_done:
         for name, rec in sites:
             assert rec.baseline is not None
+            if rec.pooled_costs and isinstance(rec.baseline, BatchAverage):
+                raise BaselineError(
+                    f"node {name!r}: the leave-one-out baseline needs costs of independent"
+                    f" samples, but costs {list(rec.pooled_costs)} mix the samples (each"
+                    " sample's Q̂ depends on the others); use 'running' or a LearnedBaseline"
+                )
             if rec.shared and isinstance(rec.baseline, BatchAverage):
                 raise BaselineError(
                     f"node {name!r}: the leave-one-out baseline needs an independent draw per"
@@ -80,20 +88,67 @@ def baseline_values(sample: Sample, *, fit: bool = True) -> tuple[dict[str, Tens
             rec.baseline.update(sample.q_hat(name), weights=sample.weights)
         sample.baseline_values = {k: v.detach() for k, v in fresh.items()}
         sample.baselines_done = True
+        sample._fresh = fresh  # predictions with their gradient path, for this call's fit
+    out = sample.baseline_values
+    return out, (baseline_fit_loss(sample) if fit else None)
+
+
+def baseline_fit_loss(sample: Sample, estimator: Tensor | None = None) -> Tensor | None:
+    """The learned baselines' regression loss onto ``Q̂`` (per sample ``[n]``, or ``None``).
+
+    ``estimator``: the surrogate's estimator part; module parameters it reaches are frozen in
+    the fit (see :func:`_exclude_shared`).
+    """
+    if estimator is not None:
+        _exclude_shared(sample, estimator)
+    fresh, sample._fresh = sample._fresh, {}
     out = sample.baseline_values
     fit_total: Tensor | None = None
-    if fit:
-        for name, rec in sites:
-            assert rec.baseline is not None
-            pred = fresh.get(name)
-            if pred is None or not pred.requires_grad:
-                pred = rec.baseline.fit_prediction(rec.baseline_inputs, out[name])
-            if pred is None:
-                continue
-            loss = rec.baseline.fit_loss(pred, sample.q_hat(name))
-            if loss is not None:
-                fit_total = loss if fit_total is None else fit_total + loss
-    return out, fit_total
+    for name, rec in sample.stochastic.items():
+        if rec.baseline is None or not rec.is_score or name not in out:
+            continue
+        pred = fresh.get(name)
+        if pred is None or not pred.requires_grad or getattr(rec.baseline, "shared", None):
+            pred = rec.baseline.fit_prediction(rec.baseline_inputs, out[name])
+        if pred is None:
+            continue
+        loss = rec.baseline.fit_loss(pred, sample.q_hat(name))
+        if loss is not None:
+            fit_total = loss if fit_total is None else fit_total + loss
+    return fit_total
+
+
+def _exclude_shared(sample: Sample, estimator: Tensor) -> None:
+    """Keep each learned baseline's regression gradient out of the estimator's parameters.
+
+    A baseline that shares a trunk or parameters with the policy would otherwise add its
+    regression gradient to the policy's (Theorem 2 asks only that ``b`` not depend on ``v``'s
+    sample; the *fit* must not move the estimator's parameters). Found once per baseline: the
+    parameters of its module that the estimator's autograd graph reaches are frozen in its fit.
+    """
+    todo = [
+        r.baseline
+        for r in sample.stochastic.values()
+        if isinstance(r.baseline, LearnedBaseline) and r.baseline.shared is None and r.is_score
+    ]
+    if not todo:
+        return
+    used = grad_leaves([estimator]) if estimator.requires_grad else {}
+    for base in todo:
+        assert isinstance(base, LearnedBaseline)
+        base.shared = frozenset(
+            k for k, p in base.module.named_parameters() if id(p) in used and p is used[id(p)]
+        )
+
+
+def _check_differentiable(loss: Tensor) -> Tensor:
+    if torch.is_grad_enabled() and not loss.requires_grad:
+        raise NodeSpecError(
+            "the surrogate depends on no tensor that requires grad: no parameter reaches a"
+            " log-probability or a cost (set requires_grad=True on the parameters, or compute"
+            " it under torch.no_grad() if only its value is wanted)"
+        )
+    return loss
 
 
 def surrogate(
@@ -110,17 +165,33 @@ def surrogate(
         sample: a sampled graph (``Graph.sample`` or a trace).
         form: ``"logprob"`` | ``"ratio"`` | ``"dice"``.
         baselines: subtract the nodes' Theorem-2 baselines (``False``: ignore them).
-        fit_baselines: add the learned baselines' squared error onto ``Q̂`` (its gradient reaches
-            only the baseline modules), so one ``backward()`` also fits the baselines.
+        fit_baselines: add the learned baselines' squared error onto ``Q̂``, so one
+            ``backward()`` also fits the baselines. Its gradient reaches only baseline
+            parameters that the estimator does not use (a trunk shared with the policy is left
+            to the policy's gradient).
         reduction: ``"mean"`` (weighted by ``sample.weights`` for an enumeration), ``"sum"`` or
             ``"none"`` (per-sample surrogates, shape ``[n]``).
 
     Returns:
         Scalar (or ``[n]`` for ``reduction="none"``).
+
+    Raises:
+        NodeSpecError: a recorded value was modified in place, or (with gradients enabled) the
+            surrogate depends on no parameter.
     """
     if form not in FORMS:
         raise NodeSpecError(f"form={form!r} is not allowed; use one of {FORMS}")
-    b, fit = baseline_values(sample, fit=fit_baselines) if baselines else ({}, None)
+    with outside_trace():
+        sample.check_unchanged()
+        return _check_differentiable(
+            _surrogate(sample, form, baselines, fit_baselines, reduction)
+        )
+
+
+def _surrogate(
+    sample: Sample, form: str, baselines: bool, fit_baselines: bool, reduction: str
+) -> Tensor:
+    b, _ = baseline_values(sample, fit=False) if baselines else ({}, None)
     per = sample.costs if form != "dice" else torch.zeros_like(sample.costs)  # never in place
     if form == "dice":
         tau: dict[str, Tensor] = {c: torch.zeros_like(per) for c in sample.cost_values}
@@ -129,7 +200,10 @@ def surrogate(
                 continue
             assert rec.log_prob is not None
             for c in rec.influenced_costs:
-                tau[c] = tau[c] + rec.log_prob  # Σ_{w ≺ c} log p(w | DEPS_w)
+                lp = rec.log_prob
+                if c in rec.pooled_costs:  # a batch-level cost: every sample's draw moves it
+                    lp = lp.sum().expand_as(per)
+                tau[c] = tau[c] + lp  # Σ_{w ≺ c} log p(w | DEPS_w)
             if name in b:
                 per = per + (1.0 - magic_box(rec.log_prob)) * b[name]  # baseline, any order
         for c, value in sample.cost_values.items():
@@ -144,6 +218,7 @@ def surrogate(
                 per = per + rec.log_prob * adv  # Corollary 1 / Theorem 2
             else:
                 per = per + torch.exp(rec.log_prob - rec.log_prob.detach()) * adv  # ratio form
+    fit = baseline_fit_loss(sample, per) if baselines and fit_baselines else None
     if fit is not None:
         per = per + fit
     return sample.check_finite(_reduce(sample, per, reduction))
@@ -168,6 +243,14 @@ def mm_bound(old: Sample, new: Sample | None = None, *, reduction: str = "mean")
         MMBoundError: a sampled cost is positive (condition 1) or a cost is deterministically
             influenced by a parameter (condition 2).
     """
+    with outside_trace():
+        old.check_unchanged()
+        if new is not None:
+            new.check_unchanged()
+        return _mm_bound(old, new, reduction)
+
+
+def _mm_bound(old: Sample, new: Sample | None, reduction: str) -> Tensor:
     graph = old.graph
     for c, v in old.cost_values.items():
         if bool((v.detach() > 0).any()):
@@ -229,6 +312,14 @@ def importance_surrogate(old: Sample, new: Sample | None = None) -> Tensor:
     ``old.surrogate("ratio")``, so a line search or trust-region step can use it. For a traced
     program pass ``new`` (the program re-run inside ``scg.trace(replay=old)``).
     """
+    with outside_trace():
+        old.check_unchanged()
+        if new is not None:
+            new.check_unchanged()
+        return _importance_surrogate(old, new)
+
+
+def _importance_surrogate(old: Sample, new: Sample | None) -> Tensor:
     if new is None and old.graph is None:
         raise NodeSpecError(
             "importance_surrogate of a traced program: pass new=, the program re-run inside"

@@ -48,9 +48,7 @@ from __future__ import annotations
 
 import contextlib
 import re
-import sys
 import warnings
-from contextvars import ContextVar
 from typing import Any
 
 import torch
@@ -58,247 +56,57 @@ from torch import Tensor
 from torch.distributions import Distribution
 
 from .baselines import Baseline
-from .errors import Condition1Error, NodeSpecError, NonScalarCostError, ReparamError, TraceError
-from .gradcheck import grad_leaves
+from .errors import (
+    NodeSpecError,
+    NonScalarCostError,
+    ReparamError,
+    SCGWarning,
+    TraceError,
+)
+from .gradcheck import check_support, reaches
 from .record import Sample, StochasticRecord
+from .tracked import (
+    CURRENT,
+    TraceState,
+    Tracked,
+    check_sink,
+    collect,
+    outside_trace,
+    patched,
+    plain,
+    provenance,
+    suspended,
+    wrap,
+)
 
 __all__ = ["Tracer", "cost", "provenance", "sample", "trace"]
 
-_CURRENT: ContextVar[Tracer | None] = ContextVar("optexp_scg_tracer", default=None)
 _EMPTY: frozenset[str] = frozenset()
-# Provenance written in place into the storage of tracked tensors (storage pointer → names), so
-# that views taken before the write see it too. Owned by the innermost active "auto" tracer.
-_WRITES: dict[int, frozenset[str]] = {}
-# Ops on traced values that took a tensor carrying a gradient and returned none (Condition 1),
-# recorded by the innermost active "auto" tracer; checked when its sample is built.
-_DROPS: list[tuple[str, list[Tensor]]] | None = None
-
-# Torch functions whose result leaves torch (Python numbers, lists, numpy arrays).
-_ESCAPES = frozenset(
-    {"item", "tolist", "numpy", "__array__", "__float__", "__int__", "__bool__", "__index__",
-     "__complex__"}
-)  # fmt: skip
-# Names that need a closer look in __torch_function__ (besides in-place "*_" and out=).
-_SPECIAL = _ESCAPES | {"dim", "size", "__setitem__"}
-# Methods ending in "_" that do not write tensor data.
-_NOT_WRITES = frozenset({"requires_grad_", "share_memory_", "retain_grad", "record_stream"})
-# Frames of torch's dispatch wrappers between a user's call and __torch_function__.
-_WRAPPER_MODULES = frozenset({"torch.overrides", "torch._tensor", "torch.utils._device"})
 _COPY_WARNING = "To copy construct from a tensor"
 
 
-class _Tracked(Tensor):
-    """A tensor that remembers which stochastic nodes it was computed from."""
-
-    _scg_prov: frozenset[str]
-
-    @classmethod
-    def __torch_function__(cls, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
-        prov = _EMPTY
-        for a in args:  # _collect, unrolled for the common flat case (speed)
-            if isinstance(a, _Tracked):
-                prov = prov | _own(a)
-            elif isinstance(a, list | tuple | dict):
-                prov = prov | _collect(a)
-        if kwargs:
-            prov = prov | _collect(kwargs)
-        else:
-            kwargs = {}
-        if not prov:
-            with torch._C.DisableTorchFunctionSubclass():
-                return func(*args, **kwargs)
-        name = getattr(func, "__name__", "") or ""
-        target = None
-        if (
-            name in _SPECIAL
-            or (name[-1:] == "_" and name[-2:] != "__")
-            or "out" in kwargs
-            or "inplace" in kwargs
-        ):
-            target = _check_call(func, name, args, kwargs, prov)
-        with torch._C.DisableTorchFunctionSubclass():
-            out = func(*args, **kwargs)
-        if target is not None:
-            _record_write(target, prov)
-        if _DROPS is not None and isinstance(out, Tensor) and not out.requires_grad:
-            ins = [a for a in args if isinstance(a, Tensor) and a.requires_grad]
-            if ins and torch.is_grad_enabled() and not _called_from_torch(2):
-                _DROPS.append((name, ins))  # e.g. (x > t): t's gradient stops here
-        return _wrap(out, prov)
-
-
-def _own(t: _Tracked) -> frozenset[str]:
-    prov = t.__dict__.get("_scg_prov", _EMPTY)
-    if _WRITES:
-        extra = _WRITES.get(_storage_key(t))
-        if extra is not None:
-            prov = prov | extra
-    return prov
+def _dist_tensors(dist: Any, depth: int = 0) -> list[Tensor]:
+    """The tensors a distribution was built from (its parameters), nested ones included."""
+    if depth > 4:
+        return []
+    out: list[Tensor] = []
+    for v in vars(dist).values():
+        if isinstance(v, Tensor):
+            out.append(v)
+        elif isinstance(v, Distribution):
+            out += _dist_tensors(v, depth + 1)
+        elif isinstance(v, list | tuple):
+            for o in v:
+                if isinstance(o, Tensor):
+                    out.append(o)
+                elif hasattr(o, "__dict__"):
+                    out += _dist_tensors(o, depth + 1)
+    return out
 
 
 def _storage_key(t: Tensor) -> int:
     with torch._C.DisableTorchFunctionSubclass():
         return t.untyped_storage().data_ptr()
-
-
-def _collect(obj: Any) -> frozenset[str]:
-    if isinstance(obj, _Tracked):
-        return _own(obj)
-    if isinstance(obj, list | tuple):
-        out: frozenset[str] = _EMPTY
-        for o in obj:
-            if isinstance(o, Tensor | list | tuple | dict):
-                out = out | _collect(o)
-        return out
-    if isinstance(obj, dict):
-        return _collect(list(obj.values()))
-    return _EMPTY
-
-
-def _wrap(obj: Any, prov: frozenset[str]) -> Any:
-    if isinstance(obj, Tensor):
-        if isinstance(obj, _Tracked):
-            old = obj.__dict__.get("_scg_prov")
-            obj._scg_prov = prov if old is None or old is prov else old | prov
-            return obj
-        t = obj.as_subclass(_Tracked)
-        t._scg_prov = prov
-        return t
-    if isinstance(obj, tuple):
-        items = [_wrap(o, prov) for o in obj]
-        tp = type(obj)
-        if tp is tuple:
-            return tuple(items)
-        if hasattr(obj, "_fields"):  # a namedtuple
-            return tp(*items)
-        return tp(items)  # torch.return_types (max, sort, topk, ...): keep .values / .indices
-    if isinstance(obj, list):
-        return [_wrap(o, prov) for o in obj]
-    return obj
-
-
-def _plain(x: Tensor) -> Tensor:
-    return x.as_subclass(Tensor) if isinstance(x, _Tracked) else x
-
-
-def _fname(func: Any) -> str:
-    return getattr(func, "__name__", "") or ""
-
-
-def _write_target(func: Any, args: tuple, kwargs: dict) -> Any:
-    """The tensor(s) an in-place function or an ``out=`` argument writes into (else ``None``)."""
-    out = kwargs.get("out")
-    if out is not None:
-        return out
-    name = _fname(func)
-    if (
-        (name.endswith("_") and not name.endswith("__") and name not in _NOT_WRITES)
-        or name == "__setitem__"
-        or kwargs.get("inplace") is True
-    ) and args:
-        return args[0]
-    return None
-
-
-def _record_write(target: Any, prov: frozenset[str]) -> None:
-    for t in target if isinstance(target, list | tuple) else (target,):
-        if isinstance(t, _Tracked):
-            t._scg_prov = getattr(t, "_scg_prov", _EMPTY) | prov
-            tracer = _CURRENT.get()
-            if tracer is not None and tracer.dependencies == "auto" and t.numel() > 0:
-                key = _storage_key(t)
-                _WRITES[key] = _WRITES.get(key, _EMPTY) | prov
-
-
-def _called_from_torch(depth: int = 3) -> bool:
-    """Whether the torch function being dispatched was called by torch's own Python code.
-
-    ``depth``: frames between this function and the caller of the torch function (3 from
-    ``_check_call``: this, _check_call, __torch_function__; 2 from __torch_function__).
-    """
-    f: Any = sys._getframe(depth)
-    while f is not None and f.f_globals.get("__name__") in _WRAPPER_MODULES:
-        f = f.f_back
-    if f is None:
-        return False
-    mod = f.f_globals.get("__name__", "")
-    return mod == "torch" or mod.startswith("torch.")
-
-
-def _in_functorch() -> bool:
-    f = sys._getframe(3)
-    for _ in range(4):
-        if f is None:
-            return False
-        if "_functorch" in f.f_code.co_filename:
-            return True
-        f = f.f_back
-    return False
-
-
-def _check_call(func: Any, name: str, args: tuple, kwargs: dict, prov: frozenset[str]) -> Any:
-    """Refuse, in an "auto" trace, a call that would drop the provenance ``prov``.
-
-    Returns the tensor(s) the call writes into, if any (their provenance is updated after it).
-    """
-    target = _write_target(func, args, kwargs)
-    tracer = _CURRENT.get()
-    if tracer is None or tracer.dependencies != "auto":
-        return target
-    nodes = sorted(prov)
-    if name in _ESCAPES:
-        if _called_from_torch():
-            return target
-        raise TraceError(
-            f"Tensor.{name}() on a value computed from samples {nodes} leaves torch and loses"
-            " its provenance (a cost built from the result would miss those score terms); keep"
-            " the computation in torch ops (torch.where instead of `if`), or use"
-            " scg.trace('time')"
-        )
-    if name in ("dim", "size") and _in_functorch():
-        raise TraceError(
-            f"torch.func transforms (vmap) unwrap traced tensors: the result would lose the"
-            f" provenance of samples {nodes}; apply the function without vmap (torch ops"
-            " broadcast over the sample dimension) or use scg.trace('time')"
-        )
-    if target is None:
-        return None
-    plain = [
-        t
-        for t in (target if isinstance(target, list | tuple) else (target,))
-        if isinstance(t, Tensor) and not isinstance(t, _Tracked)
-    ]
-    if plain and not _called_from_torch():
-        how = "out=" if "out" in kwargs else f"Tensor.{name}"
-        raise TraceError(
-            f"in-place write ({how}) of a value computed from samples {nodes} into an untracked"
-            " tensor would lose its provenance; compute the result out of place"
-            " (torch.where(mask, x, r), r + x, torch.cat) or write into a tensor derived from"
-            " a sample"
-        )
-    return target
-
-
-def provenance(value: Any) -> frozenset[str]:
-    """Names of the stochastic nodes ``value`` was computed from (empty for untracked values)."""
-    return _collect(value)
-
-
-def _dist_provenance(dist: Any, depth: int = 0) -> frozenset[str]:
-    if depth > 4:
-        return _EMPTY
-    out: frozenset[str] = _EMPTY
-    for v in vars(dist).values():
-        if isinstance(v, Tensor):
-            out = out | _collect(v)
-        elif isinstance(v, Distribution):
-            out = out | _dist_provenance(v, depth + 1)
-        elif isinstance(v, list | tuple):
-            for o in v:
-                out = out | (
-                    _dist_provenance(o, depth + 1) if hasattr(o, "__dict__") else _collect(o)
-                )
-    return out
 
 
 class Tracer:
@@ -319,9 +127,12 @@ class Tracer:
         self.replay = replay
         self._records: dict[str, StochasticRecord] = {}
         self._costs: dict[str, Tensor] = {}
+        self._pools: dict[str, frozenset[tuple[str, str]]] = {}  # per cost: (site, op) pairs
+        self._sink_roots: list[Tensor] = []  # distribution parameters (time mode's reach check)
+        self._versions: list[tuple[str, Tensor, int]] = []
         self.ancestors: dict[str, frozenset[str]] = {}
         self._sample: Sample | None = None
-        self._drops: list[tuple[str, list[Tensor]]] = []
+        self.state = TraceState(auto=dependencies == "auto", owner=self)
 
     # -------------------------------------------------------------- statements
     def _check_name(self, name: str) -> None:
@@ -329,6 +140,12 @@ class Tracer:
             raise TraceError(f"site name {name!r} is not allowed; use a non-empty string")
         if name in self._records or name in self._costs:
             raise TraceError(f"site name {name!r} is already used in this trace; names are unique")
+
+    def _record(self, what: str, t: Tensor) -> None:
+        """Protect a recorded tensor: in-place writes raise (auto) or are found at the end."""
+        self._versions.append((what, t, t._version))
+        if self.state.auto and t.numel() > 0:
+            self.state.recorded[_storage_key(t)] = what
 
     def sample(
         self,
@@ -359,30 +176,41 @@ class Tracer:
             raise NodeSpecError(
                 f"sample({name!r}): a baseline is only used by score-function nodes"
             )
-        timed = self.dependencies == "time"
-        anc = frozenset(self._records) if timed else _dist_provenance(dist)
         if reparam and not dist.has_rsample:
             raise ReparamError(
                 f"sample({name!r}): reparam=True but {type(dist).__name__} has no rsample; use"
                 " reparam=False or a reparameterizable distribution"
             )
-        if self.replay is not None:
-            old = self.replay.stochastic.get(name)
-            if old is None:
-                raise TraceError(
-                    f"sample({name!r}): the replayed sample has no site {name!r}; it has"
-                    f" {sorted(self.replay.stochastic)}"
-                )
-            if reparam or old.reparam:
-                raise TraceError(
-                    f"sample({name!r}): replay does not support pathwise (reparam=True) sites"
-                )
-            value = old.value
-        elif reparam:
-            value = _plain(dist.rsample())
-        else:
-            value = _plain(dist.sample())
-        lp = _plain(dist.log_prob(value))
+        if not reparam:
+            check_support(f"sample {name!r}", dist)
+        timed = self.dependencies == "time"
+        st = self.state
+        params = _dist_tensors(dist)
+        anc, _, pool = collect(params, st)
+        check_sink(f"the distribution of sample {name!r}", params)
+        if timed:
+            anc = frozenset(self._records)
+            self._sink_roots += [p for p in params if p.requires_grad]
+        with suspended(st):
+            if self.replay is not None:
+                old = self.replay.stochastic.get(name)
+                if old is None:
+                    raise TraceError(
+                        f"sample({name!r}): the replayed sample has no site {name!r}; it has"
+                        f" {sorted(self.replay.stochastic)}"
+                    )
+                if reparam or old.reparam:
+                    raise TraceError(
+                        f"sample({name!r}): replay does not support pathwise (reparam=True)"
+                        " sites"
+                    )
+                value = old.value
+            elif reparam:
+                value = plain(dist.rsample())
+            else:
+                value = plain(type(dist).sample(dist))
+            lp = plain(dist.log_prob(value))
+            copies = tuple(plain(b).detach().clone() for b in baseline_inputs)
         self.ancestors[name] = anc
         self._records[name] = StochasticRecord(
             name=name,
@@ -391,18 +219,25 @@ class Tracer:
             reparam=reparam,
             influenced_costs=(),
             baseline=baseline,
-            baseline_inputs=tuple(_plain(b).detach().clone() for b in baseline_inputs),
+            baseline_inputs=copies,
             baseline_state=baseline.state() if baseline is not None else None,
         )
+        self._record(f"sample {name!r}", value)
+        if lp.dim() > 0:
+            st.per_sample.add(name)
+            if st.n is None:
+                st.n = lp.shape[0]
         self._sample = None
         if timed:
             return value
-        return _wrap(value, anc | {name})
+        return wrap(value, anc | {name}, (), pool)
 
     def cost(self, name: str, value: Any) -> None:
         """Record a cost node: one scalar per sample (shape ``[n]``) or one shared scalar."""
         self._check_name(name)
-        prov = provenance(value)
+        prov, _, pool = collect(value, self.state)
+        if isinstance(value, Tensor):
+            check_sink(f"cost {name!r}", [value])
         if not isinstance(value, Tensor):
             try:
                 value = torch.as_tensor(value, dtype=torch.get_default_dtype())
@@ -411,7 +246,7 @@ class Tracer:
                     f"cost {name!r} got {type(value).__name__}; a cost must be a real scalar per"
                     " sample"
                 ) from None
-        value = _plain(value)
+        value = plain(value)
         if not torch.is_floating_point(value) or value.dim() > 1:
             raise NonScalarCostError(
                 f"cost {name!r} has shape {list(value.shape)} and dtype {value.dtype}; a cost must"
@@ -419,8 +254,11 @@ class Tracer:
             )
         if self.dependencies == "time":
             prov = frozenset(self._records)  # every earlier node (Eq. 44-45 reward-to-go)
+            pool = frozenset()
         self.ancestors[name] = prov
         self._costs[name] = value
+        self._pools[name] = pool
+        self._record(f"cost {name!r}", value)
         self._sample = None
 
     # -------------------------------------------------------------- results
@@ -431,7 +269,12 @@ class Tracer:
     def to_sample(self) -> Sample:
         """The recorded program as a :class:`~optexp.scg.record.Sample`."""
         if self._sample is not None:
+            self._sample.check_unchanged()
             return self._sample
+        with outside_trace():
+            return self._build()
+
+    def _build(self) -> Sample:
         if not self._costs:
             raise TraceError("the trace recorded no cost; call scg.cost(name, value) inside it")
         sizes = {v.shape[0] for v in self._costs.values() if v.dim() == 1}
@@ -445,6 +288,7 @@ class Tracer:
             bad = next(c for c, v in self._costs.items() if v.dim() == 1)
             raise TraceError(f"cost {bad!r} has shape [0]; a trace needs at least one sample")
         costs = {c: (v if v.dim() == 1 else v.expand(n)) for c, v in self._costs.items()}
+        pooled = self._pooled(n)
         records = {}
         for name, rec in self._records.items():
             lp = rec.log_prob
@@ -470,35 +314,71 @@ class Tracer:
                 rec.baseline_inputs,
                 baseline_state=rec.baseline_state,
                 shared=shared,
+                pooled_costs=tuple(c for c in infl if name in pooled.get(c, ())),
             )
-        self._check_drops(records, costs)
-        self._sample = Sample(n=n, stochastic=records, cost_values=costs)
+        if self.dependencies == "time":
+            self._check_pathwise_reach(records, costs)
+        self._sample = Sample(
+            n=n, stochastic=records, cost_values=costs, versions=list(self._versions)
+        )
+        self._sample.check_unchanged()
         return self._sample
 
-    def _check_drops(self, records: dict[str, StochasticRecord], costs: dict[str, Tensor]) -> None:
-        """Condition 1 for traces: a parameter whose gradient an op dropped must reach an output.
+    def _pooled(self, n: int) -> dict[str, set[str]]:
+        """Per cost, the per-sample sites whose samples it mixes (its score terms get the sum).
 
-        The outputs are the costs, the log-probabilities of score-function sites and the values
-        of pathwise sites. A parameter that reaches one of them through a differentiable path
-        passes, as in the explicit graph (see ``gradcheck``).
+        A ``[]`` cost of per-sample draws (``x.mean()``) is a cost of the whole batch: each of
+        its sites is pooled. A ``[n]`` cost that mixes samples (``x − x.mean()``) is too, with a
+        warning (unbiased, but each sample's score term then carries the batch's whole cost).
         """
-        if not self._drops:
-            return
-        outs = [*costs.values()]
-        for rec in records.values():
-            outs.append(rec.value if rec.reparam else rec.log_prob)  # type: ignore[arg-type]
-        reached = grad_leaves([o for o in outs if o.requires_grad])
-        for op, ins in self._drops:
-            lost = [t for k, t in grad_leaves(ins).items() if k not in reached]
-            if lost:
-                what = [f"a tensor of shape {list(t.shape)}" for t in lost]
-                raise Condition1Error(
-                    f"Condition 1 fails in the trace: torch op {op!r} on a sampled value drops"
-                    f" the gradient of {what}, which reach no cost or log-probability otherwise"
-                    " (a step such as (x > t) on an unblocked path); make the step a sample or"
-                    " differentiable"
+        out: dict[str, set[str]] = {}
+        per_sample = self.state.per_sample
+        for c, v in self._costs.items():
+            sites = {s for s in self.ancestors[c] if s in per_sample}
+            if not sites:
+                continue
+            if v.dim() == 0:
+                out[c] = sites
+                continue
+            marks = {s: op for s, op in self._pools.get(c, ()) if s in sites}
+            if marks:
+                out[c] = set(marks)
+                ops = sorted(set(marks.values()))
+                warnings.warn(
+                    f"cost {c!r} mixes the samples of {sorted(marks)} (op {ops[0]!r}): it is"
+                    " treated as a cost of the whole batch, whose sum multiplies each of their"
+                    " samples' score terms; unbiased, but with the variance of a batch of one",
+                    SCGWarning,
+                    stacklevel=4,
                 )
-        self._drops.clear()
+        return out
+
+    def _check_pathwise_reach(
+        self, records: dict[str, StochasticRecord], costs: dict[str, Tensor]
+    ) -> None:
+        """Time mode: a pathwise value carrying a gradient must reach a cost or distribution.
+
+        In ``"time"`` mode values are not tracked, so a pathwise draw that left torch (numpy)
+        is found here: its gradient reaches no output, and the estimate would silently miss it.
+        """
+        pathwise = [(k, r.value) for k, r in records.items() if r.reparam and r.value.requires_grad]
+        if not pathwise:
+            return
+        roots = [v for v in costs.values() if v.requires_grad]
+        roots += [r.log_prob for r in records.values() if r.is_score and r.log_prob.requires_grad]  # type: ignore[union-attr]
+        roots += self._sink_roots
+        values = [v for _, v in pathwise]
+        hit = [False] * len(values)
+        for root in roots:
+            hit = [h or r for h, r in zip(hit, reaches(root, values), strict=True)]
+        lost = [k for (k, _), h in zip(pathwise, hit, strict=True) if not h]
+        if lost:
+            raise TraceError(
+                f"pathwise samples {lost} reach no cost or distribution differentiably (a numpy"
+                " round trip, .detach(), round, or a comparison in scg.trace('time')): the"
+                " pathwise gradient through them would be lost; keep them in differentiable"
+                " torch ops, or sample them without reparam=True"
+            )
 
     @property
     def costs(self) -> Tensor:
@@ -524,11 +404,9 @@ class _TraceContext:
         self.tracer = Tracer(dependencies, replay=replay)
 
     def __enter__(self) -> Tracer:
-        global _WRITES, _DROPS
-        self._token = _CURRENT.set(self.tracer)
-        self._saved, _WRITES = _WRITES, {}
-        self._saved_drops = _DROPS
-        _DROPS = self.tracer._drops if self.tracer.dependencies == "auto" else None
+        self._token = CURRENT.set(self.tracer.state)
+        self._patch = patched()
+        self._patch.__enter__()
         self._filtered = self.tracer.dependencies == "auto"
         if self._filtered:
             if _filters_mutated is None:  # no private hook: the public (slower) way
@@ -541,10 +419,8 @@ class _TraceContext:
         return self.tracer
 
     def __exit__(self, tp: Any, exc: Any, tb: Any) -> bool:
-        global _WRITES, _DROPS
-        _WRITES = self._saved
-        _DROPS = self._saved_drops
-        _CURRENT.reset(self._token)
+        CURRENT.reset(self._token)
+        self._patch.__exit__(None, None, None)
         if self._filtered:
             if _filters_mutated is None:
                 self._catch.__exit__(None, None, None)
@@ -574,10 +450,10 @@ def trace(dependencies: str = "auto", *, replay: Sample | None = None) -> _Trace
 
 
 def _current(what: str) -> Tracer:
-    t = _CURRENT.get()
-    if t is None:
+    st = CURRENT.get()
+    if st is None or st.owner is None:
         raise TraceError(f"scg.{what}() was called outside `with scg.trace() as t:`")
-    return t
+    return st.owner
 
 
 def sample(
