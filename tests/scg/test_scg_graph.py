@@ -179,7 +179,7 @@ def test_reducing_over_samples_is_refused() -> None:
     x = g.stochastic("x", lambda t: Normal(t, 1.0), t)
     m = g.deterministic("m", lambda x: x.mean(), x)
     g.cost("f", lambda m: m, m)
-    with pytest.raises(scg.NodeSpecError, match="do not reduce over samples"):
+    with pytest.raises(scg.NodeSpecError, match=r"op .mean. mixes the samples|do not reduce"):
         g.sample(n=3)
 
 

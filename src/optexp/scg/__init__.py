@@ -28,6 +28,7 @@ from .errors import (
     NonScalarCostError,
     ReparamError,
     SCGError,
+    SCGWarning,
     TraceError,
     UnknownParentError,
 )
@@ -60,6 +61,7 @@ __all__ = [
     "ReparamError",
     "RunningAverage",
     "SCGError",
+    "SCGWarning",
     "Sample",
     "StochasticRecord",
     "TraceError",

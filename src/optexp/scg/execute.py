@@ -23,7 +23,7 @@ from .errors import (
     ReparamError,
     SCGError,
 )
-from .gradcheck import DropRecorder, check_drops, check_output, check_parents
+from .gradcheck import DropRecorder, check_drops, check_output, check_parents, check_support
 from .graph import Graph, check_baseline_inputs
 from .nodes import Node, NodeKind
 from .record import Sample, StochasticRecord
@@ -170,6 +170,9 @@ class _Forward:
         # Checks 2 and 3 of gradcheck run on the first sample of each version of the graph.
         self.thorough = self.grad_on and not graph._cache.get("grad_checked", False)
         self.stop_fns: list[Any] = []  # grad_fns of earlier node values: reachability stops there
+        self.random: dict[str, bool] = {}  # node values computed from stochastic nodes' samples
+        self.protected: dict[int, str] = {}  # recorded values by id (thorough pass)
+        self.versions: list[tuple[str, Tensor, int]] = []
         self.input_names: dict[int, str] = {}
         if self.thorough:
             self.input_names = {
@@ -184,15 +187,28 @@ class _Forward:
         """``node.fn(*args)``, recording gradient-dropping ops on a thorough pass."""
         if not self.thorough:
             return node.fn(*args), []  # type: ignore[misc]
-        rec = DropRecorder()
+        random = [
+            a
+            for p, a in zip(node.parents, args, strict=True)
+            if self.random.get(p) and self.batched[p] and isinstance(a, Tensor)
+        ]
+        rec = DropRecorder(node.name, self.n, random, self.protected)
         with rec:
             out = node.fn(*args)  # type: ignore[misc]
+        rec.check_mixing(out)
         return out, rec.drops
+
+    def record(self, what: str, value: Any, node: str) -> None:
+        """Remember a node's value: an in-place write into it later is refused."""
+        if isinstance(value, Tensor):
+            self.versions.append((what, value, value._version))
+            if self.thorough:
+                self.protected.setdefault(id(value), node)
 
     def _thorough_checks(self, node: Node, args: list[Any], out: Any, drops: list[Any]) -> None:
         if not self.thorough or not isinstance(out, Tensor):
             return
-        check_parents(node.name, node.parents, args, out, {id(f) for f in self.stop_fns})
+        check_parents(node.name, node.parents, args, out, {id(f) for f in self.stop_fns}, drops)
         check_drops(node.name, drops, out, self.input_names)
         if out.grad_fn is not None:
             self.stop_fns.append(out.grad_fn)
@@ -236,6 +252,8 @@ class _Forward:
                 f" sample dimension of size {n} (do not reduce over samples)"
             )
         self.vals[name], self.batched[name] = out, is_b
+        self.random[name] = any(self.random.get(p, False) for p in node.parents)
+        self.record(f"{node.kind.value} node {name!r}", out, name)
 
     def likelihood_free(self, node: Node) -> None:
         """A sampler without a density (simulator dynamics), allowed behind a stochastic node."""
@@ -262,6 +280,8 @@ class _Forward:
                 f"node {name!r}: sampler returned shape {list(out.shape)}; expected [n={n}, ...]"
             )
         self.vals[name], self.batched[name], self.log_probs[name] = out, True, None
+        self.random[name] = True
+        self.record(f"stochastic node {name!r}", out, name)
 
     def _enumerate(self, node: Node, dist: Distribution, is_b: bool) -> Tensor:
         """Every configuration of ``node`` for every earlier one: tiles the earlier values."""
@@ -283,6 +303,8 @@ class _Forward:
         name = node.name
         args, is_b = self._args(node)
         dist, drops = _make_dist(node, args, self.call)
+        if self.thorough and not node.reparam:
+            check_support(f"node {name!r}", dist)
         shape = torch.Size() if is_b else torch.Size([self.n])
         if self.enumerate_:
             value = self._enumerate(node, dist, is_b)
@@ -310,6 +332,9 @@ class _Forward:
             check_output(name, node.parents, args, out, what)
             self._thorough_checks(node, args, out, drops)
         self.vals[name], self.batched[name], self.log_probs[name] = value, True, lp
+        self.random[name] = True
+        self.record(f"stochastic node {name!r}", value, name)
+        self.versions.append((f"the log-probability of node {name!r}", lp, lp._version))
 
     # ------------------------------------------------------------------ result
     def sample(self, order: list[str], weights: Tensor | None) -> Sample:
@@ -339,7 +364,7 @@ class _Forward:
                 if lp is not None:
                     total = total + lp.detach()
             weights = total.exp()
-        return Sample(
+        out = Sample(
             n=self.n,
             stochastic=records,
             cost_values=cost_values,
@@ -348,7 +373,10 @@ class _Forward:
             values=vals,
             batched=self.batched,
             rng_states=self.states,
+            versions=self.versions,
         )
+        out.check_unchanged()  # a later node function wrote into an earlier value
+        return out
 
 
 def _make_dist(node: Node, args: list[Any], call: Any) -> tuple[Distribution, list[Any]]:

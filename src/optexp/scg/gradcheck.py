@@ -31,19 +31,20 @@ from typing import Any
 
 import torch
 from torch import Tensor
+from torch.distributions import Distribution
 from torch.overrides import TorchFunctionMode
 
-from torch.distributions import Distribution
-
 from .errors import Condition1Error, NodeSpecError
+from .mixing import mixes_samples
 
 __all__ = [
     "ZERO_GRAD_FNS",
-    "check_support",
     "DropRecorder",
     "check_drops",
     "check_output",
     "check_parents",
+    "check_support",
+    "drops_gradient",
     "grad_leaves",
     "reaches",
 ]
@@ -77,24 +78,105 @@ def _tensors(obj: Any) -> list[Tensor]:
     return []
 
 
-class DropRecorder(TorchFunctionMode):
-    """Records ops that take a tensor carrying a gradient and return none that carries one."""
+def drops_gradient(outs: list[Tensor]) -> bool:
+    """Whether an op whose inputs carry a gradient dropped it in its outputs ``outs``.
 
-    def __init__(self) -> None:
+    One output: it carries no gradient, or a structurally zero one. Several (``max``, ``sort``,
+    ``broadcast_tensors``): an integer part (indices) or a zero-derivative one; a float part
+    without gradient came from an input without one (``broadcast_tensors(loc, scale)``).
+    """
+    dead = [o for o in outs if not _carries_grad(o)]
+    if not dead:
+        return False
+    return len(outs) == 1 or any(not o.is_floating_point() or o.requires_grad for o in dead)
+
+
+class DropRecorder(TorchFunctionMode):
+    """Records ops that take a tensor carrying a gradient and return none that carries one.
+
+    On the thorough pass it also refuses, naming the node and the op, an op that mixes the
+    samples of a per-sample random value (:mod:`optexp.scg.mixing`) and an in-place write into
+    an earlier node's value.
+
+    Args:
+        node: the node whose function runs under this mode (for messages).
+        n: the number of samples.
+        random: tensors computed from stochastic nodes' samples (leading dimension ``n``).
+        protected: earlier nodes' values by ``id`` (their names), which must not be written.
+    """
+
+    def __init__(
+        self,
+        node: str = "",
+        n: int = 0,
+        random: list[Tensor] | None = None,
+        protected: dict[int, str] | None = None,
+    ) -> None:
         super().__init__()
         self.drops: list[tuple[str, list[Tensor]]] = []
+        self.node, self.n = node, n
+        self._keep = list(random or [])  # holds the tensors so that their ids stay valid
+        self._random = {id(t) for t in self._keep}
+        self.protected = protected or {}
+        self.mixed: dict[int, str] = {}  # id of a tensor that mixes samples -> the op that did
+
+    def check_mixing(self, value: Any) -> None:
+        """Refuse a node value (a tensor, or a distribution's parameters) that mixes samples."""
+        ts = _tensors(value) if not isinstance(value, Distribution) else _dist_tensors(value)
+        op = next((self.mixed[id(t)] for t in ts if id(t) in self.mixed), None)
+        if op is not None:
+            raise NodeSpecError(
+                f"node {self.node!r}: op {op!r} mixes the samples of a random value (row i of"
+                " its result reads other rows), so each sample's score terms would miss costs"
+                " that it changes in other rows; keep every row a function of its own sample,"
+                " or use scg.trace(), which treats such a cost as a cost of the whole batch"
+            )
+
+    def _is_random(self, t: Any) -> bool:
+        return id(t) in self._random
 
     def __torch_function__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
         kwargs = kwargs or {}
+        name = getattr(func, "__name__", repr(func))
+        if self.protected and args and name[-1:] == "_" and name[-2:] != "__":
+            other = self.protected.get(id(args[0]))
+            if other is not None and name not in ("requires_grad_", "retain_grad"):
+                raise NodeSpecError(
+                    f"node {self.node!r}: in-place {name} on the value of node {other!r}, which"
+                    " is already recorded (its log-probability or cost would no longer match);"
+                    " compute a new tensor"
+                )
         out = func(*args, **kwargs)
+        if self._random:
+            ins_r = [a for a in _tensors((args, kwargs)) if id(a) in self._random]
+            if ins_r:
+                op = next((self.mixed[id(a)] for a in ins_r if id(a) in self.mixed), None)
+                if op is None and mixes_samples(name, args, kwargs, out, self.n, self._is_random):
+                    op = name
+                for t in _tensors(out):
+                    self._keep.append(t)
+                    self._random.add(id(t))
+                    if op is not None:
+                        self.mixed[id(t)] = op
         if torch.is_grad_enabled():
             ins = [t for t in _tensors((args, kwargs)) if t.requires_grad]
             if ins:
-                name = getattr(func, "__name__", repr(func))
                 outs = _tensors(out)
-                if (outs and not all(_carries_grad(t) for t in outs)) or name in _ESCAPES:
+                if drops_gradient(outs) or name in _ESCAPES:
                     self.drops.append((name, ins))
         return out
+
+
+def _dist_tensors(d: Any, depth: int = 0) -> list[Tensor]:
+    out: list[Tensor] = []
+    if depth > 4:
+        return out
+    for v in vars(d).values():
+        if isinstance(v, Tensor):
+            out.append(v)
+        elif isinstance(v, Distribution):
+            out += _dist_tensors(v, depth + 1)
+    return out
 
 
 def _needs_grad(x: Any) -> bool:
@@ -155,21 +237,36 @@ def reaches(out: Tensor, targets: list[Tensor]) -> list[bool]:
 
 
 def check_parents(
-    name: str, parents: tuple[str, ...], args: list[Any], out: Tensor, stop: set[int]
+    name: str,
+    parents: tuple[str, ...],
+    args: list[Any],
+    out: Tensor,
+    stop: set[int],
+    drops: list[tuple[str, list[Tensor]]] | None = None,
 ) -> None:
-    """Check 2: every parent carrying a gradient reaches ``out``'s autograd graph."""
+    """Check 2: every parent carrying a gradient reaches ``out``'s autograd graph.
+
+    ``drops``: the ops a :class:`DropRecorder` recorded, to name the one that lost a parent.
+    """
     pairs = [(p, a) for p, a in zip(parents, args, strict=True) if _needs_grad(a)]
     if not pairs or not _needs_grad(out):
         return
     hit = _reached(out, [a for _, a in pairs], stop - {id(a.grad_fn) for _, a in pairs})
-    lost = [p for (p, _), h in zip(pairs, hit, strict=True) if not h]
+    lost = [(p, a) for (p, a), h in zip(pairs, hit, strict=True) if not h]
     if lost:
+        ops = [op for op, ins in drops or () if any(_behind(t, lost[0][1]) for t in ins)]
+        via = f", at op {ops[0]!r}" if ops else ""
         raise Condition1Error(
-            f"Condition 1 fails: node {name!r} drops the gradient of parent(s) {lost} (its"
-            " output does not depend differentiably on them: a step such as (x > t), round,"
-            " argmax or detach on an unblocked path); block the path with a stochastic node (a"
-            " parent the function ignores should not be listed)"
+            f"Condition 1 fails: node {name!r} drops the gradient of parent(s)"
+            f" {[p for p, _ in lost]}{via} (its output does not depend differentiably on them: a"
+            " step such as (x > t), round, argmax or detach on an unblocked path); block the path"
+            " with a stochastic node (a parent the function ignores should not be listed)"
         )
+
+
+def _behind(t: Tensor, parent: Tensor) -> bool:
+    """``t`` is ``parent`` or computed from it (inside the node function)."""
+    return t is parent or (t.requires_grad and _reached(t, [parent], set())[0])
 
 
 def grad_leaves(roots: list[Tensor]) -> dict[int, Tensor]:

@@ -183,9 +183,7 @@ def surrogate(
         raise NodeSpecError(f"form={form!r} is not allowed; use one of {FORMS}")
     with outside_trace():
         sample.check_unchanged()
-        return _check_differentiable(
-            _surrogate(sample, form, baselines, fit_baselines, reduction)
-        )
+        return _check_differentiable(_surrogate(sample, form, baselines, fit_baselines, reduction))
 
 
 def _surrogate(

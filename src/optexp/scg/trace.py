@@ -68,7 +68,6 @@ from .record import Sample, StochasticRecord
 from .tracked import (
     CURRENT,
     TraceState,
-    Tracked,
     check_sink,
     collect,
     outside_trace,
@@ -201,8 +200,7 @@ class Tracer:
                     )
                 if reparam or old.reparam:
                     raise TraceError(
-                        f"sample({name!r}): replay does not support pathwise (reparam=True)"
-                        " sites"
+                        f"sample({name!r}): replay does not support pathwise (reparam=True) sites"
                     )
                 value = old.value
             elif reparam:
@@ -364,9 +362,10 @@ class Tracer:
         pathwise = [(k, r.value) for k, r in records.items() if r.reparam and r.value.requires_grad]
         if not pathwise:
             return
-        roots = [v for v in costs.values() if v.requires_grad]
-        roots += [r.log_prob for r in records.values() if r.is_score and r.log_prob.requires_grad]  # type: ignore[union-attr]
-        roots += self._sink_roots
+        roots = [v for v in costs.values() if v.requires_grad] + self._sink_roots
+        for r in records.values():
+            if r.is_score and r.log_prob is not None and r.log_prob.requires_grad:
+                roots.append(r.log_prob)
         values = [v for _, v in pathwise]
         hit = [False] * len(values)
         for root in roots:

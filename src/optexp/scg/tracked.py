@@ -35,6 +35,7 @@ and ``Distribution.sample()`` of a distribution with such parameters.
 
 from __future__ import annotations
 
+import functools
 import sys
 import threading
 from collections.abc import Iterator
@@ -48,7 +49,7 @@ from torch import Tensor
 from torch.distributions import Distribution
 
 from .errors import Condition1Error, InvalidValueError, TraceError
-from .gradcheck import ZERO_GRAD_FNS, reaches
+from .gradcheck import ZERO_GRAD_FNS, drops_gradient, reaches
 from .mixing import mixes_samples
 
 __all__ = [
@@ -142,6 +143,8 @@ class Tracked(Tensor):
     """A tensor that carries its provenance, pooling marks and hazards (module docstring)."""
 
     _scg_prov: frozenset[str]
+    _scg_haz: tuple[Hazard, ...]
+    _scg_pool: frozenset[tuple[str, str]]
 
     @classmethod
     def __torch_function__(cls, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
@@ -193,9 +196,12 @@ class Tracked(Tensor):
                 _record_write(target, prov, st)
             if st is not None and not st.suspended:
                 haz, step = _new_hazards(name, args, out, prov, haz)
-                if st.n is not None and prov and not st.per_sample.isdisjoint(prov):
-                    if mixes_samples(name, args, kwargs, out, st.n, _per_sample_fn(st)):
-                        pool = pool | {(s, name) for s in prov if s in st.per_sample}
+                if (
+                    st.n is not None
+                    and not st.per_sample.isdisjoint(prov)
+                    and mixes_samples(name, args, kwargs, out, st.n, _per_sample_fn(st))
+                ):
+                    pool = pool | {(s, name) for s in prov if s in st.per_sample}
             return wrap(out, prov, haz, pool, step)
 
 
@@ -228,13 +234,7 @@ def _new_hazards(name: str, args: tuple, out: Any, prov: frozenset, haz: tuple) 
         return _merge(haz, (Hazard("detached", f"{name} (under torch.no_grad())", (), prov),)), None
     if name in ("detach", "detach_"):
         return _merge(haz, (Hazard("detached", f"Tensor.{name}", tuple(ins), prov),)), None
-    step = None
-    # one output: no gradient through it. Several (max, sort, broadcast_tensors): an integer
-    # part (indices) or a zero-derivative one; a float part without gradient came from an input
-    # without one (broadcast_tensors(loc, scale)).
-    dead = [o for o in outs if _dead(o)]
-    if dead and (len(outs) == 1 or any(not o.is_floating_point() or o.requires_grad for o in dead)):
-        step = Hazard("step", name, tuple(ins), prov)
+    step = Hazard("step", name, tuple(ins), prov) if drops_gradient(outs) else None
     if not any(h.kind == "nan" for h in haz):
         for o in outs:
             if not _dead(o) and o.is_floating_point() and bool(o.isnan().any()):
@@ -277,9 +277,9 @@ def _wrap_new(t: Tensor, prov: frozenset, haz: tuple, pool: frozenset) -> Tracke
     out = t.as_subclass(Tracked)
     out._scg_prov = prov
     if haz:
-        out.__dict__["_scg_haz"] = haz
+        out._scg_haz = haz
     if pool:
-        out.__dict__["_scg_pool"] = pool
+        out._scg_pool = pool
     return out  # type: ignore[return-value]
 
 
@@ -302,9 +302,9 @@ def wrap(
             old = d.get("_scg_prov")
             obj._scg_prov = prov if old is None or old is prov else old | prov
             if haz:
-                d["_scg_haz"] = _merge(d.get("_scg_haz", ()), haz)
+                obj._scg_haz = _merge(d.get("_scg_haz", ()), haz)
             if pool:
-                d["_scg_pool"] = d.get("_scg_pool", _EMPTY) | pool
+                obj._scg_pool = d.get("_scg_pool", _EMPTY) | pool
             return obj
         return _wrap_new(obj, prov, haz, pool)
     if isinstance(obj, tuple):
@@ -514,6 +514,7 @@ _TENSOR_ESCAPES = ("item", "tolist", "numpy", "__float__", "__int__")
 _saved: dict[str, Any] = {}
 _ORIG_DETACH = Tensor.detach
 _ORIG_DIST_INIT = Distribution.__init__
+_NO_SHAPE = torch.Size()
 
 
 def _active() -> TraceState | None:
@@ -526,6 +527,9 @@ def _patched_detach(self: Tensor) -> Tensor:
     if isinstance(self, Tracked) or not self.requires_grad or _active() is None:
         return out
     return _wrap_new(out, _EMPTY, (Hazard("detached", "Tensor.detach", (self,)),), _EMPTY)
+
+
+_patched_detach.__name__ = "detach"  # the name __torch_function__ sees for tracked values
 
 
 def _escape(name: str) -> Any:
@@ -550,7 +554,7 @@ def _escape(name: str) -> Any:
     return escape
 
 
-def _unrecorded_sample(dist: Distribution, sample_shape: Any = torch.Size()) -> Tensor:
+def _unrecorded_sample(dist: Distribution, sample_shape: Any = _NO_SHAPE) -> Tensor:
     out = type(dist).sample(dist, sample_shape)
     if _active() is None:
         return out
@@ -566,9 +570,7 @@ def _patched_dist_init(self: Distribution, *args: Any, **kwargs: Any) -> None:
     for v in vars(self).values():
         if isinstance(v, Tensor) and v.requires_grad:
             # dist.sample() outside scg.sample would cut the gradient of these parameters
-            self.sample = lambda sample_shape=torch.Size(), d=self: _unrecorded_sample(  # type: ignore[method-assign]
-                d, sample_shape
-            )
+            self.sample = functools.partial(_unrecorded_sample, self)  # type: ignore[method-assign]
             return
 
 
