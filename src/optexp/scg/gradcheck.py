@@ -71,7 +71,7 @@ def _carries_grad(t: Tensor) -> bool:
 def _tensors(obj: Any) -> list[Tensor]:
     if isinstance(obj, Tensor):
         return [obj]
-    if isinstance(obj, list | tuple):
+    if isinstance(obj, (list, tuple)):
         return [t for o in obj for t in _tensors(o)]
     if isinstance(obj, dict):
         return _tensors(list(obj.values()))

@@ -38,6 +38,7 @@ _DIM_POS: dict[str, int] = {
     "index_fill": 1, "take_along_dim": 2, "renorm": 2, "cross": 2, "normalize": 2,
 }  # fmt: skip
 _MATMUL = frozenset({"matmul", "mm", "__matmul__", "__rmatmul__", "bmm", "dot", "inner", "mv"})
+_SPECIAL = frozenset({*_DIM_POS, *(k + "_" for k in _DIM_POS), "__getitem__", *_MATMUL})
 
 
 def _names_dim0(value: Any, ndim: int) -> bool:
@@ -45,7 +46,7 @@ def _names_dim0(value: Any, ndim: int) -> bool:
         return False
     if isinstance(value, int):
         return ndim > 0 and value % ndim == 0
-    if isinstance(value, list | tuple):
+    if isinstance(value, (list, tuple)):
         return any(_names_dim0(v, ndim) for v in value)
     return False
 
@@ -62,14 +63,23 @@ def mixes_samples(
         n: the number of samples (leading size of per-sample values).
         per_sample: whether an argument is a per-sample value (computed from per-sample draws).
     """
+    first = out[0] if isinstance(out, (tuple, list)) and out else out
+    if (  # fast path: an elementwise op that keeps the samples in place
+        isinstance(first, Tensor)
+        and first.dim() > 0
+        and first.shape[0] == n
+        and name not in _SPECIAL
+        and "dim" not in kwargs
+        and "dims" not in kwargs
+    ):
+        return False
     inputs = [a for a in args if isinstance(a, Tensor) and per_sample(a)]
     for v in args:
-        if isinstance(v, list | tuple):
+        if isinstance(v, (list, tuple)):
             inputs += [a for a in v if isinstance(a, Tensor) and per_sample(a)]
     rows = [a for a in inputs if a.dim() > 0 and a.shape[0] == n]
     if not rows:
         return False  # already pooled (or reshaped): the mark it got then is carried on
-    first = out[0] if isinstance(out, tuple | list) and out else out
     if isinstance(first, Tensor) and (first.dim() == 0 or first.shape[0] != n):
         return True
     if not any(args[0] is a for a in rows):  # e.g. table[a]: a gather by per-sample indices
@@ -84,7 +94,7 @@ def mixes_samples(
     if name == "__getitem__" and len(args) > 1:
         idx = args[1]
         head = idx[0] if isinstance(idx, tuple) and idx else idx
-        if isinstance(head, Tensor | list):
+        if isinstance(head, (Tensor, list)):
             return True
     return _matmul_right(name, args, rows)
 

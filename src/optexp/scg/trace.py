@@ -49,6 +49,7 @@ from __future__ import annotations
 import contextlib
 import re
 import warnings
+import weakref
 from typing import Any
 
 import torch
@@ -70,11 +71,11 @@ from .tracked import (
     TraceState,
     check_sink,
     collect,
+    install,
     outside_trace,
-    patched,
     plain,
     provenance,
-    suspended,
+    release,
     wrap,
 )
 
@@ -131,7 +132,7 @@ class Tracer:
         self._versions: list[tuple[str, Tensor, int]] = []
         self.ancestors: dict[str, frozenset[str]] = {}
         self._sample: Sample | None = None
-        self.state = TraceState(auto=dependencies == "auto", owner=self)
+        self.state = TraceState(auto=dependencies == "auto", owner=weakref.ref(self))
 
     # -------------------------------------------------------------- statements
     def _check_name(self, name: str) -> None:
@@ -190,25 +191,11 @@ class Tracer:
         if timed:
             anc = frozenset(self._records)
             self._sink_roots += [p for p in params if p.requires_grad]
-        with suspended(st):
-            if self.replay is not None:
-                old = self.replay.stochastic.get(name)
-                if old is None:
-                    raise TraceError(
-                        f"sample({name!r}): the replayed sample has no site {name!r}; it has"
-                        f" {sorted(self.replay.stochastic)}"
-                    )
-                if reparam or old.reparam:
-                    raise TraceError(
-                        f"sample({name!r}): replay does not support pathwise (reparam=True) sites"
-                    )
-                value = old.value
-            elif reparam:
-                value = plain(dist.rsample())
-            else:
-                value = plain(type(dist).sample(dist))
-            lp = plain(dist.log_prob(value))
-            copies = tuple(plain(b).detach().clone() for b in baseline_inputs)
+        st.suspended = True  # the library's own ops: detect nothing
+        try:
+            value, lp, copies = self._draw(name, dist, reparam, baseline_inputs)
+        finally:
+            st.suspended = False
         self.ancestors[name] = anc
         self._records[name] = StochasticRecord(
             name=name,
@@ -229,6 +216,29 @@ class Tracer:
         if timed:
             return value
         return wrap(value, anc | {name}, (), pool)
+
+    def _draw(
+        self, name: str, dist: Distribution, reparam: bool, baseline_inputs: tuple[Tensor, ...]
+    ) -> tuple[Tensor, Tensor, tuple[Tensor, ...]]:
+        """The value (drawn, rsampled or replayed), its log-probability, the baseline copies."""
+        if self.replay is not None:
+            old = self.replay.stochastic.get(name)
+            if old is None:
+                raise TraceError(
+                    f"sample({name!r}): the replayed sample has no site {name!r}; it has"
+                    f" {sorted(self.replay.stochastic)}"
+                )
+            if reparam or old.reparam:
+                raise TraceError(
+                    f"sample({name!r}): replay does not support pathwise (reparam=True) sites"
+                )
+            value = old.value
+        elif reparam:
+            value = plain(dist.rsample())
+        else:
+            value = plain(type(dist).sample(dist))
+        lp = plain(dist.log_prob(value))
+        return value, lp, tuple(plain(b).detach().clone() for b in baseline_inputs)
 
     def cost(self, name: str, value: Any) -> None:
         """Record a cost node: one scalar per sample (shape ``[n]``) or one shared scalar."""
@@ -403,9 +413,8 @@ class _TraceContext:
         self.tracer = Tracer(dependencies, replay=replay)
 
     def __enter__(self) -> Tracer:
+        install()
         self._token = CURRENT.set(self.tracer.state)
-        self._patch = patched()
-        self._patch.__enter__()
         self._filtered = self.tracer.dependencies == "auto"
         if self._filtered:
             if _filters_mutated is None:  # no private hook: the public (slower) way
@@ -419,7 +428,7 @@ class _TraceContext:
 
     def __exit__(self, tp: Any, exc: Any, tb: Any) -> bool:
         CURRENT.reset(self._token)
-        self._patch.__exit__(None, None, None)
+        release(self.tracer.state)
         if self._filtered:
             if _filters_mutated is None:
                 self._catch.__exit__(None, None, None)
@@ -450,9 +459,10 @@ def trace(dependencies: str = "auto", *, replay: Sample | None = None) -> _Trace
 
 def _current(what: str) -> Tracer:
     st = CURRENT.get()
-    if st is None or st.owner is None:
+    tracer = None if st is None or st.owner is None else st.owner()
+    if tracer is None:
         raise TraceError(f"scg.{what}() was called outside `with scg.trace() as t:`")
-    return st.owner
+    return tracer
 
 
 def sample(

@@ -28,7 +28,7 @@ where they leave (:func:`check_escape`), as are in-place writes that would lose 
 change a recorded sample or cost.
 
 Parameters (plain tensors) are not dispatched to ``__torch_function__``; while a trace is active
-:func:`patched` wraps the few ways a parameter's value leaves autograd: ``Tensor.detach``,
+:func:`install` wraps the few ways a parameter's value leaves autograd: ``Tensor.detach``,
 ``.item()``, ``.tolist()``, ``.numpy()``, ``float()``, ``int()`` of a tensor that requires grad,
 and ``Distribution.sample()`` of a distribution with such parameters.
 """
@@ -58,8 +58,9 @@ __all__ = [
     "Tracked",
     "check_sink",
     "collect",
-    "patched",
+    "install",
     "provenance",
+    "release",
     "wrap",
 ]
 
@@ -103,7 +104,9 @@ class TraceState:
         writes: provenance written in place into tracked storage (pointer → sites), so views
             taken before the write see it too.
         suspended: inside the library's own calls (sampling, log-probs): detect nothing.
-        owner: the :class:`~optexp.scg.trace.Tracer` this state belongs to.
+        owner: a weak reference to the :class:`~optexp.scg.trace.Tracer` this state belongs to
+            (weak: the tracer holds its state, and a cycle would keep every trace's values and
+            autograd graph alive until the garbage collector runs).
     """
 
     auto: bool
@@ -113,6 +116,7 @@ class TraceState:
     writes: dict[int, frozenset[str]] = field(default_factory=dict)
     suspended: bool = False
     owner: Any = None
+    patched: list[Distribution] = field(default_factory=list)
 
 
 CURRENT: ContextVar[TraceState | None] = ContextVar("optexp_scg_trace_state", default=None)
@@ -165,7 +169,7 @@ class Tracked(Tensor):
                 q = d.get("_scg_pool")
                 if q:
                     pool = pool | q
-            elif isinstance(a, list | tuple | dict):
+            elif isinstance(a, (list, tuple, dict)):
                 p, h, q = collect(a, st)
                 prov, haz, pool = prov | p, _merge(haz, h), pool | q
         if kwargs:
@@ -206,18 +210,22 @@ class Tracked(Tensor):
 
 
 def _per_sample_fn(st: TraceState) -> Any:
+    cached = st.__dict__.get("_per_sample_fn")
+    if cached is not None:
+        return cached
     ps = st.per_sample
 
     def per_sample(a: Any) -> bool:
         return isinstance(a, Tracked) and not ps.isdisjoint(a.__dict__.get("_scg_prov", _EMPTY))
 
+    st.__dict__["_per_sample_fn"] = per_sample
     return per_sample
 
 
 def _grad_inputs(args: tuple) -> list[Tensor]:
     out = [a for a in args if isinstance(a, Tensor) and a.requires_grad]
     for v in args:
-        if isinstance(v, list | tuple):
+        if isinstance(v, (list, tuple)):
             out += [a for a in v if isinstance(a, Tensor) and a.requires_grad]
     return out
 
@@ -227,7 +235,7 @@ def _new_hazards(name: str, args: tuple, out: Any, prov: frozenset, haz: tuple) 
     ins = _grad_inputs(args)
     if not ins:
         return haz, None
-    outs = [o for o in (out if isinstance(out, tuple | list) else (out,)) if isinstance(o, Tensor)]
+    outs = [o for o in (out if isinstance(out, (tuple, list)) else (out,)) if isinstance(o, Tensor)]
     if not outs:
         return haz, None
     if not torch.is_grad_enabled():
@@ -260,9 +268,9 @@ def collect(obj: Any, st: TraceState | None = None) -> tuple[frozenset, tuple, f
     pool: frozenset = _EMPTY
     if isinstance(obj, dict):
         obj = list(obj.values())
-    if isinstance(obj, list | tuple):
+    if isinstance(obj, (list, tuple)):
         for o in obj:
-            if isinstance(o, Tensor | list | tuple | dict):
+            if isinstance(o, (Tensor, list, tuple, dict)):
                 p, h, q = collect(o, st)
                 prov, haz, pool = prov | p, _merge(haz, h), pool | q
     return prov, haz, pool
@@ -349,7 +357,7 @@ def _write_target(func: Any, name: str, args: tuple, kwargs: dict) -> Any:
 
 
 def _record_write(target: Any, prov: frozenset[str], st: TraceState | None) -> None:
-    for t in target if isinstance(target, list | tuple) else (target,):
+    for t in target if isinstance(target, (list, tuple)) else (target,):
         if isinstance(t, Tracked):
             t._scg_prov = t.__dict__.get("_scg_prov", _EMPTY) | prov
             if st is not None and st.auto and t.numel() > 0:
@@ -437,7 +445,7 @@ def _check_call(
         return None
     if target is None:
         return None
-    targets = target if isinstance(target, list | tuple) else (target,)
+    targets = target if isinstance(target, (list, tuple)) else (target,)
     for t in targets:
         if isinstance(t, Tracked) and st.recorded and t.numel() > 0:
             what = st.recorded.get(_storage_key(t))
@@ -508,10 +516,8 @@ def _check_sink(what: str, tensors: list[Tensor]) -> None:
 
 # ---------------------------------------------------------------- parameters (plain tensors)
 _PATCH_LOCK = threading.Lock()
-_PATCH_DEPTH = 0
-_MISSING = object()
+_INSTALLED = False
 _TENSOR_ESCAPES = ("item", "tolist", "numpy", "__float__", "__int__")
-_saved: dict[str, Any] = {}
 _ORIG_DETACH = Tensor.detach
 _ORIG_DIST_INIT = Distribution.__init__
 _NO_SHAPE = torch.Size()
@@ -565,40 +571,42 @@ def _unrecorded_sample(dist: Distribution, sample_shape: Any = _NO_SHAPE) -> Ten
 
 def _patched_dist_init(self: Distribution, *args: Any, **kwargs: Any) -> None:
     _ORIG_DIST_INIT(self, *args, **kwargs)
-    if _active() is None:
+    st = _active()
+    if st is None:
         return
     for v in vars(self).values():
         if isinstance(v, Tensor) and v.requires_grad:
             # dist.sample() outside scg.sample would cut the gradient of these parameters
             self.sample = functools.partial(_unrecorded_sample, self)  # type: ignore[method-assign]
+            st.patched.append(self)  # the cycle dist -> sample -> dist is cut at the trace's end
             return
 
 
-@contextmanager
-def patched() -> Iterator[None]:
-    """While active, route parameters' ways out of autograd through the checks above."""
-    global _PATCH_DEPTH
+def release(st: TraceState) -> None:
+    """At the end of a trace: give the patched distributions their own ``sample`` back."""
+    for d in st.patched:
+        d.__dict__.pop("sample", None)
+    st.patched.clear()
+
+
+def install() -> None:
+    """Route parameters' ways out of autograd through the checks above (once per process).
+
+    Installed by the first ``scg.trace()`` and left in place: patching ``torch.Tensor`` on every
+    trace costs more than the trace (changing dunder slots of a class with many subclasses).
+    Outside a trace each wrapper costs one context-variable lookup and changes nothing.
+    """
+    global _INSTALLED
+    if _INSTALLED:
+        return
     with _PATCH_LOCK:
-        if _PATCH_DEPTH == 0:
-            for name in ("detach", *_TENSOR_ESCAPES):
-                _saved[name] = Tensor.__dict__.get(name, _MISSING)
-            Tensor.detach = _patched_detach  # type: ignore[method-assign]
-            for name in _TENSOR_ESCAPES:
-                setattr(Tensor, name, _escape(name))
-            Distribution.__init__ = _patched_dist_init  # type: ignore[method-assign]
-        _PATCH_DEPTH += 1
-    try:
-        yield
-    finally:
-        with _PATCH_LOCK:
-            _PATCH_DEPTH -= 1
-            if _PATCH_DEPTH == 0:
-                for name, old in _saved.items():
-                    if old is _MISSING:
-                        delattr(Tensor, name)
-                    else:
-                        setattr(Tensor, name, old)
-                Distribution.__init__ = _ORIG_DIST_INIT  # type: ignore[method-assign]
+        if _INSTALLED:
+            return
+        Tensor.detach = _patched_detach  # type: ignore[method-assign]
+        for name in _TENSOR_ESCAPES:
+            setattr(Tensor, name, _escape(name))
+        Distribution.__init__ = _patched_dist_init  # type: ignore[method-assign]
+        _INSTALLED = True
 
 
 @contextmanager
