@@ -399,3 +399,18 @@ def test_nan_masked_by_where_is_refused() -> None:
         scg.cost("f", torch.where(x > 0, torch.sqrt(torch.where(x > 0, x, 1.0)), 0.0))
     tr.surrogate().backward()
     assert t.grad is not None and bool(torch.isfinite(t.grad))
+
+
+def test_dice_and_ratio_forms_agree_with_logprob_on_a_batch_level_cost() -> None:
+    t = _theta()
+    torch.manual_seed(0)
+    with scg.trace() as tr:
+        x = scg.sample("x", Normal(t.expand(6), 1.0))
+        scg.cost("batch", x.mean() ** 2)
+        scg.cost("each", x)
+    grads = []
+    for form in ("logprob", "ratio", "dice"):
+        (g,) = torch.autograd.grad(tr.surrogate(form), t, retain_graph=True)
+        grads.append(g)
+    torch.testing.assert_close(grads[1], grads[0])
+    torch.testing.assert_close(grads[2], grads[0])
