@@ -266,6 +266,18 @@ def _doc(text: str, *, check: Constraint | None = None, **kw: Any) -> Any:
     return field(metadata={"help": text, "check": check}, **kw)
 
 
+def _torsos() -> tuple[str, ...]:
+    from optexp.models.torsos import torso_names
+
+    return torso_names()
+
+
+def _vec_envs() -> tuple[str, ...]:
+    from optexp.envs.backends import backend_names
+
+    return backend_names()
+
+
 def _algorithms() -> tuple[str, ...]:
     from optexp.algos import ALGORITHMS, REGISTRY
 
@@ -304,6 +316,12 @@ class TrainConfig:
         check=Int(lo=1, hi=10**12, optional=True),
         default=None,
     )
+    max_env_steps: int | None = _doc(
+        "stop after the iteration in which the run's environment steps reach this budget "
+        "(iters stays the cap; for cem/cma, whose iterations take a varying number of steps)",
+        check=Int(lo=1, hi=10**12, optional=True),
+        default=None,
+    )
     steps_per_iter: int = _doc(
         "environment steps per iteration (batch size; a multiple of num_envs)",
         check=Int(lo=1, hi=10**7),
@@ -311,6 +329,12 @@ class TrainConfig:
     )
     num_envs: int = _doc(
         "parallel environments in the vector env", check=Int(lo=1, hi=1024), default=20
+    )
+    vec_env: str = _doc(
+        "vector-env backend (optexp.envs.backends): auto picks the best registered one for "
+        "the task",
+        check=Choice(options=_vec_envs, what="vector-env backend"),
+        default="auto",
     )
     seed: int = _doc(
         "one seed for environments, sampling and initialization",
@@ -417,6 +441,12 @@ class TrainConfig:
         check=Int(lo=1, hi=10**8),
         default=50,
     )
+    cem_extra_decay_steps: int | None = _doc(
+        "cem: environment steps over which the extra variance falls to 0 (replaces "
+        "cem_extra_decay_iters when set: a schedule that ends within a step budget)",
+        check=Int(lo=1, hi=10**12, optional=True),
+        default=None,
+    )
     policy_hidden: tuple[int, ...] = _doc(
         "policy hidden sizes; empty = linear", check=Sizes(), default=()
     )
@@ -424,16 +454,35 @@ class TrainConfig:
         "initial log std of the Gaussian policy", check=Real(lo=-20.0, hi=5.0), default=0.0
     )
     vf_hidden: tuple[int, ...] = _doc("value-function hidden sizes", check=Sizes(), default=(20,))
+    policy_torso: str = _doc(
+        "policy network torso (optexp.models.torsos): mlp, or a registered one such as a CNN",
+        check=Choice(options=_torsos, what="torso"),
+        default="mlp",
+    )
+    vf_torso: str = _doc(
+        "value-function network torso (optexp.models.torsos)",
+        check=Choice(options=_torsos, what="torso"),
+        default="mlp",
+    )
     vf_target: str = _doc(
         "value-fit targets: td_lambda (V + GAE, sec. 4.5's footnote) or monte_carlo (the "
         "discounted return, Eq. 32)",
         check=Choice(options=("td_lambda", "monte_carlo")),
         default="td_lambda",
     )
+    advantage: str = _doc(
+        "single-path advantage estimator: gae (GAE(γ, λ) from V, Eq. 26) or returns (chapter "
+        "3's Q̂, the discounted sum of future rewards along the trajectory, sec. 3.5.1, minus "
+        "--baseline)",
+        check=Choice(options=("gae", "returns")),
+        default="gae",
+    )
     baseline: str = _doc(
-        "policy-gradient baseline: value_function (GAE from V, Eq. 26) or time (sec. 4.6.3's "
-        "'No VF': the batch's mean return at each timestep; no value function is fitted)",
-        check=Choice(options=("value_function", "time")),
+        "policy-gradient baseline: value_function (a fitted V: GAE's δ, or Q̂ − V with "
+        "--advantage returns, Algorithm 2), time (sec. 4.6.3's 'No VF': the batch's mean return "
+        "at each timestep; always on returns, no value function is fitted) or none (raw Q̂; "
+        "needs --advantage returns)",
+        check=Choice(options=("value_function", "time", "none")),
         default="value_function",
     )
     vf_fit: str = _doc(
@@ -521,6 +570,11 @@ class TrainConfig:
                 "--kl max constrains every state's own KL, whose Hessian is the analytic Fisher: "
                 "use --fisher analytic (or hessian) with --kl max"
             )
+        if self.baseline == "none" and self.advantage == "gae":
+            raise ConfigError(
+                "--baseline none with --advantage gae: GAE's TD residuals need a value function; "
+                "use --advantage returns (chapter 3's Q̂) or --baseline value_function"
+            )
         if self.baseline == "time" and self.sampling == "vine":
             raise ConfigError(
                 "baseline 'time' (No VF, sec. 4.6.3) is for single_path sampling: the vine "
@@ -571,7 +625,7 @@ _PG = ("trpo", "npg", "vpg")
 _POP = ("cem", "cma")
 _LINE_SEARCH = ("kl", "max_kl", "backtrack_ratio", "max_backtracks")
 _FISHER = ("fisher", "cg_iters", "cg_damping")
-_CEM_ONLY = ("elite_frac", "cem_extra_var", "cem_extra_decay_iters")
+_CEM_ONLY = ("elite_frac", "cem_extra_var", "cem_extra_decay_iters", "cem_extra_decay_steps")
 _VINE = tuple(f"vine_{k}" for k in ("rollout_len", "actions_per_state", "q_values", "trunk_len"))
 # An explicit non-default value of one of these in its context is a ConfigError (it would do
 # nothing). Left out on purpose: the value-function fields with cem/cma or vine and
@@ -604,7 +658,15 @@ INERT: tuple[Inert, ...] = (
     ),
     Inert(
         algos=_POP,
-        fields=("sampling", *_LINE_SEARCH, *_FISHER, "baseline", "vf_target", "vf_fit"),
+        fields=(
+            "sampling",
+            *_LINE_SEARCH,
+            *_FISHER,
+            "advantage",
+            "baseline",
+            "vf_target",
+            "vf_fit",
+        ),
         why="population methods run one episode per candidate: no sampler, trust region, "
         "Fisher product, baseline or value function",
         instead="--algo trpo, npg or vpg",

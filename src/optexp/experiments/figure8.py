@@ -9,7 +9,10 @@ last progress row is the batch of the policy after ``iters`` updates (row 0 is t
 policy). The curves are the γ = 0.99 row of the grid; the heat map reads row ``iters``.
 
 Setup (sec. 4.6.2): linear policy, one 20-unit tanh hidden layer for V fitted by the trust
-region of Eq. (33-34) on TD(λ) targets, TRPO with δ = 0.01. Batches are ``num_envs`` × 1000
+region of Eq. (33-34) on Eq. (32)'s Monte Carlo targets (the discounted return; the default,
+``vf_target = monte_carlo``; TD(λ) targets, ``td_lambda``, are a labelled variant: the
+thesis's footnote says they made no difference, but at λ = 0 they fit V by TD(0)), TRPO with
+δ = 0.01. Batches are ``num_envs`` × 1000
 steps: ``--scale thesis`` uses 20 × 1000 (the thesis's "20 trajectories of at most 1000 steps"
 once the pole balances for the whole 1000 steps; our sampler collects a fixed number of steps,
 so early batches hold more, shorter, episodes than the thesis's) and 21 seeds; ``small``, the
@@ -47,12 +50,30 @@ SCALES: dict[str, dict[str, int]] = {
 DEFAULT_ITERS = 20  # "performance after 20 iterations of policy optimization"
 
 
+NO_VF = "no-vf"  # sec. 4.6.3's "No VF" at γ = 0.99: the time-dependent baseline, no V
+
+
 def setting(gamma: float, lam: float) -> str:
     return f"g{gamma:g}-l{lam:g}"
 
 
+VF_TARGETS = ("monte_carlo", "td_lambda")
+TARGET_LABEL = {"monte_carlo": "Monte Carlo V targets (Eq. 32)", "td_lambda": "TD(λ) V targets"}
+
+
+def _check_target(vf_target: str) -> None:
+    if vf_target not in VF_TARGETS:
+        raise ValueError(f"unknown vf_target {vf_target!r}: use {', '.join(VF_TARGETS)}")
+
+
 def cell_config(
-    gamma: float, lam: float, *, iters: int, envs: int, steps: int | None = None
+    gamma: float,
+    lam: float,
+    *,
+    iters: int,
+    envs: int,
+    steps: int | None = None,
+    vf_target: str = "monte_carlo",
 ) -> dict[str, Any]:
     """The ``TrainConfig`` keys of one (γ, λ) run: the cart-pole's thesis setup."""
     return {
@@ -67,9 +88,17 @@ def cell_config(
         "policy_hidden": (),
         "vf_hidden": (20,),
         "vf_fit": "trust_region",
-        "vf_target": "td_lambda",
+        "vf_target": vf_target,
         "torch_threads": 1,
     }
+
+
+def no_vf_config(*, iters: int, envs: int, steps: int | None = None) -> dict[str, Any]:
+    """The "No VF" curve (sec. 4.6.3): returns minus the time-dependent baseline, no value
+    function, at the curves' γ."""
+    cfg = cell_config(CURVE_GAMMA, 1.0, iters=iters, envs=envs, steps=steps)
+    cfg.pop("vf_target")
+    return {**cfg, "baseline": "time"}
 
 
 def cells(
@@ -81,8 +110,11 @@ def cells(
     lams: tuple[float, ...] = LAMBDAS,
     envs: int | None = None,
     steps: int | None = None,
+    vf_target: str = "monte_carlo",
+    no_vf: bool = True,
 ) -> list[Cell]:
-    """Every run of the figure: the γ × λ grid (γ = 0.99 always included, for the curves)."""
+    """Every run of the figure: the γ × λ grid (γ = 0.99 always included, for the curves) and,
+    with ``no_vf``, the "No VF" curve."""
     if scale not in SCALES:
         raise ValueError(f"unknown scale {scale!r}: use {', '.join(SCALES)}")
     for name, grid in (("gamma", gammas), ("lambda", lams)):
@@ -91,6 +123,7 @@ def cells(
             raise ValueError(f"{name} values must lie in [0, 1], got {list(grid)}")
     if iters < 1:
         raise ValueError(f"iters must be >= 1, got {iters}")
+    _check_target(vf_target)
     sc = SCALES[scale]
     n_seeds = sc["seeds"] if seeds is None else seeds
     n_envs = sc["envs"] if envs is None else envs
@@ -98,12 +131,21 @@ def cells(
         raise ValueError(f"steps {steps} per batch cannot be split over {n_envs} environments")
     gs = tuple(sorted({*gammas, CURVE_GAMMA}))
     # seed-major: a grid stopped part-way has whole heat maps for the seeds it finished
-    return [
-        Cell(TASK, setting(g, lm), s, cell_config(g, lm, iters=iters, envs=n_envs, steps=steps))
+    out = [
+        Cell(
+            TASK,
+            setting(g, lm),
+            s,
+            cell_config(g, lm, iters=iters, envs=n_envs, steps=steps, vf_target=vf_target),
+        )
         for s in range(n_seeds)
         for g in gs
         for lm in lams
     ]
+    if no_vf:
+        cfg = no_vf_config(iters=iters, envs=n_envs, steps=steps)
+        out += [Cell(TASK, NO_VF, s, cfg) for s in range(n_seeds)]
+    return out
 
 
 def reproduce(
@@ -116,6 +158,7 @@ def reproduce(
     lams: tuple[float, ...] = LAMBDAS,
     envs: int | None = None,
     steps: int | None = None,
+    vf_target: str = "monte_carlo",
     workers: int = 1,
     retry_failed: bool = False,
     log: Any = print,
@@ -124,9 +167,10 @@ def reproduce(
     ``summary.md`` and ``summary.json`` to ``out``. Returns the written paths."""
     out = Path(out)
     grid = cells(
-        scale=scale, seeds=seeds, iters=iters, gammas=gammas, lams=lams, envs=envs, steps=steps
-    )
-    log(f"figure8 ({scale}): {len(grid)} runs in {out}")
+        scale=scale, seeds=seeds, iters=iters, gammas=gammas, lams=lams, envs=envs, steps=steps,
+        vf_target=vf_target,
+    )  # fmt: skip
+    log(f"figure8 ({scale}, {TARGET_LABEL[vf_target]}): {len(grid)} runs in {out}")
     n_done = [0]
 
     def done(r: dict[str, Any]) -> None:
@@ -157,10 +201,11 @@ def heat_values(
 
 def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...]):
     groups = collect(grid, out)
-    gammas = tuple(sorted({float(c.config["gamma"]) for c in grid}))
+    gammas = tuple(sorted({float(c.config["gamma"]) for c in grid if c.setting != NO_VF}))
+    label = TARGET_LABEL[str(grid[0].config["vf_target"])]
     m, se, n = heat_values(groups, gammas, lams, iters)
     lines = [
-        f"Mean episode return after {iters} iterations (mean ± s.e. over seeds; n seeds).",
+        f"Mean episode return after {iters} iterations (mean ± s.e. over seeds; n seeds); {label}.",
         "",
         "| γ \\ λ | " + " | ".join(f"{lm:g}" for lm in lams) + " |",
         "|---|" + "---|" * len(lams),
@@ -181,6 +226,13 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
             if np.isfinite(m[r]).any():
                 jj = int(np.nanargmax(m[r]))
                 lines.append(f"Best λ at γ = {CURVE_GAMMA:g}: {lams[jj]:g} ({m[r, jj]:.0f}).")
+    nv = groups.get((TASK, NO_VF))
+    if nv:
+        a, b, k = mean_se(value_at(nv, iters))
+        lines.append(
+            f"No VF (sec. 4.6.3's time-dependent baseline, no V) at γ = {CURVE_GAMMA:g}: "
+            f"{a:.0f} ± {b:.0f} ({k})."
+        )
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(
         json.dumps(
@@ -191,6 +243,7 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
                 "mean": [[None if math.isnan(x) else x for x in row] for row in m.tolist()],
                 "se": [[None if math.isnan(x) else x for x in row] for row in se.tolist()],
                 "seeds": n.tolist(),
+                "no_vf": value_at(nv, iters) if nv else [],
             },
             indent=2,
         )
@@ -201,13 +254,15 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
         for lm in lams
         if (TASK, setting(CURVE_GAMMA, lm)) in groups
     }
+    if nv:
+        curve_groups[("λ sweep", "No VF")] = nv
     if curve_groups:
         paths["curves"] = plot_panels(
             curve_groups,
             ["λ sweep"],
-            [f"λ={lm:g}" for lm in lams],
+            [*(f"λ={lm:g}" for lm in lams), "No VF"],
             out / "figure8-curves.png",
-            title=f"Figure 8 left (optexp): cart-pole, γ = {CURVE_GAMMA:g}",
+            title=f"Figure 8 left (optexp): cart-pole, γ = {CURVE_GAMMA:g}, {label}",
         )
     if np.isfinite(m).any():
         paths["heatmap"] = plot_heatmap(
@@ -217,6 +272,6 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
             out / "figure8-heatmap.png",
             row_label="γ",
             col_label="λ",
-            title=f"Figure 8 right (optexp): mean return after {iters} iterations",
+            title=f"Figure 8 right (optexp): return after {iters} iterations, {label}",
         )
     return paths
