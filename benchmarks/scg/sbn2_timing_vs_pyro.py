@@ -1,8 +1,12 @@
 """Time per gradient step on the two-layer SBN (200-200), optexp.scg vs Pyro TraceGraph_ELBO.
 
 Same protocol as ``nvil_vs_pyro.py`` (data, minibatch 100, Adam 3e-4, one particle), with and
-without NVIL baselines (decaying average + neural baseline of each layer's input), the two
-libraries interleaved in rounds. Run: ``python benchmarks/scg/sbn2_timing_vs_pyro.py``.
+without NVIL baselines (decaying average + neural baseline of each layer's input), the
+libraries interleaved in rounds. A third variant, without baselines, is the same estimator
+written by hand with the same torch.distributions calls (validation on, as in both libraries)
+and the same Adam: the floor that no SCG library can go below, so that the ratio of optexp.scg's
+own overhead and the ratio to Pyro that is reachable at all are both measured in the same run.
+Run: ``python benchmarks/scg/sbn2_timing_vs_pyro.py [--threads 2]``.
 """
 
 from __future__ import annotations
@@ -12,9 +16,11 @@ import os
 import statistics
 import sys
 import time
+from typing import Any
 
 import torch
 from torch import Tensor
+from torch.distributions import Bernoulli
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "..", "examples"))
@@ -74,6 +80,32 @@ class PyroSBN2:
         return self.svi.step(x)
 
 
+class HandSBN2:
+    """Eq. (42)-(43) by hand: two score-function layers, Q̂_1 = r_1 + r_2, Q̂_2 = r_2."""
+
+    def __init__(self, model: SBN) -> None:
+        self.m = model
+        self.opt = torch.optim.Adam(model.parameters(), lr=3e-4)
+
+    def step(self, x: Tensor) -> float:
+        m = self.m
+        q1 = Bernoulli(logits=m.inf[0](x))
+        h1 = q1.sample()
+        q2 = Bernoulli(logits=m.inf[1](h1))
+        h2 = q2.sample()
+        lq1, lq2 = q1.log_prob(h1).sum(-1), q2.log_prob(h2).sum(-1)
+        lp1 = Bernoulli(logits=m.gen[0](h1)).log_prob(x).sum(-1)
+        lp2 = Bernoulli(logits=m.gen[1](h2)).log_prob(h1).sum(-1)
+        lp2 = lp2 + Bernoulli(logits=m.prior).log_prob(h2).sum(-1)
+        r1, r2 = lq1 - lp1, lq2 - lp2
+        q_hat1, q_hat2 = (r1 + r2).detach(), r2.detach()
+        loss = (r1 + r2 + lq1 * q_hat1 + lq2 * q_hat2).mean()  # Corollary 1
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return float(loss.detach())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--rounds", type=int, default=5)
@@ -87,10 +119,14 @@ def main() -> None:
         ours = NVILTrainer(SBN((784, 200, 200), data_mean=train_x.mean(0)), use_b)
         torch.manual_seed(0)
         pyr = PyroSBN2(SBN((784, 200, 200), data_mean=train_x.mean(0)), use_b)
-        times: dict[str, list[float]] = {"ours": [], "pyro": []}
+        libs: list[tuple[str, Any]] = [("ours", ours), ("pyro", pyr)]
+        if not use_b:
+            torch.manual_seed(0)
+            libs.append(("hand", HandSBN2(SBN((784, 200, 200), data_mean=train_x.mean(0)))))
+        times: dict[str, list[float]] = {k: [] for k, _ in libs}
         gen = torch.Generator().manual_seed(0)
         for r in range(args.rounds):
-            for name, lib in (("ours", ours), ("pyro", pyr)):
+            for name, lib in libs:
                 for _ in range(args.steps):
                     x = train_x[torch.randint(0, 4000, (100,), generator=gen)]
                     t0 = time.perf_counter()
@@ -98,10 +134,15 @@ def main() -> None:
                     if r:
                         times[name].append(time.perf_counter() - t0)
         o, p = (1e3 * statistics.median(times[k]) for k in ("ours", "pyro"))
-        print(
+        line = (
             f"SBN 200-200, baselines={use_b}: optexp.scg {o:.2f} ms, Pyro {p:.2f} ms,"
             f" ratio {o / p:.2f}"
         )
+        if "hand" in times:
+            h = 1e3 * statistics.median(times["hand"])
+            line += f"; hand-written {h:.2f} ms (ratio to Pyro {h / p:.2f}"
+            line += f", optexp.scg / hand-written {o / h:.2f})"
+        print(line, flush=True)
 
 
 if __name__ == "__main__":
