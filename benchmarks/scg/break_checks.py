@@ -1,3 +1,10 @@
+"""Break each issue-22 check once and watch its test fail (a mutation check of the tests).
+
+Each entry replaces one line of a check by a no-op, runs the tests that guard it, and restores
+the file. Every line must print "FAILS (good)". Run: ``python benchmarks/scg/break_checks.py
+[name ...]`` (about 20 pytest runs of a few seconds each).
+"""
+
 import os
 import subprocess
 import sys
