@@ -29,7 +29,8 @@ from optexp.config import make_config
 from optexp.core.networks import flat_grad
 from optexp.data import UpdateBatch
 from optexp.envs import make_env
-from optexp.run.trainer import build, iteration
+from optexp.run.build import build
+from optexp.run.trainer import iteration
 
 
 def raw_env_rate(env_id: str, num_envs: int, steps: int, seed: int) -> float:

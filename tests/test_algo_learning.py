@@ -34,7 +34,9 @@ def test_algorithm_improves_cartpole(tmp_path, name):
 
 @pytest.mark.parametrize("name", ["trpo-vine", "cem", "cma", "vpg"])
 def test_resume_is_bit_for_bit(tmp_path, name):
-    kw = {**CASES[name], "progress": False, "steps_per_iter": 4000, "num_envs": 4}
+    kw = {**CASES[name], "progress": False, "num_envs": 4}
+    if name == "vpg":
+        kw["steps_per_iter"] = 4000  # single path's batch (vine, cem and cma do not read it)
     if name == "trpo-vine":
         kw.update(vine_trunk_len=200, vine_q_values=80)
     if name in ("cem", "cma"):

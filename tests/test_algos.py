@@ -15,6 +15,7 @@ from optexp.core.networks import flat_params, trainable
 from optexp.core.optim.fisher import empirical_fvp, per_state_kl_curvature
 from optexp.data import UpdateBatch
 from optexp.models.policies import CategoricalPolicy, GaussianPolicy
+from optexp.run.build import build_algorithm
 
 
 def _linear_gaussian(obs_dim=3, act_dim=2, log_std=-0.5, seed=0):
@@ -333,7 +334,7 @@ def test_first_order_rule_takes_its_number_of_steps(optimizer):
 # Mutants: vpg / npg ignore the config's optimizer, step size, steps or CG iterations.
 def test_vpg_and_npg_rules_follow_the_config():
     from optexp.config import make_config
-    from optexp.run.trainer import build
+    from optexp.run.build import build
 
     base = {"env": "cartpole", "num_envs": 1, "steps_per_iter": 100, "progress": False}
     c = build(make_config({**base, "algo": "vpg", "pg_optimizer": "sgd", "pg_lr": 0.07,
@@ -469,7 +470,7 @@ def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
     import dataclasses
 
     import optexp
-    from optexp.algos import PolicyGradientCounters, PopulationStats, get_algorithm
+    from optexp.algos import PolicyGradientCounters, PopulationStats
     from optexp.config import make_config
     from optexp.envs.make import make_env
     from optexp.run.logger import COLUMNS
@@ -477,8 +478,9 @@ def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
     small = {"steps_per_iter": 100, "num_envs": 2, "progress": False}
     if algo in ("cem", "cma"):
         small["population"] = 4
+        del small["steps_per_iter"]  # population methods have no batch size
     cfg = make_config({"algo": algo, **small})
-    stats = get_algorithm(algo).from_config(cfg, make_env(cfg.env, 2, seed=0)).iteration()
+    stats = build_algorithm(cfg, make_env(cfg.env, 2, seed=0))[0].iteration()
     row = stats.row()
     assert stats.extra == {}
     part: PopulationStats | PolicyGradientCounters | None

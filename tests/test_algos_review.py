@@ -23,7 +23,7 @@ from optexp.core.optim.trust_region import trust_region_step
 from optexp.data import UpdateBatch
 from optexp.envs.make import make_env
 from optexp.models.policies import CategoricalPolicy, GaussianPolicy
-from optexp.run.trainer import build
+from optexp.run.build import build
 from optexp.sampling.vine import VineSampler
 
 

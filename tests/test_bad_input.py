@@ -22,6 +22,7 @@ import pytest
 import optexp
 from optexp.cli import main
 from optexp.config import TrainConfig, constraint
+from optexp.run.build import build_algorithm
 
 SMALL = ["--steps-per-iter", "200", "--num-envs", "2", "--no-progress"]
 TESTS = Path(__file__).parent
@@ -378,42 +379,120 @@ def _other_value(name: str):
         return not d
     if isinstance(c, Int):
         return d + 1 if d + 1 <= c.hi else d - 1
+    if isinstance(d, tuple):
+        return (*d, 7)
+    if d is None:
+        return c.coerce(name, 5)
     return c.coerce(name, d * 0.5)
 
 
-INERT_CASES = [
-    (algo, name)
-    for row in __import__("optexp.config", fromlist=["INERT"]).INERT
-    for algo in row.algos
-    for name in row.fields
-]
+def _combinations() -> list[dict]:
+    """Every (algorithm, sampler, baseline) a run can select."""
+    from optexp.algos.base import algorithm_names, get_algorithm
+    from optexp.sampling.registry import sampler_names
+
+    out: list[dict] = []
+    for algo in algorithm_names():
+        if not get_algorithm(algo).uses_sampler:
+            out.append({"algo": algo})
+            continue
+        for sampling in sampler_names():
+            baselines = ("value_function", "time") if sampling == "single_path" else (None,)
+            for b in baselines:
+                out.append({"algo": algo, "sampling": sampling, **({"baseline": b} if b else {})})
+    return out
 
 
-@pytest.mark.parametrize(("algo", "name"), INERT_CASES, ids=lambda x: str(x))
-def test_every_inert_flag_is_refused_and_really_does_nothing(algo, name):
-    """Each entry of ``optexp.config.INERT``: an explicit non-default value is one ConfigError
-    naming the flag and the value; the default passes; and the table is true — with the check
-    off, the value leaves one iteration's policy (and V) bit for bit unchanged."""
+def _unowned_cases() -> list[tuple[dict, str]]:
+    from optexp.config import FIELD_NAMES, TrainConfig, owned_keys
+
+    cases = []
+    for combo in _combinations():
+        owned = owned_keys(TrainConfig(**combo))
+        cases += [(combo, k) for k in FIELD_NAMES if k not in owned]
+    return cases
+
+
+INERT_CASES = _unowned_cases()
+
+
+def _run_cases() -> list[tuple[dict, str]]:
+    """Per key, the first combination of each family (policy gradient, population) where it
+    is unowned: the bit-for-bit "does nothing" runs (every case gets the refusal check)."""
+    seen: set[tuple[str, bool]] = set()
+    out = []
+    for combo, key in INERT_CASES:
+        fam = (key, "sampling" in combo)
+        if fam not in seen:
+            seen.add(fam)
+            out.append((combo, key))
+    return out
+
+
+RUN_INERT = {(tuple(sorted(c.items())), k) for c, k in _run_cases()}
+
+
+def test_the_ownership_map_covers_the_old_inert_gaps():
+    """The gaps the hand-written table left (issue #18) are all refused now."""
+    got = {(tuple(sorted(c.items())), k) for c, k in INERT_CASES}
+    sp = {"sampling": "single_path", "baseline": "value_function"}
+    for combo, key in [
+        ({"algo": "trpo", "sampling": "vine"}, "lam"),
+        ({"algo": "trpo", "sampling": "vine"}, "normalize_rewards"),
+        ({"algo": "trpo", "sampling": "vine"}, "vf_target"),
+        ({"algo": "trpo", "sampling": "vine"}, "steps_per_iter"),
+        ({"algo": "cem"}, "lam"),
+        ({"algo": "cma"}, "gamma"),
+        ({"algo": "cem"}, "normalize_rewards"),
+        ({"algo": "cma"}, "normalize_advantages"),
+        ({"algo": "cem"}, "steps_per_iter"),
+        ({"algo": "trpo", "sampling": "single_path", "baseline": "time"}, "vf_iters"),
+        ({"algo": "npg", **sp}, "max_kl"),
+    ]:
+        assert (tuple(sorted(combo.items())), key) in got, (combo, key)
+
+
+@pytest.mark.parametrize(("combo", "name"), INERT_CASES, ids=lambda x: str(x))
+def test_every_unowned_key_is_refused_and_really_does_nothing(combo, name):
+    """For every (algorithm, sampler, baseline) and every key no selected component owns: an
+    explicit non-default value is one ConfigError naming the flag and the value; the default
+    passes; and the ownership map is true — with the check off, the value leaves one iteration's
+    policy (and V) bit for bit unchanged."""
     import dataclasses
 
     import torch
 
-    from optexp.algos import get_algorithm
     from optexp.config import make_config
     from optexp.envs.make import make_env
 
-    base: dict = {"algo": algo, "steps_per_iter": 60, "num_envs": 2}
+    algo = combo["algo"]
+    base: dict = {**combo, "num_envs": 2}
+    if combo.get("sampling") == "single_path":
+        base["steps_per_iter"] = 400 if combo.get("baseline") == "time" else 60
     if algo in ("cem", "cma"):
         base["population"] = 3  # small; population is no inert field for them
-    value = _other_value(name)
+    if name in ("out", "env", "env_kwargs", "vec_env", "seed"):
+        pytest.skip("owned by every run")
+    import re
+
+    try:
+        value = _other_value(name)
+    except StopIteration:
+        pytest.skip(f"{name} has no second valid value")
     flag = "--" + name.replace("_", "-")
-    with pytest.raises(optexp.ConfigError, match=f"^{flag} {value!r} has no effect with --"):
+    with pytest.raises(
+        optexp.ConfigError, match="^" + re.escape(f"{flag} {value!r} has no effect with --")
+    ):
         make_config({**base, name: value})
     ref_cfg = make_config(base)
+    if (tuple(sorted(combo.items())), name) not in RUN_INERT or (
+        name == "baseline" and combo.get("sampling") == "vine"  # refused outright
+    ):
+        return  # refused; the bit-for-bit run is made for one combination per key and family
 
     def after_one_iteration(cfg):
         torch.manual_seed(0)
-        a = get_algorithm(algo).from_config(cfg, make_env(cfg.env, cfg.num_envs, seed=cfg.seed))
+        a = build_algorithm(cfg, make_env(cfg.env, cfg.num_envs, seed=cfg.seed))[0]
         a.iteration()
         return {k: v for k, v in a.state_dict().items() if k in ("policy", "vf")}
 

@@ -149,7 +149,7 @@ def _layers(net):
 @pytest.mark.parametrize("env", ["ThesisHumanoid-v0", "ThesisAnt-v0", "ThesisHumanoidStandup-v0"])
 def test_thesis_3d_architecture(env):
     """Sec. 4.6.2: policy and value both tanh 100-50-25 with a linear output layer."""
-    from optexp.run.trainer import build
+    from optexp.run.build import build
 
     cfg = make_config({"env": env, "num_envs": 1, "steps_per_iter": 1000})
     c = build(cfg)
@@ -166,7 +166,7 @@ def test_thesis_3d_architecture(env):
 
 def test_thesis_cartpole_setup():
     """Sec. 4.6.2: linear policy, one 20-unit hidden layer for V, 20 × 1000-step trajectories."""
-    from optexp.run.trainer import build
+    from optexp.run.build import build
 
     cfg = make_config({"env": "cartpole"})
     c = build(cfg)

@@ -11,7 +11,7 @@ from optexp.config import make_config
 from optexp.core.advantages import gae
 from optexp.envs.base import StepResult
 from optexp.envs.make import make_env
-from optexp.run.trainer import build
+from optexp.run.build import build, build_algorithm
 from optexp.sampling.single_path import SinglePathSampler
 
 
@@ -216,7 +216,7 @@ def test_observations_of_any_shape_train(tmp_path):
     res = optexp.train(env=_cartpole_2x2, out=str(tmp_path / "a"), **kw)
     assert len(res.rows) == 2 and res.rows[-1]["step_accepted"] == 1.0
     from optexp.config import make_config
-    from optexp.run.trainer import build
+    from optexp.run.build import build
 
     c = build(make_config({"env": _cartpole_2x2, **kw}))
     b = c.algo.source.sampler.collect(c.policy, 64)
@@ -239,7 +239,6 @@ def test_both_sources_satisfy_the_sampler_protocol_and_restore_exactly():
     and set_state(get_state()) makes the next collect repeat bit for bit."""
     import inspect
 
-    from optexp.algos import get_algorithm
     from optexp.data import Sample, UpdateBatch
     from optexp.sampling import SampleSource, check_source
     from optexp.sampling.gae import SinglePathGAE
@@ -248,7 +247,7 @@ def test_both_sources_satisfy_the_sampler_protocol_and_restore_exactly():
     for sampling, kind in (("single_path", SinglePathGAE), ("vine", VineSampler)):
         vine = TINY_VINE if sampling == "vine" else {}
         cfg = make_config({**TINY, **vine, "sampling": sampling})
-        algo = get_algorithm("trpo").from_config(cfg, make_env(cfg.env, cfg.num_envs, seed=0))
+        algo = build_algorithm(cfg, make_env(cfg.env, cfg.num_envs, seed=0))[0]
         src = algo.source
         assert type(src) is kind
         assert isinstance(src, SampleSource) and check_source(src) is src

@@ -305,6 +305,8 @@ def _plot(args: argparse.Namespace) -> None:
 
 
 def _presets(args: argparse.Namespace) -> None:
+    from optexp.config.presets import preset_source
+
     print(
         "Per-environment presets (applied under --config and flags; any other id gets the "
         "generic one):"
@@ -312,6 +314,8 @@ def _presets(args: argparse.Namespace) -> None:
     for env, p in [*PRESETS.items(), ("(any other Gymnasium id)", GENERIC_PRESET)]:
         keys = " ".join(f"{k}={_short(v)}" for k, v in p.items()) or "(field defaults)"
         print(f"  {env:<28} {keys}")
+        if not env.startswith("("):
+            print(f"  {'':<28} (gets {preset_source(env)}; config/defaults.toml)")
     named = named_presets()
     print("\nNamed presets (optexp train --config NAME; copy a file to edit it):")
     if not named:

@@ -11,6 +11,7 @@ from optexp.algos.base import (
     IterationStats,
     PolicyGradientCounters,
     PopulationStats,
+    algorithm_names,
     get_algorithm,
     register,
 )
@@ -21,8 +22,7 @@ from optexp.algos.problem import PolicyGradientProblem, surrogate_loss
 from optexp.algos.trpo import TRPO
 from optexp.algos.vpg import VanillaPolicyGradient
 
-_ORDER = ("trpo", "npg", "vpg", "cem", "cma")
-ALGORITHMS = tuple(sorted(REGISTRY, key=lambda n: (_ORDER.index(n) if n in _ORDER else 99, n)))
+ALGORITHMS = algorithm_names()
 
 __all__ = [
     "ALGORITHMS",

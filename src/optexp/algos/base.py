@@ -24,8 +24,6 @@ from optexp.data import EpisodeStats
 
 if TYPE_CHECKING:
     from optexp.algos.steps import PolicyStepStats
-    from optexp.config import TrainConfig
-    from optexp.envs.base import VecEnv
     from optexp.models.values import ValueFitStats
 
 
@@ -117,13 +115,18 @@ class IterationStats:
 
 
 class Algorithm(Protocol):
-    """One policy optimizer: built by ``from_config``, advanced by ``iteration``."""
+    """One policy optimizer, advanced by ``iteration``.
+
+    The wiring (:mod:`optexp.run.build`) builds the built-in families from the registries: a
+    policy-gradient class (``uses_sampler = True``) gets a policy, a sample source, a value
+    function where the sampler fits one and the step rule of its ``make_rule``; a population
+    class gets a policy and its ``options_from(cfg)``. ``options`` names the options
+    dataclasses it reads (the config owns their keys when it is selected). A class that wires
+    itself defines ``from_config(cfg, env)`` instead.
+    """
 
     name: ClassVar[str]
     policy: nn.Module
-
-    @classmethod
-    def from_config(cls, cfg: TrainConfig, env: VecEnv) -> Algorithm: ...
 
     def iteration(self) -> IterationStats: ...
 
@@ -146,6 +149,16 @@ def register(name: str) -> Callable[[type], type]:
         return cls
 
     return deco
+
+
+ORDER = ("trpo", "npg", "vpg", "cem", "cma")
+
+
+def algorithm_names() -> tuple[str, ...]:
+    """The registered algorithms (built-in ones first, in the thesis's order)."""
+    import optexp.algos  # noqa: F401  (registers the built-in algorithms)
+
+    return tuple(sorted(REGISTRY, key=lambda n: (ORDER.index(n) if n in ORDER else 99, n)))
 
 
 def get_algorithm(name: str) -> type:

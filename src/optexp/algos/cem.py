@@ -9,20 +9,43 @@ so σ does not collapse early ([SL06] used Z_t = max(5 − t/10, 0): Z_0 = 5, T 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from optexp.algos.base import PopulationStats, register
-from optexp.algos.population import PopulationAlgorithm
+from optexp.algos.population import PopulationAlgorithm, PopulationOptions
+from optexp.options import Int, Real, option
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
 
 
+@dataclass(kw_only=True)
+class CEMOptions:
+    """The cross-entropy method's elite set and extra noise (Algorithm 1, [SL06])."""
+
+    elite_frac: float = option(
+        "cem: elite fraction p (Algorithm 1)",
+        check=Real(lo=0.0, hi=1.0, lo_open=True),
+        default=0.2,
+    )
+    cem_extra_var: float = option(
+        "cem: initial extra variance Z_0 [SL06]", check=Real(lo=0.0, hi=1e6), default=1.0
+    )
+    cem_extra_decay_iters: int = option(
+        "cem: iterations over which the extra variance falls to 0 [SL06]",
+        check=Int(lo=1, hi=10**8),
+        default=50,
+    )
+
+
 @register("cem")
 class CrossEntropyMethod(PopulationAlgorithm):
     """Algorithm 1 with [SL06]'s noise schedule; ``policy`` holds μ."""
+
+    options = (PopulationOptions, CEMOptions)
 
     def __init__(
         self,
@@ -42,7 +65,7 @@ class CrossEntropyMethod(PopulationAlgorithm):
         self.std = np.full(self.evaluator.dim, float(init_std))
 
     @classmethod
-    def options(cls, cfg: TrainConfig) -> dict[str, Any]:
+    def options_from(cls, cfg: TrainConfig) -> dict[str, Any]:
         return {
             "elite_frac": cfg.elite_frac,
             "init_std": cfg.dfo_init_std,

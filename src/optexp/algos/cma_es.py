@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from optexp.algos.base import PopulationStats, register
-from optexp.algos.population import PopulationAlgorithm
+from optexp.algos.population import PopulationAlgorithm, PopulationOptions
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
@@ -26,6 +26,8 @@ FULL_COVARIANCE_MAX = 1500  # above this many parameters, a diagonal covariance 
 @register("cma")
 class CMAES(PopulationAlgorithm):
     """CMA-ES minimizing −R; ``policy`` holds the distribution mean."""
+
+    options = (PopulationOptions,)
 
     def __init__(self, *, sigma0: float = 0.5, cma_seed: int = 1, **kw: Any) -> None:
         super().__init__(**kw)
@@ -53,7 +55,7 @@ class CMAES(PopulationAlgorithm):
         np.random.set_state(saved)
 
     @classmethod
-    def options(cls, cfg: TrainConfig) -> dict[str, Any]:
+    def options_from(cls, cfg: TrainConfig) -> dict[str, Any]:
         return {"sigma0": cfg.dfo_init_std, "cma_seed": cfg.seed + 1}  # cma: seed 0 = "random"
 
     def _ask(self) -> np.ndarray:

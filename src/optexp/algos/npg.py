@@ -7,16 +7,30 @@ of three (``optexp reproduce figure4`` does the same).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from torch import nn
 
 from optexp.algos.base import register
-from optexp.algos.policy_gradient import PolicyGradientAlgorithm
+from optexp.algos.policy_gradient import PolicyGradientAlgorithm, PolicyGradientOptions
+from optexp.algos.problem import FisherOptions
 from optexp.algos.steps import NaturalGradientRule, StepRule
+from optexp.options import Real, option
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
+
+
+@dataclass(kw_only=True)
+class NPGOptions:
+    """The natural gradient's fixed step (sec. 3.7)."""
+
+    npg_step_size: float = option(
+        "npg: the fixed step size 1/λ of θ + (1/λ) A⁻¹g (sec. 3.7)",
+        check=Real(lo=0.0, hi=1e6, lo_open=True),
+        default=3.0,
+    )
 
 
 @register("npg")
@@ -24,6 +38,7 @@ class NaturalPolicyGradient(PolicyGradientAlgorithm):
     """θ_new = θ_old + step_size · A⁻¹ g (sec. 3.7), A⁻¹ g by conjugate gradient."""
 
     uses_kl = False
+    options = (PolicyGradientOptions, FisherOptions, NPGOptions)
 
     @classmethod
     def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:

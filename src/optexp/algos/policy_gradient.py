@@ -13,6 +13,7 @@ is V refit to φ_i+1, so the policy step never sees a value function fitted to i
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
@@ -22,15 +23,12 @@ from optexp.algos.base import IterationStats, PolicyGradientCounters
 from optexp.algos.problem import PolicyGradientProblem
 from optexp.algos.steps import StepRule
 from optexp.core.normalization import Normalizer
-from optexp.models.actor import actor_from_config, obs_size
 from optexp.models.values import ValueFitter, ValueFunction
-from optexp.sampling.gae import SinglePathGAE
+from optexp.options import Flag, option
 from optexp.sampling.protocol import SampleSource, check_source
-from optexp.sampling.single_path import SinglePathSampler
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
-    from optexp.envs.base import VecEnv
 
 
 class PolicyGradientAlgorithm:
@@ -43,6 +41,9 @@ class PolicyGradientAlgorithm:
     # whether the step rule reads the trust region's divergence (--kl); the fixed-step rules
     # (npg, vpg) do not, and their problem keeps the mean KL whatever --kl says
     uses_kl: ClassVar[bool] = True
+    # the options dataclasses it reads besides the sampler's; it collects through a sampler
+    options: ClassVar[tuple[type, ...]] = ()
+    uses_sampler: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -77,69 +78,6 @@ class PolicyGradientAlgorithm:
     @classmethod
     def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:
         raise NotImplementedError
-
-    @classmethod
-    def from_config(cls, cfg: TrainConfig, env: VecEnv) -> PolicyGradientAlgorithm:
-        policy, normalizer = actor_from_config(cfg, env)
-        vine = cfg.sampling == "vine"
-        vf: ValueFunction | None = None
-        fitter: ValueFitter | None = None
-        no_vf = cfg.baseline == "time"  # sec. 4.6.3's "No VF": no value function is fitted
-        if vine and no_vf:
-            raise ValueError("baseline 'time' is for single_path sampling; vine uses no baseline")
-        if not vine and not no_vf:
-            space = env.single_observation_space
-            vf = ValueFunction(
-                obs_size(space),
-                hidden=cfg.vf_hidden,
-                torso=cfg.vf_torso,
-                obs_shape=tuple(int(d) for d in space.shape),
-            )
-        reward_gamma = cfg.gamma if cfg.normalize_rewards else None
-        source: SampleSource
-        if vine:
-            from optexp.sampling.vine import VineSampler
-
-            source = VineSampler.from_config(cfg, env, normalizer)
-        else:
-            sampler = SinglePathSampler(
-                env=env, normalizer=normalizer, seed=cfg.seed, reward_scale_gamma=reward_gamma
-            )
-            source = SinglePathGAE(
-                sampler=sampler,
-                vf=vf,
-                steps=cfg.steps_per_iter,
-                gamma=cfg.gamma,
-                lam=cfg.lam,
-                vf_target=cfg.vf_target,
-                baseline=cfg.baseline,
-            )
-        rule = cls.make_rule(cfg, policy)
-        if vf is not None:
-            fitter = ValueFitter(
-                vf,
-                method=cfg.vf_fit,
-                max_kl=cfg.vf_max_kl,
-                iters=cfg.vf_iters,
-                lr=cfg.vf_lr,
-                batch_size=cfg.vf_batch_size,
-                cg_iters=cfg.vf_cg_iters,
-                damping=cfg.vf_damping,
-                seed=cfg.seed + 2,
-            )
-        return cls(
-            policy=policy,
-            source=source,
-            rule=rule,
-            vf=vf,
-            fitter=fitter,
-            kl=cfg.kl if cls.uses_kl else "mean",
-            fisher=cfg.fisher,
-            damping=cfg.cg_damping,
-            fvp_subsample=cfg.fvp_subsample,
-            normalize_advantages=cfg.normalize_advantages,
-            seed=cfg.seed + 1,
-        )
 
     def iteration(self) -> IterationStats:
         t0 = time.perf_counter()
@@ -208,3 +146,15 @@ class PolicyGradientAlgorithm:
         if self.vf is not None and self.fitter is not None:
             self.vf.load_state_dict(s["vf"])
             self.fitter.load_state_dict(s["fitter"])
+
+
+@dataclass(kw_only=True)
+class PolicyGradientOptions:
+    """What every policy-gradient step reads of the batch's scores."""
+
+    normalize_advantages: bool = option(
+        "standardize advantages per batch (a deviation from Eq. 35: centering changes the "
+        "direction)",
+        check=Flag(),
+        default=True,
+    )

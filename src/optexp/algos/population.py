@@ -15,6 +15,7 @@ trainable parameter except the Gaussian's ``log_std``, which a deterministic pol
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -26,7 +27,7 @@ from optexp.algos.base import IterationStats, PopulationStats
 from optexp.core.networks import flat_params, set_flat_params
 from optexp.core.normalization import Normalizer
 from optexp.data import EpisodeStats
-from optexp.models.actor import actor_from_config
+from optexp.options import Int, Real, option
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
@@ -117,6 +118,10 @@ class PopulationAlgorithm:
     """
 
     name: ClassVar[str] = "population"
+    # the options dataclasses it reads (their keys are owned when it is selected); population
+    # methods run their own episodes: no sampler, no value function
+    options: ClassVar[tuple[type, ...]] = ()
+    uses_sampler: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -139,21 +144,15 @@ class PopulationAlgorithm:
         self.iter = 0
 
     @classmethod
-    def from_config(cls, cfg: TrainConfig, env: VecEnv) -> PopulationAlgorithm:
-        policy, normalizer = actor_from_config(cfg, env)
-        return cls(
-            env=env,
-            policy=policy,
-            normalizer=normalizer,
-            population=cfg.population,
-            seed=cfg.seed + 1,
-            **cls.options(cfg),
-        )
-
-    @classmethod
-    def options(cls, cfg: TrainConfig) -> dict[str, Any]:
+    def options_from(cls, cfg: TrainConfig) -> dict[str, Any]:
         """The subclass's own constructor arguments from the config."""
         return {}
+
+    def max_steps_per_iteration(self) -> int | None:
+        """The most environment steps one iteration takes: one episode per candidate, each at
+        most the environment's time limit (None when it has none)."""
+        limit = getattr(self.env, "max_episode_steps", None)
+        return None if limit is None else self.population * int(limit)
 
     def mean(self) -> np.ndarray:
         """The current flat parameter vector of the policy, ``[P]`` float64."""
@@ -200,3 +199,19 @@ class PopulationAlgorithm:
         self.env.set_state(s["sampler"]["env"])
         self.rng.bit_generator.state = s["algo"]["rng"]
         self.iter = int(s["algo"]["iter"])
+
+
+@dataclass(kw_only=True)
+class PopulationOptions:
+    """Every derivative-free method's population (sec. 2.5)."""
+
+    population: int = option(
+        "cem/cma: candidates per iteration, one episode each",
+        check=Int(lo=2, hi=10**6),
+        default=50,
+    )
+    dfo_init_std: float = option(
+        "cem/cma: initial search standard deviation",
+        check=Real(lo=0.0, hi=1e6, lo_open=True),
+        default=1.0,
+    )

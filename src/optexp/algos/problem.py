@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -29,6 +30,7 @@ from optexp.core.optim.fisher import (
 )
 from optexp.core.optim.max_kl import MaxKLSolution, max_kl_direction
 from optexp.data import UpdateBatch
+from optexp.options import Choice, Int, Real, option
 
 FisherKind = Literal["analytic", "hessian", "empirical"]
 KLKind = Literal["mean", "max"]
@@ -215,3 +217,24 @@ class PolicyGradientProblem:
             return exact
         quad = per_state_kl_curvature(self.policy, self.batch.obs)
         return lambda s: float(quad(s).max())
+
+
+@dataclass(kw_only=True)
+class FisherOptions:
+    """The Fisher-vector product and conjugate gradient (sec. 3.6, 3.12)."""
+
+    fisher: str = option(
+        "Fisher-vector product: analytic (JᵀMJ, Eq. 21), hessian (of the KL) or empirical "
+        "(covariance of score gradients, sec. 3.6)",
+        check=Choice(options=("analytic", "hessian", "empirical")),
+        default="analytic",
+    )
+    cg_iters: int = option("conjugate gradient iterations", check=Int(lo=1, hi=1000), default=10)
+    cg_damping: float = option(
+        "damping added to the Fisher matrix", check=Real(lo=0.0, hi=1e4), default=0.1
+    )
+    fvp_subsample: float = option(
+        "fraction of the batch for Fisher-vector products",
+        check=Real(lo=0.0, hi=1.0, lo_open=True),
+        default=0.1,
+    )

@@ -7,14 +7,16 @@ constraint (Eq. 13); nothing else differs.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from torch import nn
 
 from optexp.algos.base import register
-from optexp.algos.policy_gradient import PolicyGradientAlgorithm
-from optexp.algos.problem import surrogate_loss
+from optexp.algos.policy_gradient import PolicyGradientAlgorithm, PolicyGradientOptions
+from optexp.algos.problem import FisherOptions, surrogate_loss
 from optexp.algos.steps import StepRule, TrustRegionRule
+from optexp.options import Choice, Int, Real, option
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
@@ -22,9 +24,33 @@ if TYPE_CHECKING:
 __all__ = ["TRPO", "surrogate_loss"]
 
 
+@dataclass(kw_only=True)
+class TrustRegionOptions:
+    """TRPO's constraint and line search (Eq. 13/14, sec. 3.12)."""
+
+    max_kl: float = option(
+        "trust region δ on the KL that --kl names (the mean, Eq. 14, or the max, Eq. 13)",
+        check=Real(lo=0.0, hi=10.0, lo_open=True),
+        default=0.01,
+    )
+    kl: str = option(
+        "trust-region divergence: mean (Eq. 14) or max over the batch's states (Eq. 13)",
+        check=Choice(options=("mean", "max")),
+        default="mean",
+    )
+    backtrack_ratio: float = option(
+        "line-search shrink factor",
+        check=Real(lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+        default=0.8,
+    )
+    max_backtracks: int = option("line-search tries", check=Int(lo=1, hi=100), default=10)
+
+
 @register("trpo")
 class TRPO(PolicyGradientAlgorithm):
     """Maximize L subject to D ≤ δ by CG and a KL-checked line search (sec. 3.12)."""
+
+    options = (PolicyGradientOptions, FisherOptions, TrustRegionOptions)
 
     @classmethod
     def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:

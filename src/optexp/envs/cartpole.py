@@ -38,6 +38,7 @@ class ContinuousCartPole:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = num_envs
         self.max_steps = max_steps
+        self.max_episode_steps = max_steps  # the VecEnv time-limit attribute
         self.hide_velocities = hide_velocities
         high = np.array([X_LIMIT * 2, np.inf, THETA_LIMIT * 2, np.inf], dtype=np.float32)
         if hide_velocities:

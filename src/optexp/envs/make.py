@@ -64,6 +64,16 @@ class GymVecEnv:
         for e, s in zip(self.env.envs, state["envs"], strict=True):
             _set_env_state(e, s)
 
+    @property
+    def max_episode_steps(self) -> int | None:
+        """The time limit of one episode (None: the environment has none)."""
+        spec = getattr(self.env.envs[0], "spec", None)
+        n = getattr(spec, "max_episode_steps", None)
+        if n is None:
+            tl = _time_limit(self.env.envs[0])
+            n = None if tl is None else tl._max_episode_steps
+        return None if n is None else int(n)
+
     def supports_state_restore(self) -> bool:
         u = self.env.envs[0].unwrapped
         return (hasattr(u, "model") and hasattr(u, "data")) or hasattr(u, "state")

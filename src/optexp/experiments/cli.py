@@ -283,7 +283,7 @@ def _measure(run: Path, args: argparse.Namespace) -> Any:
     from optexp.agent import load_run
     from optexp.envs.make import make_env
     from optexp.experiments.pgvar import measure_pg_bias_variance
-    from optexp.run.trainer import build
+    from optexp.run.build import build
 
     cfg, loaded = load_run(run, "measure")
     comp = build(cfg)  # the saved num_envs: the saved sampler state holds one state per sub-env

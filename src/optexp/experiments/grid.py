@@ -124,7 +124,9 @@ def run_cell(cell: Cell, out: str) -> dict[str, Any]:
     (d / FAILED).unlink(missing_ok=True)
     t0 = time.perf_counter()
     try:
-        cfg = {**cell.config, "seed": cell.seed, "progress": False}
+        from optexp.config import owned_only
+
+        cfg = owned_only({**cell.config, "seed": cell.seed, "progress": False})
         if cell_status(cell, Path(out)) == "partial":
             res = optexp.train(resume=run, iters=cfg.get("iters"), progress=False)
         else:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -10,6 +11,8 @@ from torch import nn
 
 from optexp.core.normalization import Identity, Normalizer, RunningNormalizer
 from optexp.models.policies import make_policy
+from optexp.models.torsos import torso_names
+from optexp.options import Choice, Flag, Real, Sizes, option
 
 
 def obs_size(observation_space: gym.Space) -> int:
@@ -50,4 +53,27 @@ def actor_from_config(cfg: object, env: object) -> tuple[nn.Module, Normalizer]:
         normalize_obs=cfg.normalize_obs,  # type: ignore[attr-defined]
         obs_clip=cfg.obs_clip,  # type: ignore[attr-defined]
         torso=getattr(cfg, "policy_torso", "mlp"),
+    )
+
+
+@dataclass(kw_only=True)
+class PolicyOptions:
+    """The policy network and its observation normalizer (``make_actor``)."""
+
+    policy_hidden: tuple[int, ...] = option(
+        "policy hidden sizes; empty = linear", check=Sizes(), default=()
+    )
+    policy_torso: str = option(
+        "policy network torso (optexp.models.torsos): mlp, or a registered one such as a CNN",
+        check=Choice(options=torso_names, what="torso"),
+        default="mlp",
+    )
+    log_std_init: float = option(
+        "initial log std of the Gaussian policy", check=Real(lo=-20.0, hi=5.0), default=0.0
+    )
+    normalize_obs: bool = option("running observation normalization", check=Flag(), default=True)
+    obs_clip: float = option(
+        "clip normalized observations to ±obs_clip",
+        check=Real(lo=0.0, hi=1e6, lo_open=True),
+        default=10.0,
     )

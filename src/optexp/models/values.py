@@ -24,7 +24,8 @@ from torch import Tensor, nn
 
 from optexp.core.networks import flat_grad, trainable
 from optexp.core.optim.trust_region import trust_region_step
-from optexp.models.torsos import head
+from optexp.models.torsos import head, torso_names
+from optexp.options import Choice, Int, Real, Sizes, option
 
 
 class ValueFunction(nn.Module):
@@ -200,3 +201,42 @@ class ValueFitter:
         if self.optimizer is not None and s["optimizer"] is not None:
             self.optimizer.load_state_dict(s["optimizer"])
         self.generator.set_state(s["generator"])
+
+
+@dataclass(kw_only=True)
+class ValueOptions:
+    """The value function V_φ and its fit (Eq. 33-34 or Adam; sec. 4.5)."""
+
+    vf_hidden: tuple[int, ...] = option("value-function hidden sizes", check=Sizes(), default=(20,))
+    vf_torso: str = option(
+        "value-function network torso (optexp.models.torsos)",
+        check=Choice(options=torso_names, what="torso"),
+        default="mlp",
+    )
+    vf_fit: str = option(
+        "value fitting: trust_region (Eq. 33-34) or adam",
+        check=Choice(options=("trust_region", "adam")),
+        default="trust_region",
+    )
+    vf_max_kl: float = option(
+        "value trust region ε (Eq. 33)", check=Real(lo=0.0, hi=10.0, lo_open=True), default=0.1
+    )
+    vf_iters: int = option(
+        "Adam epochs for value fitting (trust_region: one solve, as the thesis)",
+        check=Int(lo=1, hi=10_000),
+        default=5,
+    )
+    vf_cg_iters: int = option(
+        "value trust region: conjugate gradient iterations", check=Int(lo=1, hi=1000), default=10
+    )
+    vf_damping: float = option(
+        "value trust region: CG damping relative to the curvature scale 1/σ²",
+        check=Real(lo=0.0, hi=1e4),
+        default=1e-3,
+    )
+    vf_lr: float = option(
+        "Adam step size for value fitting", check=Real(lo=0.0, hi=1.0, lo_open=True), default=1e-3
+    )
+    vf_batch_size: int = option(
+        "Adam minibatch size for value fitting", check=Int(lo=1, hi=10**7), default=64
+    )

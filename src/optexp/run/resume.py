@@ -11,18 +11,18 @@ import datetime
 from pathlib import Path
 from typing import Any
 
-from optexp.config import FIELD_NAMES, ConfigError, TrainConfig, _coerce, config_from_dict
+from optexp.config import (
+    FIELD_NAMES,
+    RESUMABLE,
+    ConfigError,
+    TrainConfig,
+    _coerce,
+    config_from_dict,
+)
 from optexp.run.checkpoint import Loaded
 
-# Fields that do not change what the next iteration computes.
-RESUMABLE = (
-    "iters",
-    "total_steps",
-    "target_return",
-    "progress",
-    "checkpoint_every",
-    "keep_checkpoints",
-)
+# RESUMABLE: the fields declared ``resumable`` in their options (optexp.options.option): they
+# do not change what the next iteration computes.
 _IGNORED = ("out",)  # the folder may have been moved
 
 

@@ -23,54 +23,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from optexp.algos.base import get_algorithm
 from optexp.config import ConfigError, TrainConfig, make_config
 from optexp.core.guards import NonFiniteError, check_params_finite
-from optexp.envs.make import make_env
 from optexp.run import run_dir as rd
+from optexp.run.build import Components, build
 from optexp.run.checkpoint import load_latest, save_checkpoint
 from optexp.run.logger import RunLogger, read_progress
 from optexp.run.resume import apply_resume_overrides, check_consistent
-
-
-@dataclass
-class Components:
-    """The live objects of a run, built from a config by :func:`build`: the environment and
-    the algorithm (which owns its policy, samplers, value function and optimizer state)."""
-
-    config: TrainConfig
-    env: Any
-    algo: Any
-
-    @property
-    def policy(self) -> torch.nn.Module:
-        return self.algo.policy
-
-    def modules(self) -> dict[str, torch.nn.Module]:
-        """The networks whose parameters must stay finite, by name."""
-        out = {"policy": self.algo.policy}
-        vf = getattr(self.algo, "vf", None)
-        if vf is not None:
-            out["value function"] = vf
-        return out
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.algo.state_dict()
-
-    def load_state_dict(self, s: dict[str, Any]) -> None:
-        self.algo.load_state_dict(s)
-
-
-def build(cfg: TrainConfig) -> Components:
-    """Construct the environment and the ``--algo`` algorithm; all seeded from ``cfg.seed``."""
-    torch.manual_seed(cfg.seed)
-    env = make_env(cfg.env, cfg.num_envs, seed=cfg.seed, backend=cfg.vec_env, **cfg.env_kwargs)
-    try:
-        algo = get_algorithm(cfg.algo).from_config(cfg, env)
-    except BaseException:
-        env.close()
-        raise
-    return Components(cfg, env, algo)
 
 
 def iteration(c: Components) -> dict[str, float]:
@@ -222,18 +181,30 @@ def _loop(
 ) -> RunResult:
     """Iterations ``start_iter .. iters-1``: one progress row and (every k) one checkpoint each."""
     cfg = c.config
+    status = "completed"
+    last_saved = start_iter if not new_run else None
+    budget_step = 0
+    if cfg.total_steps is not None:
+        if c.max_steps is None:
+            raise ConfigError(
+                f"--total-steps needs a bound on one iteration's steps, but {cfg.env} has no "
+                f"time limit and --algo {cfg.algo} runs whole episodes: use --iters"
+            )
+        budget_step = c.max_steps
     logger = RunLogger(
         run_dir=run_dir,
-        total_iters=cfg.iters,
+        total_iters=cfg.iters
+        if not budget_step
+        else min(cfg.iters, -(-cfg.total_steps // budget_step)),
         start_iter=start_iter,
         show=cfg.progress,
         start_step=env_steps,
     )
-    status = "completed"
-    last_saved = start_iter if not new_run else None
     it = start_iter
     try:
         for it in range(start_iter, cfg.iters):
+            if cfg.total_steps is not None and env_steps + budget_step > cfg.total_steps:
+                break  # the next iteration could pass the step budget
             t0 = time.perf_counter()
             try:
                 # numpy's NaN/inf warnings would print before the guards' one-line error
@@ -261,7 +232,9 @@ def _loop(
                 "steps_per_second": n / busy,
             }
             logger.log(row)
-            last = it + 1 == cfg.iters
+            last = it + 1 == cfg.iters or (
+                cfg.total_steps is not None and env_steps + budget_step > cfg.total_steps
+            )
             reached = cfg.target_return is not None and row["return_mean"] >= cfg.target_return
             if (it + 1) % cfg.checkpoint_every == 0 or last or reached:
                 save_checkpoint(

@@ -8,6 +8,7 @@ batch before anything reads it.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -17,7 +18,11 @@ from optexp.core.advantages import discounted_returns, gae, time_baseline, time_
 from optexp.core.guards import check_batch_finite
 from optexp.core.normalization import Normalizer
 from optexp.data import Batch, EpisodeStats, Sample, UpdateBatch
+from optexp.envs.base import VecEnv
 from optexp.models.values import ValueFunction
+from optexp.options import Choice, Flag, Int, Real, option
+from optexp.sampling.protocol import DiscountOptions
+from optexp.sampling.registry import SamplerSpec, register_sampler
 from optexp.sampling.single_path import SinglePathSampler
 
 VF_TARGETS: tuple[str, ...] = ("td_lambda", "monte_carlo")
@@ -133,3 +138,68 @@ class SinglePathGAE:
 
     def set_state(self, state: dict[str, Any]) -> None:
         self.sampler.set_state(state)
+
+
+@dataclass(kw_only=True)
+class SinglePathOptions(DiscountOptions):
+    """Single-path sampling with GAE (sec. 3.5.1, Eq. 26): batch, λ, targets, baseline."""
+
+    steps_per_iter: int = option(
+        "environment steps per iteration (batch size; a multiple of num_envs)",
+        check=Int(lo=1, hi=10**7),
+        default=20000,
+    )
+    lam: float = option("GAE λ (Eq. 26)", check=Real(lo=0.0, hi=1.0), default=0.97)
+    vf_target: str = option(
+        "value-fit targets: td_lambda (V + GAE, sec. 4.5's footnote) or monte_carlo (the "
+        "discounted return, Eq. 32)",
+        check=Choice(options=("td_lambda", "monte_carlo")),
+        default="td_lambda",
+    )
+    baseline: str = option(
+        "policy-gradient baseline: value_function (GAE from V, Eq. 26) or time (sec. 4.6.3's "
+        "'No VF': the batch's mean return at each timestep; no value function is fitted)",
+        check=Choice(options=("value_function", "time")),
+        default="value_function",
+    )
+    normalize_rewards: bool = option(
+        "scale rewards by the running std of the discounted return", check=Flag(), default=False
+    )
+
+
+def build_single_path(
+    cfg: Any, env: VecEnv, normalizer: Normalizer, vf: ValueFunction | None
+) -> SinglePathGAE:
+    """The single-path source for ``cfg`` (its :class:`SinglePathOptions`, γ and seed)."""
+    sampler = SinglePathSampler(
+        env=env,
+        normalizer=normalizer,
+        seed=cfg.seed,
+        reward_scale_gamma=cfg.gamma if cfg.normalize_rewards else None,
+    )
+    return SinglePathGAE(
+        sampler=sampler,
+        vf=vf,
+        steps=cfg.steps_per_iter,
+        gamma=cfg.gamma,
+        lam=cfg.lam,
+        vf_target=cfg.vf_target,
+        baseline=cfg.baseline,
+    )
+
+
+def _single_path_steps(cfg: Any, source: SinglePathGAE) -> int:
+    n = source.sampler.env.num_envs
+    return -(-source.steps // n) * n  # T = ⌈steps / N⌉ vector steps of N environments
+
+
+register_sampler(
+    SamplerSpec(
+        name="single_path",
+        options=(SinglePathOptions,),
+        uses_value_function=lambda cfg: cfg.baseline == "value_function",
+        unread=lambda cfg: ("lam", "vf_target") if cfg.baseline == "time" else (),
+        max_steps=_single_path_steps,
+        build=build_single_path,
+    )
+)

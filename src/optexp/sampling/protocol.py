@@ -11,7 +11,10 @@ both satisfy it. (The lower-level :class:`~optexp.sampling.single_path.SinglePat
 from __future__ import annotations
 
 import inspect
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+from optexp.options import Real, option
 
 if TYPE_CHECKING:
     from torch import nn
@@ -65,3 +68,10 @@ def check_source(source: object) -> SampleSource:
         )
     assert isinstance(source, SampleSource)
     return source
+
+
+@dataclass(kw_only=True)
+class DiscountOptions:
+    """The discount every sampler reads (a shared key)."""
+
+    gamma: float = option("discount γ", check=Real(lo=0.0, hi=1.0), shared=True, default=0.99)

@@ -24,6 +24,7 @@ is also in Q̄). The direction is unbiased; the trust region's step length remov
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -34,6 +35,9 @@ from torch import nn
 from optexp.core.normalization import Normalizer
 from optexp.data import EpisodeStats, Sample, UpdateBatch
 from optexp.envs.base import RestorableVecEnv, check_restorable
+from optexp.options import Flag, Int, option
+from optexp.sampling.protocol import DiscountOptions
+from optexp.sampling.registry import SamplerSpec, register_sampler
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
@@ -320,3 +324,50 @@ class VineSampler:
         self.generator.set_state(state["generator"])
         self.rng.bit_generator.state = state["rng"]
         self.normalizer.load_state_dict(state["normalizer"])
+
+
+@dataclass(kw_only=True)
+class VineOptions(DiscountOptions):
+    """Vine sampling (sec. 3.5.2, Table 2)."""
+
+    vine_rollout_len: int = option(
+        "vine: branch rollout length H (Table 2)", check=Int(lo=1, hi=10**6), default=50
+    )
+    vine_actions_per_state: int = option(
+        "vine: actions K per rollout-set state (Table 2)", check=Int(lo=2, hi=1024), default=4
+    )
+    vine_q_values: int = option(
+        "vine: Q-values per batch = rollout-set states × K (Table 2)",
+        check=Int(lo=2, hi=10**7),
+        default=500,
+    )
+    vine_trunk_len: int = option(
+        "vine: trunk steps per environment per iteration", check=Int(lo=1, hi=10**7), default=1000
+    )
+    vine_branch_envs: int = option(
+        "vine: parallel branch environments", check=Int(lo=2, hi=4096), default=32
+    )
+    vine_enumerate_max: int = option(
+        "vine: discrete action spaces up to this size use every action (exact sum)",
+        check=Int(lo=0, hi=4096),
+        default=16,
+    )
+    vine_crn: bool = option(
+        "vine: common random numbers across a state's branches", check=Flag(), default=True
+    )
+
+
+def _vine_steps(cfg: Any, source: VineSampler) -> int:
+    # the trunk's T·N steps and at most H steps for each of the n_states·K branches
+    return source.trunk_len * source.env.num_envs + source.n_states * source.K * source.H
+
+
+register_sampler(
+    SamplerSpec(
+        name="vine",
+        options=(VineOptions,),
+        uses_value_function=lambda cfg: False,
+        max_steps=_vine_steps,
+        build=lambda cfg, env, normalizer, vf: VineSampler.from_config(cfg, env, normalizer),
+    )
+)
