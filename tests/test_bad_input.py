@@ -397,9 +397,12 @@ def _combinations() -> list[dict]:
             out.append({"algo": algo})
             continue
         for sampling in sampler_names():
-            baselines = ("value_function", "time") if sampling == "single_path" else (None,)
-            for b in baselines:
-                out.append({"algo": algo, "sampling": sampling, **({"baseline": b} if b else {})})
+            baselines = ("value_function", "time", "none") if sampling == "single_path" else ()
+            for b in baselines or (None,):
+                c = {"algo": algo, "sampling": sampling, **({"baseline": b} if b else {})}
+                if b == "none":
+                    c["advantage"] = "returns"  # raw Q̂ (GAE needs V)
+                out.append(c)
     return out
 
 

@@ -143,6 +143,11 @@ class TrainConfig(
                 "--kl max constrains every state's own KL, whose Hessian is the analytic Fisher: "
                 "use --fisher analytic (or hessian) with --kl max"
             )
+        if self.baseline == "none" and self.advantage == "gae" and self.sampling != "vine":
+            raise ConfigError(
+                "--baseline none with --advantage gae: GAE's TD residuals need a value function; "
+                "use --advantage returns (chapter 3's Q̂) or --baseline value_function"
+            )
         if self.baseline == "time" and self.sampling == "vine":
             raise ConfigError(
                 "baseline 'time' (No VF, sec. 4.6.3) is for single_path sampling: the vine "

@@ -74,7 +74,9 @@ def build_algorithm(cfg: Any, env: VecEnv) -> tuple[Any, int | None]:
         return algo, algo.max_steps_per_iteration()
     spec = get_sampler(cfg.sampling)
     if cfg.sampling == "vine" and cfg.baseline == "time":
-        raise ValueError("baseline 'time' is for single_path sampling; vine uses no baseline")
+        raise ValueError(
+            f"baseline {cfg.baseline!r} is for single_path sampling; vine uses no baseline"
+        )
     vf: ValueFunction | None = None
     fitter: ValueFitter | None = None
     if spec.uses_value_function(cfg):
