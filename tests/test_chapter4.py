@@ -138,8 +138,8 @@ def test_bad_choices_are_one_line_errors():
         make_config({"baseline": "nope"})
     with pytest.raises(ConfigError, match="'td0': use one of td_lambda, monte_carlo"):
         make_config({"vf_target": "td0"})
-    with pytest.raises(ConfigError, match=r"baseline 'time' .* is for single_path sampling"):
-        make_config({"baseline": "time", "sampling": "vine"})
+    with pytest.raises(ConfigError, match=r"^--baseline 'time' has no effect with .*vine"):
+        make_config({"baseline": "time", "sampling": "vine"})  # vine reads no baseline
 
 
 def _layers(net):
