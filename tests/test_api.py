@@ -54,7 +54,6 @@ RECORDS: dict[str, tuple[str, ...]] = {
         "accepted", "step_fraction", "line_search_steps", "expected_improvement", "improvement",
         "divergence", "cg_residual", "sAs", "cg_iterations", "nonpositive_curvature",
     ),
-    "optexp.run.trainer.Components": ("config", "env", "algo"),
     "optexp.run.trainer.RunResult": ("run_dir", "rows", "status"),
     "optexp.data.Batch": (
         "obs", "next_obs", "actions", "log_probs", "rewards", "terminated", "truncated",

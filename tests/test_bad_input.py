@@ -138,24 +138,27 @@ FLAG_CASES = [
     # flags the chosen algorithm does not read: an explicit non-default value is refused
     (
         ["train", "--algo", "npg", "--kl", "max"],
-        "--kl 'max' has no effect with --algo npg (only trpo's line search",
+        "--kl 'max' has no effect with --algo npg --sampling single_path --baseline "
+        "value_function: "
+        "no selected component reads it (it belongs to TrustRegionOptions); it is read by --algo "
+        "trpo",
     ),
-    (["train", "--algo", "vpg", "--kl", "max"], "leave --kl at 'mean', or use --algo trpo"),
+    (["train", "--algo", "vpg", "--kl", "max"], "it is read by --algo trpo; leave it at 'mean'"),
     (
         ["train", "--algo", "vpg", "--fisher", "empirical"],
         "--fisher 'empirical' has no effect with --algo vpg",
     ),
     (
         ["train", "--algo", "cem", "--sampling", "vine"],
-        "--sampling 'vine' has no effect with --algo cem (population methods",
+        "--sampling 'vine' has no effect with --algo cem: no selected component reads it",
     ),
     (["train", "--algo", "cma", "--fisher", "hessian"], "--fisher 'hessian' has no effect"),
-    (["train", "--algo", "cem", "--baseline", "time"], "leave --baseline at 'value_function'"),
+    (["train", "--algo", "cem", "--baseline", "time"], "leave it at 'value_function'"),
     (
         ["train", "--algo", "cma", "--vf-target", "monte_carlo"],
         "--vf-target 'monte_carlo' has no effect with --algo cma",
     ),
-    (["train", "--algo", "cem", "--kl", "max"], "or use --algo trpo, npg or vpg"),
+    (["train", "--algo", "cem", "--kl", "max"], "(it belongs to TrustRegionOptions)"),
     (["train", "--algo", "cem", "--vf-fit", "adam"], "--vf-fit 'adam' has no effect"),
     (["train", "--env-kwargs", "{bad json"], "env_kwargs must be a JSON object"),
     (["train", "--env-kwargs", "[1, 2]"], "env_kwargs must be a JSON object"),
@@ -310,7 +313,12 @@ def _expect_one_line(argv: list[str], needle: str, capsys, root: Path) -> None:
 
 
 def _train_argv(args: list[str]) -> list[str]:
-    return [args[0], *SMALL, *args[1:]] if args[0] == "train" else args
+    if args[0] != "train":
+        return args
+    small = SMALL
+    if any(a in ("cem", "cma") for a in args):  # population methods have no batch size
+        small = SMALL[2:]
+    return [args[0], *small, *args[1:]]
 
 
 @pytest.fixture
@@ -354,11 +362,14 @@ def test_inert_flags_set_by_defaults_or_presets_are_not_errors(tmp_path):
     from optexp.run.resume import apply_resume_overrides
 
     assert make_config({"algo": "cem"}, "thesis-hopper-vine").sampling == "vine"
-    assert make_config({"algo": "cma", "env": "Hopper-v5"}).vf_fit == "adam"
+    # the MuJoCo preset's value-fit keys are dropped for cma, which fits no value function
+    assert make_config({"algo": "cma", "env": "Hopper-v5"}).vf_fit == "trust_region"
     assert make_config({"algo": "npg", "kl": "mean", "fisher": "hessian"}).kl == "mean"
+    from optexp.config import owned_only
+
     for task in TASKS:
         for setting in expand_settings(SETTINGS, task):
-            make_config(setting_config(task, setting, "small"))
+            make_config(owned_only(setting_config(task, setting, "small")))  # as grid cells run
     saved = {**TrainConfig().to_dict(), "algo": "cem", "baseline": "time", "kl": "max"}
     cfg = config_from_dict(saved, "config.json")
     assert (cfg.algo, cfg.baseline, cfg.kl) == ("cem", "time", "max")

@@ -246,7 +246,8 @@ def test_both_sources_satisfy_the_sampler_protocol_and_restore_exactly():
 
     for sampling, kind in (("single_path", SinglePathGAE), ("vine", VineSampler)):
         vine = TINY_VINE if sampling == "vine" else {}
-        cfg = make_config({**TINY, **vine, "sampling": sampling})
+        tiny = {k: v for k, v in TINY.items() if not (vine and k == "steps_per_iter")}
+        cfg = make_config({**tiny, **vine, "sampling": sampling})
         algo = build_algorithm(cfg, make_env(cfg.env, cfg.num_envs, seed=0))[0]
         src = algo.source
         assert type(src) is kind

@@ -243,9 +243,9 @@ def test_resume_extends_updates_config_and_logs(run3, tmp_path, capsys):
 
 def test_total_steps_sets_iterations(tmp_path):
     res = optexp.train(out=str(tmp_path / "r"), total_steps=500, **SMALL)
-    assert len(res.rows) == 3 and res.rows[-1]["env_steps"] == 600  # ceil(500 / 200)
+    assert len(res.rows) == 2 and res.rows[-1]["env_steps"] == 400  # ⌊500 / 200⌋: never past
     cfg = json.loads((tmp_path / "r" / "config.json").read_text())
-    assert cfg["total_steps"] == 500 and cfg["iters"] == 3
+    assert cfg["total_steps"] == 500 and cfg["iters"] == 2
     res = optexp.train(resume=tmp_path / "r", total_steps=1000, progress=False)
     assert len(res.rows) == 5
 

@@ -74,8 +74,10 @@ def stale_keys(cell: Cell, out: Path) -> list[str]:
         return []
     stored = json.loads(path.read_text())
     done = (cell.folder(out) / DONE).is_file()
+    from optexp.config import owned_only
+
     bad = []
-    for key, want in cell.config.items():
+    for key, want in owned_only(cell.config).items():  # the keys its run reads
         if key == "iters" and not done:
             continue
         if key not in stored or _jsonable(key, want) != stored[key]:

@@ -23,7 +23,7 @@ from optexp.models.values import ValueFitter, ValueFunction
 from optexp.sampling.registry import get_sampler
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Components:
     """The live objects of a run, built from a config by :func:`build`: the environment and
     the algorithm (which owns its policy, sample source, value function and optimizer state);
@@ -127,4 +127,4 @@ def build(cfg: Any) -> Components:
     except BaseException:
         env.close()
         raise
-    return Components(cfg, env, algo, max_steps)
+    return Components(config=cfg, env=env, algo=algo, max_steps=max_steps)
