@@ -30,6 +30,12 @@ class RunOptions:
         resumable=True,
         default=None,
     )
+    max_env_steps: int | None = option(
+        "stop after the iteration in which the run's environment steps reach this budget "
+        "(iters stays the cap; for cem/cma, whose iterations take a varying number of steps)",
+        check=Int(lo=1, hi=10**12, optional=True),
+        default=None,
+    )
     seed: int = option(
         "one seed for environments, sampling and initialization",
         check=Int(lo=0, hi=2**31 - 1),
