@@ -192,16 +192,16 @@ class _Forward:
             for p, a in zip(node.parents, args, strict=True)
             if self.random.get(p) and self.batched[p] and isinstance(a, Tensor)
         ]
-        rec = DropRecorder(node.name, self.n, random, self.protected)
+        rec = DropRecorder(node=node.name, n=self.n, random=random, protected=self.protected)
         with rec:
             out = node.fn(*args)  # type: ignore[misc]
         rec.check_mixing(out)
         return out, rec.drops
 
-    def record(self, what: str, value: Any, node: str) -> None:
+    def record(self, kind: str, value: Any, node: str) -> None:
         """Remember a node's value: an in-place write into it later is refused."""
         if isinstance(value, Tensor):
-            self.versions.append((what, value, value._version))
+            self.versions.append((f"{kind} node {node!r}", value, value._version))
             if self.thorough:
                 self.protected.setdefault(id(value), node)
 
@@ -253,7 +253,7 @@ class _Forward:
             )
         self.vals[name], self.batched[name] = out, is_b
         self.random[name] = any(self.random.get(p, False) for p in node.parents)
-        self.record(f"{node.kind.value} node {name!r}", out, name)
+        self.record(node.kind.value, out, name)
 
     def likelihood_free(self, node: Node) -> None:
         """A sampler without a density (simulator dynamics), allowed behind a stochastic node."""
@@ -281,7 +281,7 @@ class _Forward:
             )
         self.vals[name], self.batched[name], self.log_probs[name] = out, True, None
         self.random[name] = True
-        self.record(f"stochastic node {name!r}", out, name)
+        self.record("stochastic", out, name)
 
     def _enumerate(self, node: Node, dist: Distribution, is_b: bool) -> Tensor:
         """Every configuration of ``node`` for every earlier one: tiles the earlier values."""
@@ -333,7 +333,7 @@ class _Forward:
             self._thorough_checks(node, args, out, drops)
         self.vals[name], self.batched[name], self.log_probs[name] = value, True, lp
         self.random[name] = True
-        self.record(f"stochastic node {name!r}", value, name)
+        self.record("stochastic", value, name)
         self.versions.append((f"the log-probability of node {name!r}", lp, lp._version))
 
     # ------------------------------------------------------------------ result

@@ -107,6 +107,7 @@ class DropRecorder(TorchFunctionMode):
 
     def __init__(
         self,
+        *,
         node: str = "",
         n: int = 0,
         random: list[Tensor] | None = None,
@@ -331,6 +332,9 @@ def _support_tensors(c: Any, depth: int = 0) -> list[Tensor]:
     return out
 
 
+_FIXED_SUPPORT: set[type] = set()  # distribution types whose support holds no tensor
+
+
 def check_support(what: str, dist: Distribution) -> None:
     """Refuse a score-function node whose support depends on a parameter.
 
@@ -339,11 +343,18 @@ def check_support(what: str, dist: Distribution) -> None:
     boundary term is missing and the estimate is wrong (wrong sign, or 0). The pathwise
     derivative (``reparam=True``) of such a distribution is correct.
     """
+    tp = type(dist)
+    if tp in _FIXED_SUPPORT:
+        return
     try:
         support = dist.support
     except NotImplementedError:
         return
-    bound = [t for t in _support_tensors(support) if t.requires_grad]
+    held = _support_tensors(support)
+    if not held:  # bounds are Python numbers or absent: never a parameter for this type
+        _FIXED_SUPPORT.add(tp)
+        return
+    bound = [t for t in held if t.requires_grad]
     if bound:
         raise NodeSpecError(
             f"{what}: the support of {type(dist).__name__} depends on parameters (bounds of"

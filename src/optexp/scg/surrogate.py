@@ -24,7 +24,7 @@ from .errors import BaselineError, MMBoundError, NodeSpecError
 from .gradcheck import grad_leaves
 from .nodes import NodeKind
 from .record import Sample
-from .tracked import outside_trace
+from .tracked import CURRENT, outside_trace
 
 __all__ = ["FORMS", "importance_surrogate", "magic_box", "mm_bound", "surrogate"]
 
@@ -181,9 +181,12 @@ def surrogate(
     """
     if form not in FORMS:
         raise NodeSpecError(f"form={form!r} is not allowed; use one of {FORMS}")
-    with outside_trace():
+    token = CURRENT.set(None)  # the library's own ops: no trace checks (inside a trace too)
+    try:
         sample.check_unchanged()
         return _check_differentiable(_surrogate(sample, form, baselines, fit_baselines, reduction))
+    finally:
+        CURRENT.reset(token)
 
 
 def _surrogate(

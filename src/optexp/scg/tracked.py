@@ -67,7 +67,7 @@ __all__ = [
 _EMPTY: frozenset = frozenset()
 
 
-@dataclass(eq=False, frozen=True)
+@dataclass(eq=False, frozen=True, kw_only=True)
 class Hazard:
     """An op that lost (part of) a value's gradient; see the module docstring.
 
@@ -92,7 +92,7 @@ class Hazard:
         return f"op {self.op!r} on {src}"
 
 
-@dataclass
+@dataclass(kw_only=True)
 class TraceState:
     """What ``__torch_function__`` needs of the active tracer (one per ``scg.trace()``).
 
@@ -239,14 +239,24 @@ def _new_hazards(name: str, args: tuple, out: Any, prov: frozenset, haz: tuple) 
     if not outs:
         return haz, None
     if not torch.is_grad_enabled():
-        return _merge(haz, (Hazard("detached", f"{name} (under torch.no_grad())", (), prov),)), None
+        return _merge(
+            haz, (Hazard(kind="detached", op=f"{name} (under torch.no_grad())", sites=prov),)
+        ), None
     if name in ("detach", "detach_"):
-        return _merge(haz, (Hazard("detached", f"Tensor.{name}", tuple(ins), prov),)), None
-    step = Hazard("step", name, tuple(ins), prov) if drops_gradient(outs) else None
+        return _merge(
+            haz, (Hazard(kind="detached", op=f"Tensor.{name}", targets=tuple(ins), sites=prov),)
+        ), None
+    step = (
+        Hazard(kind="step", op=name, targets=tuple(ins), sites=prov)
+        if drops_gradient(outs)
+        else None
+    )
     if not any(h.kind == "nan" for h in haz):
         for o in outs:
             if not _dead(o) and o.is_floating_point() and bool(o.isnan().any()):
-                return _merge(haz, (Hazard("nan", name, tuple(ins), prov),)), step
+                return _merge(
+                    haz, (Hazard(kind="nan", op=name, targets=tuple(ins), sites=prov),)
+                ), step
     return haz, step
 
 
@@ -532,7 +542,9 @@ def _patched_detach(self: Tensor) -> Tensor:
     out = _ORIG_DETACH(self)
     if isinstance(self, Tracked) or not self.requires_grad or _active() is None:
         return out
-    return _wrap_new(out, _EMPTY, (Hazard("detached", "Tensor.detach", (self,)),), _EMPTY)
+    return _wrap_new(
+        out, _EMPTY, (Hazard(kind="detached", op="Tensor.detach", targets=(self,)),), _EMPTY
+    )
 
 
 _patched_detach.__name__ = "detach"  # the name __torch_function__ sees for tracked values
@@ -566,7 +578,9 @@ def _unrecorded_sample(dist: Distribution, sample_shape: Any = _NO_SHAPE) -> Ten
         return out
     op = f"{type(dist).__name__}.sample()"
     prov, haz, pool = collect(out, CURRENT.get())
-    return wrap(plain(out), prov, (Hazard("detached", op + " outside scg.sample"), *haz), pool)
+    return wrap(
+        plain(out), prov, (Hazard(kind="detached", op=op + " outside scg.sample"), *haz), pool
+    )
 
 
 def _patched_dist_init(self: Distribution, *args: Any, **kwargs: Any) -> None:
