@@ -121,3 +121,18 @@ def test_refusals_and_auto() -> None:
     with pytest.raises(EnvError, match="actions of shape"):
         make_env("Hopper-v5", 2, backend="batch").step(np.zeros((3, 3)))
     assert set(TASKS) == {c[0] for c in CASES}  # every task it claims is tested
+
+
+def test_auto_says_once_which_mujoco_tasks_fall_back(capsys) -> None:
+    from optexp.envs import mujoco_batch
+
+    mujoco_batch._told.clear()
+    for _ in range(2):
+        assert resolve_backend("Pusher-v5", "auto").name == "gymnasium"
+        assert resolve_backend("ThesisHopper-v0", "auto").name == "gymnasium"
+        assert resolve_backend("CartPole-v1", "auto").name == "gymnasium"
+        assert resolve_backend("Hopper-v5", "auto").name == "batch"
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2, err
+    assert err[0].startswith("optexp: Pusher-v5 runs on --vec-env gymnasium (batch: ")
+    assert "ThesisHopper-v0" in err[1]

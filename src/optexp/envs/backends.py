@@ -1,9 +1,10 @@
 """The vector-environment backend registry (``--vec-env``).
 
 A backend turns an environment id into a :class:`~optexp.envs.base.VecEnv` of ``N`` copies. The
-built-in ones: ``gymnasium`` (Gymnasium's ``SyncVectorEnv``; any id) and ``native`` (the
-thesis's cart-pole, vectorized in numpy). ``auto`` (the default) takes, for each id, the
-registered backend with the highest priority whose ``auto`` test accepts the id, else
+built-in ones: ``gymnasium`` (Gymnasium's ``SyncVectorEnv``; any id), ``native`` (the
+thesis's cart-pole, vectorized in numpy) and ``batch`` (Gymnasium's MuJoCo v5 tasks on a threaded
+``mujoco.batch.Batch``, :mod:`optexp.envs.mujoco_batch`). ``auto`` (the default) takes, for each
+id, the registered backend with the highest priority whose ``auto`` test accepts the id, else
 ``gymnasium``. A backend that cannot run a task it was asked for explicitly is refused with one
 line; under ``auto`` such a backend is skipped.
 

@@ -610,17 +610,26 @@ def _why_not(env_id: str) -> str | None:
 _told: set[str] = set()
 
 
+def _is_mujoco(env_id: str) -> bool:
+    """Whether ``env_id``'s class is a Gymnasium ``MujocoEnv`` (imports its module)."""
+    try:
+        from gymnasium.envs.mujoco import MujocoEnv
+        from gymnasium.envs.registration import load_env_creator
+
+        entry = gym.spec(env_id).entry_point
+        cls = load_env_creator(entry) if isinstance(entry, str) else entry
+    except Exception:  # not a registered id, or its module does not import
+        return False
+    return isinstance(cls, type) and issubclass(cls, MujocoEnv)
+
+
 def _auto(env_id: str) -> bool:
     """``--vec-env auto`` picks the batch for the tasks it reproduces; for another MuJoCo task
     it says once that the Gymnasium backend runs it."""
     why = _why_not(env_id)
     if why is None:
         return True
-    try:
-        entry = str(gym.spec(env_id).entry_point)
-    except Exception:
-        entry = ""
-    if "mujoco" in entry and env_id not in _told:
+    if env_id not in _told and _is_mujoco(env_id):
         _told.add(env_id)
         sys.stderr.write(f"optexp: {env_id} runs on --vec-env gymnasium (batch: {why})\n")
     return False
