@@ -14,8 +14,16 @@ provenance is exactly the set of stochastic nodes that influence it (``v ≺ c``
 sees only its downstream costs ``Q̂_v``, as in the explicit :class:`~optexp.scg.graph.Graph`. A cost
 with no provenance (a constant, a function of data or parameters only) is influenced by no node.
 
-Provenance is never dropped silently. In ``"auto"`` mode a :class:`TraceError` is raised where a
-value computed from a sample would leave torch's tracking:
+No gradient is lost silently (:mod:`optexp.scg.tracked`): every recorded cost and every
+distribution given to :func:`sample` is checked for ops that cut or zeroed part of its gradient
+(``.detach()``, ``x > t``, ``round``, ``torch.no_grad()``, ``dist.sample()`` outside
+:func:`sample`, a NaN masked by ``torch.where``), parameters' round trips (``t.item()``) raise,
+and a score-function site whose support moves with θ is refused. A cost that mixes the samples of
+a batch (``x.mean()``, ``x − x.mean()``) is a cost of the whole batch: its sites' score terms get
+its sum over the batch. Recorded values written in place afterwards are refused.
+
+Provenance is never dropped silently either. In ``"auto"`` mode a :class:`TraceError` is raised
+where a value computed from a sample would leave torch's tracking:
 
 * in-place writes of such a value into an untracked tensor (``r[mask] = x``, ``r.copy_(x)``,
   ``r.add_(x)``, ``r += x``, ``out=r``, ``inplace=True``); writes into a tracked tensor add the
