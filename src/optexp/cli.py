@@ -17,6 +17,7 @@ from optexp.config import (
     FIELD_NAMES,
     GENERIC_PRESET,
     PRESETS,
+    RESUMABLE,
     ConfigError,
     TrainConfig,
     _default,
@@ -123,9 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume",
         default=None,
         metavar="DIR",
-        help="continue a run from its newest good checkpoint; only --iters, --total-steps, "
-        "--target-return, --progress, --checkpoint-every and --keep-checkpoints may change "
-        "(logged in the run's changes.log)",
+        help="continue a run from its newest good checkpoint; only "
+        + ", ".join("--" + k.replace("_", "-") for k in RESUMABLE)
+        + " may change (logged in the run's changes.log; the options declared resumable)",
     )
     t.add_argument(
         "--print-config",

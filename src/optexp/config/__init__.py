@@ -97,20 +97,20 @@ ALWAYS: tuple[type, ...] = (RunOptions, EnvOptions, PolicyOptions)
 
 
 @dataclass(kw_only=True)
-class TrainConfig(
-    RunOptions,
-    EnvOptions,
-    PolicyOptions,
-    ValueOptions,
-    SinglePathOptions,
-    VineOptions,
-    PolicyGradientOptions,
-    FisherOptions,
-    TrustRegionOptions,
-    NPGOptions,
-    VPGOptions,
-    PopulationOptions,
+class TrainConfig(  # fields in reverse base order: the run's first, CEM's last
     CEMOptions,
+    PopulationOptions,
+    VPGOptions,
+    NPGOptions,
+    TrustRegionOptions,
+    FisherOptions,
+    PolicyGradientOptions,
+    VineOptions,
+    SinglePathOptions,
+    ValueOptions,
+    PolicyOptions,
+    EnvOptions,
+    RunOptions,
 ):
     """Everything one training run depends on: the union of every component's options."""
 
@@ -196,6 +196,10 @@ def _keys(*classes: type) -> set[str]:
     return {f.name for c in classes for f in fields(c)}
 
 
+# the keys that decide which components (and so which other keys) a run reads
+SELECTORS: tuple[str, ...] = ("algo", "sampling", "baseline", "advantage", "vf_fit")
+
+
 def owners() -> dict[str, str]:
     """Key -> the component that declares it (for messages and docs)."""
     out: dict[str, str] = {}
@@ -221,6 +225,10 @@ def owned_keys(cfg: Any) -> dict[str, str]:
         unread = set(spec.unread(cfg))
     else:
         unread = {"sampling"}
+    for c in classes:  # an options class may say which of its keys this configuration skips
+        skip = getattr(c, "unread_keys", None)
+        if callable(skip):
+            unread |= set(skip(cfg))
     who = owners()
     return {k: who.get(k, "?") for c in classes for k in _keys(c) if k not in unread}
 
@@ -228,9 +236,7 @@ def owned_keys(cfg: Any) -> dict[str, str]:
 def owned_only(values: dict[str, Any]) -> dict[str, Any]:
     """The keys of ``values`` that a run of its algorithm / sampler / baseline reads (an
     experiment grid's cells carry some keys for every curve alike; each run takes its own)."""
-    probe = TrainConfig(
-        **{k: _coerce(k, values[k]) for k in ("algo", "sampling", "baseline") if k in values}
-    )
+    probe = TrainConfig(**{k: _coerce(k, values[k]) for k in SELECTORS if k in values})
     owned = owned_keys(probe)
     return {k: v for k, v in values.items() if k in owned}
 
@@ -330,14 +336,12 @@ def make_config(
     env = _coerce("env", explicit.get("env", DEFAULT_ENV))
     values: dict[str, Any] = {}
     algo = _coerce("algo", explicit.get("algo", _default("algo")))
-    probe = dataclasses.replace(
-        TrainConfig(),
-        algo=algo,
-        sampling=_coerce("sampling", explicit.get("sampling", _default("sampling"))),
-        baseline=_coerce("baseline", explicit.get("baseline", _default("baseline"))),
-    )
+    full_preset = preset_for(env, algo)
+    # the keys that decide which components a run selects, as the run will have them
+    chosen = {**full_preset, **explicit}
+    probe = TrainConfig(**{k: _coerce(k, chosen[k]) for k in SELECTORS if k in chosen})
     owned = owned_keys(probe)
-    preset = {k: v for k, v in preset_for(env, algo).items() if k in owned}
+    preset = {k: v for k, v in full_preset.items() if k in owned}
     for source in (preset, file_values, overrides):
         for k, v in source.items():
             values[k] = _coerce(k, v)

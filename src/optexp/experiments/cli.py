@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from optexp.config import ConfigError
+from optexp.errors import ConfigError
 
 FIGURES = ("figure4", "figure8", "figure9", "figure10")
 

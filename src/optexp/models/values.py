@@ -207,6 +207,13 @@ class ValueFitter:
 class ValueOptions:
     """The value function V_φ and its fit (Eq. 33-34 or Adam; sec. 4.5)."""
 
+    @staticmethod
+    def unread_keys(cfg: object) -> tuple[str, ...]:
+        """The fit's keys the other fit method does not read."""
+        if getattr(cfg, "vf_fit", "trust_region") == "trust_region":
+            return ("vf_iters", "vf_lr", "vf_batch_size")  # one trust-region solve, Eq. 33-34
+        return ("vf_max_kl", "vf_cg_iters", "vf_damping")  # Adam epochs
+
     vf_hidden: tuple[int, ...] = option("value-function hidden sizes", check=Sizes(), default=(20,))
     vf_torso: str = option(
         "value-function network torso (optexp.models.torsos)",

@@ -12,9 +12,9 @@ import numpy as np
 import torch
 
 from optexp.agent import Agent, load
-from optexp.config import ConfigError
 from optexp.envs.base import EnvError
 from optexp.envs.make import make_env
+from optexp.errors import ConfigError
 from optexp.run.checkpoint import atomic_write_bytes
 
 VIDEO_SUFFIXES = (".mp4", ".gif")

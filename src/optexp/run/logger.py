@@ -10,7 +10,7 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from optexp.config import ConfigError
+from optexp.errors import ConfigError
 from optexp.run.checkpoint import atomic_write_bytes
 
 COLUMNS = (

@@ -18,7 +18,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from optexp.config import ConfigError
+from optexp.errors import ConfigError
 from optexp.run.checkpoint import atomic_write_bytes
 
 LOCK = "run.lock"

@@ -35,6 +35,7 @@ from torch import nn
 from optexp.core.normalization import Normalizer
 from optexp.data import EpisodeStats, Sample, UpdateBatch
 from optexp.envs.base import RestorableVecEnv, check_restorable
+from optexp.errors import ConfigError
 from optexp.options import Flag, Int, option
 from optexp.sampling.protocol import DiscountOptions
 from optexp.sampling.registry import SamplerSpec, register_sampler
@@ -143,8 +144,6 @@ class VineSampler:
         if isinstance(space, gym.spaces.Discrete) and space.n <= cfg.vine_enumerate_max:
             k = int(space.n)
         if cfg.fisher == "empirical" and not isinstance(space, gym.spaces.Box):
-            from optexp.config import ConfigError
-
             raise ConfigError(
                 f"fisher 'empirical' needs actions sampled from π, but vine sampling on "
                 f"{cfg.env}'s discrete actions enumerates them or draws them from a uniform q: "
