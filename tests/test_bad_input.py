@@ -633,3 +633,32 @@ def test_max_kl_with_empirical_fisher_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and "--fisher analytic" in err[0]
     assert not (tmp_path / "r").exists()
+
+
+RESUME_REFUSALS = [  # issue 23, items 2-3: (mutation, extra flags, expected text)
+    (
+        lambda d: (d / "progress.csv").unlink(),
+        [],
+        "is missing but the newest checkpoint has done 2",
+    ),
+    (
+        lambda d: (d / "progress.csv").write_bytes(
+            b"".join((d / "progress.csv").read_bytes().splitlines(keepends=True)[:-1])
+        ),
+        ["--iters", "3"],
+        "holds rows for 1 of the 2 iterations the newest checkpoint has done",
+    ),
+    (None, ["--target-return", "60"], "target_return None -> 60.0 would not continue it"),
+    (None, ["--keep-checkpoints", "1"], "keep_checkpoints 3 -> 1 would not continue it"),
+    (None, ["--iters", "1"], "iters 2 -> 1 would not continue it, so nothing was changed"),
+]
+
+
+@pytest.mark.parametrize(
+    "mutate,flags,needle", RESUME_REFUSALS, ids=[c[2][:30] for c in RESUME_REFUSALS]
+)
+def test_resume_refusals(mutate, flags, needle, good_run, in_tmp, capsys):
+    d = _copy(good_run, in_tmp / "run")
+    if mutate is not None:
+        mutate(d)
+    _expect_one_line(["train", "--resume", str(d), *flags], needle, capsys, in_tmp)

@@ -234,7 +234,7 @@ def test_resume_extends_updates_config_and_logs(run3, tmp_path, capsys):
     assert "resume: iters 3 -> 5" in (d / "changes.log").read_text()
     res = optexp.train(resume=d, progress=False)
     assert res.status == "already_finished"
-    assert "is already finished (5 of 5 iterations done)" in capsys.readouterr().out
+    assert "is already finished (5 of 5 iterations done; to continue it" in capsys.readouterr().out
     # the same value as saved is not a change, and is accepted
     assert optexp.train(resume=d, seed=0, max_kl=0.01, progress=False).status == "already_finished"
     with pytest.raises(optexp.ConfigError, match="cannot change --max-kl when resuming"):

@@ -155,6 +155,12 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         ) from None
     if not isinstance(state, dict) or "next_iter" not in state:
         raise CheckpointError(f"checkpoint {str(path)!r} is not an optexp checkpoint")
+    m = _NAME.match(path.name)
+    if m is not None and int(m.group(1)) != state["next_iter"]:
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} holds the state after {state['next_iter']} iterations, "
+            f"not {int(m.group(1))} (renamed or copied by hand)"
+        )
     return decode(state)
 
 
@@ -166,6 +172,28 @@ def _reason(e: Exception) -> str:
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     first = lines[0] if lines else type(e).__name__
     return first.split(" was not an allowed global")[0][:160]
+
+
+def set_aside_newer(run_dir: Path, loaded: Path) -> list[str]:
+    """Rename the checkpoints newer than ``loaded`` (damaged, or copied in by hand: a resume
+    skipped them) to ``<name>.skipped``, so they neither shadow the run's new checkpoints nor
+    count against ``keep``; returns their names (a warning line each is printed)."""
+    m = _NAME.match(Path(loaded).name)
+    if m is None:
+        return []
+    moved = []
+    for p in list_checkpoints(run_dir):
+        k = _NAME.match(p.name)
+        if k is not None and int(k.group(1)) > int(m.group(1)):
+            for q in (p, p.with_name(p.name + ".sha256")):
+                if q.exists():
+                    os.replace(q, q.with_name(q.name + ".skipped"))
+            sys.stderr.write(
+                f"optexp: warning: set aside {p.name} (newer than {Path(loaded).name}, which this "
+                f"resume continues) as {p.name}.skipped\n"
+            )
+            moved.append(p.name)
+    return moved
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from optexp.config import ConfigError
+from optexp.errors import CheckpointError
 from optexp.run.checkpoint import atomic_write_bytes
 
 COLUMNS = (
@@ -83,14 +84,61 @@ def read_progress(path: Path) -> list[dict[str, float]]:
     return rows
 
 
+def progress_prefix(path: Path, start_iter: int) -> tuple[bytes, list[str]]:
+    """The bytes of ``path`` up to the rows of iterations ``0 .. start_iter-1``, and its header.
+
+    A resume from a checkpoint that has done ``start_iter`` iterations keeps these bytes as they
+    are and appends after them; later rows (iterations whose checkpoint was never written, or a
+    row cut short by a kill) are dropped.
+
+    Raises:
+        CheckpointError: the file is missing or does not hold exactly one row for each of the
+            iterations ``0 .. start_iter-1`` (resuming would lose or duplicate rows).
+    """
+    where = f"{str(path)!r}"
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(
+            f"{where} is missing but the newest checkpoint has done {start_iter} iterations: "
+            "restore progress.csv (resuming would lose its rows), or start a new run"
+        ) from None
+    except OSError as e:
+        raise CheckpointError(f"cannot read {where}: {e.strerror}") from None
+    lines = data.splitlines(keepends=True)
+    if not lines or not lines[0].endswith(b"\n"):
+        raise CheckpointError(f"{where} has no header line: restore it, or start a new run")
+    header = lines[0].decode("utf-8", errors="replace").strip().split(",")
+    end, iters = len(lines[0]), []
+    for line in lines[1:]:
+        if not line.endswith(b"\n"):
+            break  # cut short by a kill: never a finished row
+        try:
+            k = float(line.split(b",", 1)[0])
+        except ValueError:
+            raise CheckpointError(f"{where} is not a valid progress.csv (numbers only)") from None
+        if k >= start_iter:
+            break
+        iters.append(k)
+        end += len(line)
+    if iters != list(range(start_iter)):
+        raise CheckpointError(
+            f"{where} holds rows for {len(iters)} of the {start_iter} iterations the newest "
+            "checkpoint has done (it was edited or cut): restore it (resuming would lose rows), "
+            "or start a new run"
+        )
+    return data[:end], header
+
+
 class RunLogger:
     """Writes one row per iteration to ``progress.csv`` (and TensorBoard) and shows it.
 
     Args:
         run_dir: the run folder.
         total_iters: for the progress bar.
-        start_iter: on resume, rows at or past this iteration are dropped first (they belong
-            to an iteration whose checkpoint was never written).
+        start_iter: on resume, the rows before this iteration are kept byte for byte and new
+            rows are appended; rows at or past it are dropped first (they belong to an
+            iteration whose checkpoint was never written); see :func:`progress_prefix`.
         show: print the progress bar and table.
         start_step: environment steps done before ``start_iter`` (TensorBoard's x axis is
             environment steps, so a resume purges the events written after this step).
@@ -106,11 +154,18 @@ class RunLogger:
         start_step: int = 0,
     ) -> None:
         self.path = run_dir / "progress.csv"
-        kept = [r for r in read_progress(self.path) if r["iteration"] < start_iter]
-        lines = [",".join(COLUMNS)] + [",".join(_fmt(r.get(c)) for c in COLUMNS) for r in kept]
-        atomic_write_bytes(self.path, ("\n".join(lines) + "\n").encode())
+        header = list(COLUMNS)
+        if start_iter > 0 and self.path.is_file():
+            # append after the rows as written (a resume never rewrites them), dropping only
+            # rows of iterations whose checkpoint was never written
+            kept, header = progress_prefix(self.path, start_iter)
+            if kept != self.path.read_bytes():
+                atomic_write_bytes(self.path, kept)
+        else:
+            atomic_write_bytes(self.path, (",".join(COLUMNS) + "\n").encode())
+        self.columns = header  # an older file keeps its own columns
         self.file = self.path.open("a", newline="")
-        self.writer = csv.writer(self.file)
+        self.writer = csv.writer(self.file, lineterminator="\n")
         self.tb = None
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -136,7 +191,7 @@ class RunLogger:
             self.progress.console.print(" ".join(f"{h:>{len(f.format(0))}}" for _, h, f in CONSOLE))
 
     def log(self, row: dict[str, Any]) -> None:
-        self.writer.writerow([_fmt(row.get(c)) for c in COLUMNS])
+        self.writer.writerow([_fmt(row.get(c)) for c in self.columns])
         self.file.flush()
         if self.tb is not None:
             step = int(row["env_steps"])  # x axis: environment steps

@@ -56,15 +56,16 @@ def apply_resume_overrides(
 ) -> tuple[TrainConfig, list[str]]:
     """Apply the changeable overrides; refuse the others unless equal to the saved value.
 
-    Returns the new config and the changes (``"iters 50 -> 80"``), which are appended to
-    ``changes.log``.
+    Returns the new config and the changes (``"iters 50 -> 80"``, derived ones included), which
+    are appended to ``changes.log`` if ``log`` (the trainer records them only once it is sure
+    to apply them: :func:`record_changes`).
     """
     unknown = [k for k in overrides if k not in FIELD_NAMES]
     if unknown:
         raise ConfigError(f"unknown config key {unknown[0]!r}")
     if "iters" in overrides and "total_steps" in overrides:
         raise ConfigError("give iters or total_steps, not both")
-    refused, changes = [], []
+    refused: list[str] = []
     new = cfg.to_dict()
     for k, v in overrides.items():
         if k == "out":
@@ -81,7 +82,6 @@ def apply_resume_overrides(
             refused.append(k)
             continue
         new[k] = value
-        changes.append(f"{k} {old!r} -> {value!r}")
     if refused:
         allowed = ", ".join(_flag(k) for k in RESUMABLE)
         raise ConfigError(
@@ -92,9 +92,43 @@ def apply_resume_overrides(
         new["total_steps"] = None  # an explicit iteration count replaces a step budget
     # the saved config was checked when the run was made; flags it ignores stay as saved
     out = TrainConfig(**{k: _coerce(k, v) for k, v in new.items()}).validate(check_inert=False)
+    # every field that changed, the derived ones too (total_steps sets iters; iters clears
+    # total_steps), so changes.log and config.json say the same
+    a, b = cfg.to_dict(), out.to_dict()
+    changes = [f"{k} {a[k]!r} -> {b[k]!r}" for k in FIELD_NAMES if a[k] != b[k]]
     if changes and log:
-        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-        with (run_dir / "changes.log").open("a") as f:
-            f.write(f"{stamp} resume: {'; '.join(changes)}\n")
-        print(f"resuming {run_dir} with {'; '.join(changes)} (logged in changes.log)")
+        record_changes(run_dir, changes)
     return out, changes
+
+
+def record_changes(run_dir: Path, changes: list[str]) -> None:
+    """Append the applied ``changes`` to ``changes.log`` (one timestamped line) and say so."""
+    if not changes:
+        return
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    with (run_dir / "changes.log").open("a") as f:
+        f.write(f"{stamp} resume: {'; '.join(changes)}\n")
+    print(f"resuming {run_dir} with {'; '.join(changes)} (logged in changes.log)")
+
+
+def finished_reason(
+    cfg: TrainConfig, start: int, stopped: str | None, saved_target: float | None
+) -> str | None:
+    """Why a run that has done ``start`` iterations has nothing left to do under ``cfg``, or
+    ``None`` if it continues.
+
+    A run stopped by its ``target_return`` continues only when the target is changed (``none``
+    clears it): with the same target its last return already meets it.
+    """
+    if stopped == "target_return" and cfg.target_return == saved_target:
+        return (
+            f"it reached target_return {saved_target} at iteration {start - 1}; to continue "
+            "it, resume with --target-return none (or a higher target)"
+            + (" and a larger --iters or --total-steps" if start >= cfg.iters else "")
+        )
+    if start >= cfg.iters:
+        return (
+            f"{start} of {cfg.iters} iterations done; to continue it, resume with a larger "
+            "--iters or --total-steps"
+        )
+    return None

@@ -28,9 +28,14 @@ from optexp.config import ConfigError, TrainConfig, make_config
 from optexp.core.guards import NonFiniteError, check_params_finite
 from optexp.envs.make import make_env
 from optexp.run import run_dir as rd
-from optexp.run.checkpoint import load_latest, save_checkpoint
-from optexp.run.logger import RunLogger, read_progress
-from optexp.run.resume import apply_resume_overrides, check_consistent
+from optexp.run.checkpoint import load_latest, save_checkpoint, set_aside_newer
+from optexp.run.logger import RunLogger, progress_prefix, read_progress
+from optexp.run.resume import (
+    apply_resume_overrides,
+    check_consistent,
+    finished_reason,
+    record_changes,
+)
 
 
 @dataclass
@@ -184,7 +189,8 @@ def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
         read_progress(run_dir / "progress.csv")  # a damaged file is refused before any write
         loaded = load_latest(run_dir)
         cfg = check_consistent(run_dir, saved, loaded)
-        cfg, changes = apply_resume_overrides(run_dir, cfg, overrides)
+        saved_target = cfg.target_return
+        cfg, changes = apply_resume_overrides(run_dir, cfg, overrides, log=False)
         if loaded is None:
             sys.stderr.write(
                 f"optexp: {run_dir} has no checkpoint yet: starting it again from iteration 0\n"
@@ -194,17 +200,19 @@ def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
             st = loaded.state
             start, steps, wall = st["next_iter"], st["env_steps"], st["wall_time"]
             stopped = st.get("stopped")
-        if start >= cfg.iters or (stopped == "target_return" and not changes):
-            why = (
-                f"reached target_return {cfg.target_return} at iteration {start - 1}"
-                if stopped == "target_return"
-                else f"{start} of {cfg.iters} iterations done"
-            )
-            print(
-                f"run {run_dir} is already finished ({why}); to continue it, resume with a "
-                "larger --iters or --total-steps"
-            )
+            progress_prefix(run_dir / "progress.csv", start)  # missing or short: refused
+        why = finished_reason(cfg, start, stopped, saved_target)
+        if why is not None:
+            if changes:  # nothing would use them: refuse rather than record a no-op
+                raise ConfigError(
+                    f"run {run_dir} is already finished ({why}); {'; '.join(changes)} would not "
+                    "continue it, so nothing was changed"
+                )
+            print(f"run {run_dir} is already finished ({why})")
             return RunResult(run_dir, read_progress(run_dir / "progress.csv"), "already_finished")
+        record_changes(run_dir, changes)
+        if loaded is not None:
+            set_aside_newer(run_dir, loaded.path)
         rd.write_config_json(run_dir, cfg.to_dict())
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
