@@ -263,7 +263,7 @@ def test_failed_start_leaves_nothing_and_alias_names_the_same_folder(tmp_path, m
     assert folder_name("cartpole", "trpo", 0) == folder_name("ContinuousCartPole-v0", "trpo", 0)
     with pytest.raises(Exception, match="non-finite"):
         optexp.train(env="optexp_test_envs:make_bad_second", env_kwargs={"bad_step": 3}, **SMALL)
-    assert not any((tmp_path / "runs").iterdir())
+    assert not (tmp_path / "runs").exists()  # nor the empty runs/ it made
     res = optexp.train(env="cartpole", iters=1, **SMALL)
     assert res.run_dir == Path("runs/ContinuousCartPole-v0-trpo-s0")  # not ...-2
     res2 = optexp.train(env="ContinuousCartPole-v0", iters=1, **SMALL)

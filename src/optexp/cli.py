@@ -7,6 +7,7 @@ each field's metadata). Every bad input ends as one line on stderr and exit stat
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import sys
@@ -354,6 +355,22 @@ def _pgvar(args: argparse.Namespace) -> None:
     run_pgvar(args)
 
 
+def _quiet_stdout(e: BaseException) -> None:
+    """After a broken pipe, point stdout at /dev/null so Python's final flush is silent."""
+    import os
+
+    if exit_status(e) == 141:
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def exit_status(e: BaseException) -> int:
+    """128 + the signal that stopped the command (130 Ctrl-C, 143 SIGTERM, 141 broken pipe)."""
+    from optexp.run.signals import exit_status as status
+
+    return status(e)
+
+
 def main(argv: list[str] | None = None) -> None:
     from optexp.run.trainer import RunInterrupted
 
@@ -372,11 +389,16 @@ def main(argv: list[str] | None = None) -> None:
     except OptexpError as e:
         sys.stderr.write(f"optexp: error: {e}\n")
         sys.exit(2)
-    except RunInterrupted:
-        sys.exit(130)  # train() printed the run folder and the resume command
-    except KeyboardInterrupt:
-        sys.stderr.write("optexp: interrupted\n")
-        sys.exit(130)
+    except RunInterrupted as e:
+        _quiet_stdout(e)
+        sys.exit(exit_status(e))  # train() printed the run folder and the resume command
+    except (KeyboardInterrupt, BrokenPipeError) as e:
+        _quiet_stdout(e)
+        from optexp.run.signals import signal_name, signum_of
+
+        what = "interrupted" if exit_status(e) == 130 else f"stopped by {signal_name(signum_of(e))}"
+        sys.stderr.write(f"optexp: {what}\n")
+        sys.exit(exit_status(e))
 
 
 if __name__ == "__main__":

@@ -173,7 +173,7 @@ class RunLogger:
             self.tb = SummaryWriter(str(run_dir / "events"), purge_step=start_step)
         except ImportError:
             pass
-        self.console = Console(stderr=False, highlight=False)
+        self.console = _Console(stderr=False, highlight=False)
         self.show = show
         self.progress: Progress | None = None
         if show:
@@ -220,6 +220,18 @@ class RunLogger:
         if self.tb is not None:
             self.tb.close()
             self.tb = None
+
+
+class _Console(Console):
+    """rich's Console, but a closed output pipe raises ``BrokenPipeError`` (the trainer stops
+    the run like a signal: message, exit 141) instead of rich's silent ``SystemExit(1)``."""
+
+    def on_broken_pipe(self) -> None:
+        try:
+            super().on_broken_pipe()  # quiet, and stdout pointed at /dev/null
+        except SystemExit:
+            pass
+        raise BrokenPipeError(32, "the output pipe was closed")
 
 
 def _isnan(v: Any) -> bool:

@@ -134,6 +134,23 @@ class RunLock:
             self.fd = None
 
 
+def missing_parents(path: Path) -> list[Path]:
+    """The folders above ``path`` that do not exist yet (deepest first): a start that fails
+    removes those it made (:func:`remove_empty`), so ``--out x/y/z/run`` leaves no ``x/y/z``."""
+    out, p = [], Path(path).absolute().parent
+    while not p.exists() and p != p.parent:
+        out.append(p)
+        p = p.parent
+    return out
+
+
+def remove_empty(folders: list[Path]) -> None:
+    """Remove each folder of ``folders`` (deepest first) that is empty; keep the others."""
+    for p in folders:
+        with contextlib.suppress(OSError):
+            p.rmdir()
+
+
 def remove_new_run(path: Path, created: bool) -> None:
     """Undo a start that failed before its first checkpoint: the folder (if this run made it)
     or the files a run writes (if it was an existing empty folder)."""

@@ -36,6 +36,7 @@ from optexp.run.resume import (
     finished_reason,
     record_changes,
 )
+from optexp.run.signals import deferred, signum_of, stop_message, stop_on_signals
 
 
 @dataclass
@@ -109,13 +110,16 @@ class RunResult:
 
 
 class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C during :func:`train`; ``message`` names the run folder and the resume command."""
+    """Ctrl-C, SIGTERM, SIGHUP or a closed output pipe during :func:`train`; ``message`` names
+    the run folder and the resume command, ``signum`` the signal (:mod:`optexp.run.signals`)."""
 
-    def __init__(self, message: str) -> None:
+    def __init__(self, message: str, signum: int = 2) -> None:
         super().__init__(message)
         self.message = message
+        self.signum = signum
 
 
+@stop_on_signals
 def train(
     config: TrainConfig | None = None,
     *,
@@ -153,12 +157,13 @@ def train(
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
     c = build(cfg)  # a bad env, a missing dependency or an unsupported space fails here
-    created = not run_dir.exists()
+    created, parents = not run_dir.exists(), rd.missing_parents(run_dir)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         lock = rd.RunLock(run_dir=run_dir).acquire()
     except BaseException as e:
         c.env.close()
+        rd.remove_empty(parents)
         if isinstance(e, OSError):
             raise ConfigError(f"cannot create run folder {str(run_dir)!r}: {e.strerror}") from None
         raise
@@ -176,6 +181,7 @@ def train(
             (run_dir / rd.LOCK).unlink(missing_ok=True)
             with contextlib.suppress(OSError):
                 run_dir.rmdir()
+        rd.remove_empty(parents)  # and the empty folders above it that this start made
         raise
     finally:
         lock.release()
@@ -272,37 +278,34 @@ def _loop(
             last = it + 1 == cfg.iters
             reached = cfg.target_return is not None and row["return_mean"] >= cfg.target_return
             if (it + 1) % cfg.checkpoint_every == 0 or last or reached:
-                save_checkpoint(
-                    run_dir,
-                    it + 1,
-                    {
-                        "next_iter": it + 1,
-                        "env_steps": env_steps,
-                        "wall_time": wall,
-                        "components": c.state_dict(),
-                        "torch_rng": torch.get_rng_state(),
-                        "config": cfg.to_dict(),
-                        "stopped": "target_return" if reached else None,
-                    },
-                    keep=cfg.keep_checkpoints,
-                )
-                last_saved = it + 1
+                with deferred():  # a stop never lands between a checkpoint and its checksum
+                    save_checkpoint(
+                        run_dir,
+                        it + 1,
+                        {
+                            "next_iter": it + 1,
+                            "env_steps": env_steps,
+                            "wall_time": wall,
+                            "components": c.state_dict(),
+                            "torch_rng": torch.get_rng_state(),
+                            "config": cfg.to_dict(),
+                            "stopped": "target_return" if reached else None,
+                        },
+                        keep=cfg.keep_checkpoints,
+                    )
+                    last_saved = it + 1
             if reached:
                 status = "target_reached"
                 break
-    except KeyboardInterrupt:
-        logger.close()  # stop the progress bar before the message
-        if last_saved is None:
-            msg = f"interrupted in iteration {it}, before the first checkpoint: nothing was kept"
-        else:
-            msg = (
-                f"interrupted in iteration {it}; run folder {run_dir} holds {last_saved} "
-                f"iterations; resume with: optexp train --resume {run_dir}"
-            )
+    except (KeyboardInterrupt, BrokenPipeError) as e:
+        with contextlib.suppress(BrokenPipeError):
+            logger.close()  # stop the progress bar before the message
+        msg = stop_message(e, it, last_saved, run_dir)
         sys.stderr.write(f"optexp: {msg}\n")
-        raise RunInterrupted(msg) from None
+        raise RunInterrupted(msg, signum_of(e)) from None
     finally:
-        logger.close()
+        with contextlib.suppress(BrokenPipeError):
+            logger.close()
         c.env.close()
     rows = read_progress(run_dir / "progress.csv")
     try:
