@@ -54,9 +54,7 @@ def _wait_for_checkpoints(d: Path, n: int, proc: subprocess.Popen) -> None:
 def reference(tmp_path_factory) -> list[dict]:
     d = tmp_path_factory.mktemp("ref") / "run"
     return _strip(
-        optexp.train(
-            out=str(d), iters=ITERS, steps_per_iter=200, num_envs=2, progress=False
-        ).rows
+        optexp.train(out=str(d), iters=ITERS, steps_per_iter=200, num_envs=2, progress=False).rows
     )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 from pathlib import Path
@@ -227,10 +228,8 @@ class _Console(Console):
     the run like a signal: message, exit 141) instead of rich's silent ``SystemExit(1)``."""
 
     def on_broken_pipe(self) -> None:
-        try:
+        with contextlib.suppress(SystemExit):
             super().on_broken_pipe()  # quiet, and stdout pointed at /dev/null
-        except SystemExit:
-            pass
         raise BrokenPipeError(32, "the output pipe was closed")
 
 
