@@ -121,3 +121,36 @@ gym.register("optexp_test_envs/ShapedObs-v0", entry_point=ShapedObs, max_episode
 
 def make_opaque() -> gym.Env:
     return Opaque()
+
+
+class Faulty(Drift):
+    """A Drift with one fault (issue 23): ``reset`` or ``step`` raises, the observation does not
+    match the declared space, or the reward is a string; at the ``at``-th call."""
+
+    def __init__(self, fault: str = "step", at: int = 3) -> None:
+        super().__init__()
+        self.fault, self.at, self.calls = fault, at, 0
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        if self.fault == "reset":
+            raise RuntimeError("the simulator failed to start")
+        obs, info = super().reset(seed=seed, options=options)
+        if self.fault == "obs" and self.at == 0:
+            obs = np.zeros(3, np.float32)
+        return obs, info
+
+    def step(self, action):
+        self.calls += 1
+        obs, rew, term, trunc, info = super().step(action)
+        if self.calls >= self.at:
+            if self.fault == "step":
+                raise RuntimeError("the simulator diverged")
+            if self.fault == "obs":
+                obs = np.zeros(3, np.float32)
+            if self.fault == "reward":
+                rew = "high"  # type: ignore[assignment]
+        return obs, rew, term, trunc, info
+
+
+def make_faulty(fault: str = "step", at: int = 3) -> gym.Env:
+    return Faulty(fault=fault, at=at)

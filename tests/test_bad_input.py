@@ -662,3 +662,132 @@ def test_resume_refusals(mutate, flags, needle, good_run, in_tmp, capsys):
     if mutate is not None:
         mutate(d)
     _expect_one_line(["train", "--resume", str(d), *flags], needle, capsys, in_tmp)
+
+
+# --- issue 23, item 5: the last tracebacks, each through a real process --------------------
+
+FAULTY = "optexp_test_envs:make_faulty"
+SUBPROCESS_CASES = [
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "reset"}'],
+        "optexp_test_envs:make_faulty: reset() raised RuntimeError: the simulator failed to start",
+    ),
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "step"}'],
+        "step() raised RuntimeError: the simulator diverged",
+    ),
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "obs"}'],
+        "(its observation does not match its observation_space Box(-inf, inf, (2,), float32))",
+    ),
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "reward"}'],
+        "could not convert string to float: 'high' (its reward must be a number)",
+    ),
+    (["evaluate", "{d}", "--episodes", "1", "--video", "/proc/x.gif"], "folder '/proc' is"),
+    (["export", "{d}", "/proc/x.pt2"], "cannot write '/proc/x.pt2': folder '/proc' is not"),
+    (["export", "{d}", "/proc/sub/x.pt2"], "cannot write '/proc/sub/x.pt2': folder '/proc' is"),
+    (
+        ["train", "--policy-hidden", "65536", "65536"],
+        "--policy-hidden 65536 65536 makes a network of 4.3e+09 parameters (17.2 GB as float32",
+    ),
+]
+
+
+def _run_cli(args: list[str], cwd: Path, **env: str) -> subprocess.CompletedProcess:
+    path = os.pathsep.join([str(TESTS.parent / "src"), str(TESTS)])
+    return subprocess.run(
+        [sys.executable, "-m", "optexp.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONPATH": path, **env},
+    )
+
+
+def _assert_one_line(r: subprocess.CompletedProcess, needle: str) -> None:
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, r.stderr
+    assert len(lines) == 1 and lines[0].startswith("optexp: error: "), r.stderr
+    assert needle in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("args,needle", SUBPROCESS_CASES, ids=[c[1][:40] for c in SUBPROCESS_CASES])
+def test_former_tracebacks_are_one_line_in_a_real_process(args, needle, good_run, tmp_path):
+    if "65536" in args:
+        from optexp.run.resources import available_memory
+
+        mem = available_memory()
+        if mem is None or mem > 100e9:  # the check would pass, and the test allocate 17 GB
+            pytest.skip("this machine could hold a 65536x65536 network")
+    d = _copy(good_run, tmp_path / "run")
+    before = _snapshot(tmp_path)
+    argv = [a.replace("{d}", str(d)) for a in args]
+    if argv[0] == "train":
+        argv += [*SMALL, "--out", str(tmp_path / "new")]
+    _assert_one_line(_run_cli(argv, tmp_path), needle)
+    assert _snapshot(tmp_path) == before  # nothing left behind, eval.json not written
+
+
+def test_network_memory_check_counts_the_parameters(tmp_path):
+    """The estimate is the networks' real parameter count (policy mean net + log-std aside)."""
+    from optexp.config import make_config
+    from optexp.run import resources
+    from optexp.run.trainer import build
+
+    cfg = make_config({"policy_hidden": (7, 5), "vf_hidden": (6,), "num_envs": 2})
+    c = build(cfg)
+    obs, act = 4, 1
+    assert resources.mlp_parameters([obs, 7, 5, act]) == (4 * 7 + 7) + (7 * 5 + 5) + (5 + 1)
+    n_policy = sum(p.numel() for p in c.policy.parameters())
+    assert n_policy <= resources.mlp_parameters([obs, 7, 5, 2 * act])
+    need = (
+        4
+        * resources.TRAINING_COPIES
+        * (resources.mlp_parameters([obs, 7, 5, 2]) + resources.mlp_parameters([obs + 1, 6, 1]))
+    )
+    resources.check_network_memory(cfg, c.env, available=need)
+    with pytest.raises(optexp.ConfigError, match="--policy-hidden 7 5 makes a network of 87 par"):
+        resources.check_network_memory(cfg, c.env, available=need - 1)
+    c.env.close()
+
+
+def test_video_failures_come_before_any_episode(good_run, tmp_path):
+    """A classic-control task without pygame, and MuJoCo with a GL backend that is missing:
+    one line with the right hint, before evaluation (eval.json untouched), and none of
+    MuJoCo's "Exception ignored" tracebacks at exit."""
+    import importlib.util
+
+    if importlib.util.find_spec("pygame") is None:
+        d = tmp_path / "cp"
+        optexp.train(out=str(d), env="CartPole-v1", iters=1, steps_per_iter=200, num_envs=2)
+        r = _run_cli(["evaluate", str(d), "--video", str(tmp_path / "v.gif")], tmp_path)
+        _assert_one_line(r, "pip install 'optexp[video]' (pygame draws Gymnasium's classic")
+        assert not (d / "eval.json").exists() and not (tmp_path / "v.gif").exists()
+    d = tmp_path / "hop"
+    hopper = {"env": "Hopper-v5", "steps_per_iter": 64, "num_envs": 2, "policy_hidden": (4,)}
+    optexp.train(out=str(d), iters=1, vf_hidden=(4,), progress=False, **hopper)
+    r = _run_cli(
+        ["evaluate", str(d), "--video", str(tmp_path / "h.gif")], tmp_path, MUJOCO_GL="osmesa"
+    )
+    if r.returncode == 0:
+        pytest.skip("OSMesa renders on this machine")
+    _assert_one_line(r, "Hopper-v5 could not render (")
+    assert "MUJOCO_GL=egl (MUJOCO_GL is 'osmesa' here)" in r.stderr
+    assert "Exception ignored" not in r.stderr + r.stdout
+    assert not (d / "eval.json").exists()
+
+
+def test_predict_on_an_empty_batch_and_a_nan_observation(good_run):
+    import numpy as np
+
+    from optexp.errors import NonFiniteError
+
+    agent = optexp.load(good_run)
+    empty = agent.predict(np.zeros((0, 4), np.float32))
+    assert empty.shape == (0, 1) and empty.dtype == agent.predict(np.zeros(4)).dtype
+    with pytest.raises(NonFiniteError, match=r"obs holds a non-finite value \(nan at"):
+        agent.predict(np.array([0.0, np.nan, 0.0, 0.0]))
+    with pytest.raises(NonFiniteError, match="inf at index"):
+        agent.predict(np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, np.inf, 0.0]]))

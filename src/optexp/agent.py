@@ -18,6 +18,7 @@ from torch import Tensor, nn
 
 from optexp.config import ConfigError, TrainConfig
 from optexp.core.normalization import Normalizer, RunningNormalizer
+from optexp.errors import NonFiniteError
 from optexp.run import run_dir as rd
 from optexp.run.checkpoint import CheckpointError, Loaded, load_latest
 
@@ -108,6 +109,15 @@ class Agent:
             raise ValueError(f"obs must have shape [{shape}] or [B, {shape}], got {list(x.shape)}")
         if not np.issubdtype(x.dtype, np.number):
             raise ValueError(f"obs must be numeric, got dtype {x.dtype}")
+        if not np.isfinite(x).all():
+            bad = np.argwhere(~np.isfinite(x))[0].tolist()
+            raise NonFiniteError(
+                f"obs holds a non-finite value ({x[tuple(bad)]} at index {bad}): the policy "
+                "has no meaningful action for it"
+            )
+        if x.ndim == k + 1 and x.shape[0] == 0:  # an empty batch: an empty batch of actions
+            one = self.predict(np.zeros(self.obs_shape, np.float32))  # (draws no sample)
+            return np.empty((0, *np.shape(one)), dtype=np.asarray(one).dtype)
         t = torch.from_numpy(np.ascontiguousarray(x[None] if single else x))
         with torch.inference_mode():
             if deterministic:

@@ -249,12 +249,16 @@ def _effective_config(args: argparse.Namespace, overrides: dict[str, Any]) -> Tr
 
 
 def _evaluate(args: argparse.Namespace) -> None:
-    from optexp.run.evaluate import check_video_path, evaluate, record_video
+    from optexp.run.evaluate import check_renders, check_video_path, evaluate, record_video
 
     if args.video is not None:
         check_video_path(args.video)
         if not 1 <= args.video_episodes <= 1000:
             raise ConfigError(f"--video-episodes must be in [1, 1000], got {args.video_episodes}")
+        from optexp.agent import load
+
+        cfg = load(args.run_dir).config
+        check_renders(cfg.env, cfg.env_kwargs)  # a missing renderer fails before any episode
     modes: tuple[str, ...] = ("stochastic", "deterministic")
     if args.deterministic and not args.stochastic:
         modes = ("deterministic",)
@@ -334,11 +338,21 @@ def _export(args: argparse.Namespace) -> None:
         raise ConfigError(f"export file {str(out)!r} must end in .pt2 (a torch.export program)")
     if out.is_dir():
         raise ConfigError(f"export file {str(out)!r} is a folder")
+    from optexp.run.evaluate import can_create_in
+
+    folder = out.absolute().parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir() or not can_create_in(folder):
+        raise ConfigError(f"cannot write {str(out)!r}: folder {str(folder)!r} is not writable")
     agent = load(args.run_dir)
     try:
         path = agent.export(out)
     except OSError as e:
         raise ConfigError(f"cannot write {str(out)!r}: {e.strerror}") from None
+    except RuntimeError as e:  # torch's zip writer reports a failed open as RuntimeError
+        first = (str(e).splitlines() or [""])[0]
+        raise ConfigError(f"cannot write {str(out)!r}: {first}") from None
     shape = ", ".join(["B", *map(str, agent.obs_shape)])  # [B, *obs_shape]
     print(f"exported: {path} (obs [{shape}] float32 -> deterministic action)")
 

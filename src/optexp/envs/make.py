@@ -30,7 +30,10 @@ class GymVecEnv:
     faster or distributed sampler replaces this class, not the algorithms.)
     """
 
-    def __init__(self, *, make: Callable[[], gym.Env], num_envs: int) -> None:
+    def __init__(
+        self, *, make: Callable[[], gym.Env], num_envs: int, name: str = "the environment"
+    ) -> None:
+        self.name = name
         self.env = gym.vector.SyncVectorEnv(
             [make for _ in range(num_envs)],
             autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
@@ -42,13 +45,23 @@ class GymVecEnv:
         self._clip = (space.low, space.high) if isinstance(space, gym.spaces.Box) else None
 
     def reset(self, seed: int | None = None) -> np.ndarray:
-        obs, _ = self.env.reset(seed=seed)
+        try:
+            obs, _ = self.env.reset(seed=seed)
+        except EnvError:
+            raise
+        except Exception as e:  # the environment's own code failed: one line, not a traceback
+            raise env_failure(self.name, "reset()", e, self.single_observation_space) from None
         return obs
 
     def step(self, actions: np.ndarray) -> StepResult:
         if self._clip is not None:
             actions = np.clip(actions, *self._clip)
-        obs, rew, term, trunc, info = self.env.step(actions)
+        try:
+            obs, rew, term, trunc, info = self.env.step(actions)
+        except EnvError:
+            raise
+        except Exception as e:
+            raise env_failure(self.name, "step()", e, self.single_observation_space) from None
         done = term | trunc
         final_obs = obs
         if done.any():
@@ -276,7 +289,7 @@ def make_gymnasium(canonical: str, num_envs: int, opts: dict[str, Any]) -> VecEn
     else:
         make = lambda: gym.make(name, **opts)
     try:
-        return GymVecEnv(make=make, num_envs=num_envs)
+        return GymVecEnv(make=make, num_envs=num_envs, name=name)
     except gym.error.DependencyNotInstalled as e:
         msg = str(e).splitlines()[0]
         raise EnvError(f"{name} needs an optional dependency ({msg}); {_extra_for(name)}") from None
@@ -321,8 +334,25 @@ def make_env(
     except EnvError:
         env.close()
         raise
-    env.reset(seed=seed)
+    try:
+        env.reset(seed=seed)
+    except BaseException:
+        env.close()
+        raise
     return env
+
+
+def env_failure(name: str, what: str, e: Exception, obs_space: gym.Space) -> EnvError:
+    """One line for an exception raised inside an environment's ``reset``/``step`` (gymnasium's
+    vector env raises while storing an observation that does not fit the declared space, or a
+    reward that is not a number), naming the environment and what it got wrong."""
+    first = (str(e).splitlines() or [""])[0][:200]
+    hint = ""
+    if isinstance(e, ValueError) and "shape" in first:
+        hint = f" (its observation does not match its observation_space {obs_space})"
+    elif isinstance(e, ValueError | TypeError) and ("float" in first or "number" in first):
+        hint = " (its reward must be a number)"
+    return EnvError(f"{name}: {what} raised {type(e).__name__}: {first}{hint}")
 
 
 def _checked_env(env_id: str, env: Any) -> gym.Env:

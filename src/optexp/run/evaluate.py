@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import math
 import os
+import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +86,16 @@ def evaluate(
     return out
 
 
+def can_create_in(folder: Path) -> bool:
+    """Whether a file can really be created in ``folder`` (``os.access`` says yes for root,
+    and for /proc)."""
+    try:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".optexp-probe-"):
+            return True
+    except OSError:
+        return False
+
+
 def check_video_path(path: str | Path) -> Path:
     """Refuse a video path with an unknown suffix or an unwritable folder (before any work)."""
     p = Path(path)
@@ -92,7 +106,7 @@ def check_video_path(path: str | Path) -> Path:
             f"--video {str(p)!r}: unsupported format {p.suffix or '(none)'!r}; use .mp4 or .gif"
         )
     parent = p.absolute().parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK):
+    if not parent.is_dir() or not os.access(parent, os.W_OK) or not can_create_in(parent):
         raise ConfigError(f"--video {str(p)!r}: folder {str(parent)!r} is missing or not writable")
     if p.suffix.lower() == ".mp4":
         try:
@@ -152,42 +166,93 @@ def record_video(
             returns.append(ret)
         venv.close()
     else:
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        try:
-            env = _render_env(cfg.env, cfg.env_kwargs)
-        except EnvError:
-            raise
-        except Exception as e:
-            first = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise EnvError(f"{cfg.env} could not render ({type(e).__name__}: {first})") from None
-        try:
-            for k in range(episodes):
-                obs, _ = env.reset(seed=seed + k)
-                ret, done = 0.0, False
-                while not done and len(frames) < max_frames:
-                    frame = env.render()
-                    if frame is None:
-                        raise EnvError(f"{cfg.env} rendered no frame (render_mode rgb_array)")
-                    frames.append(np.asarray(frame))
-                    obs, r, term, trunc, _ = env.step(agent.predict(obs))
-                    ret += float(r)
-                    done = bool(term or trunc)
-                returns.append(ret)
-        except EnvError:
-            raise
-        except Exception as e:  # a renderer failure (no GL context, ...)
-            first = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise EnvError(
-                f"{cfg.env} could not render ({type(e).__name__}: {first}); for MuJoCo set "
-                "MUJOCO_GL=egl or MUJOCO_GL=osmesa"
-            ) from None
-        finally:
-            env.close()
-    if path.suffix.lower() == ".mp4":
-        imageio.mimwrite(path, frames, fps=_fps(cfg.env), macro_block_size=1)
-    else:
-        imageio.mimwrite(path, frames, duration=1000 / _fps(cfg.env), loop=0)
+        returns = _render_episodes(
+            cfg.env, cfg.env_kwargs, agent, episodes, seed, max_frames, frames
+        )
+    try:
+        if path.suffix.lower() == ".mp4":
+            imageio.mimwrite(path, frames, fps=_fps(cfg.env), macro_block_size=1)
+        else:
+            imageio.mimwrite(path, frames, duration=1000 / _fps(cfg.env), loop=0)
+    except (OSError, RuntimeError, ValueError) as e:
+        raise ConfigError(f"cannot write video {str(path)!r}: {_first(e)}") from None
     return {"frames": len(frames), "returns": returns, "path": str(path)}
+
+
+def check_renders(env_id: str, kwargs: dict[str, Any]) -> None:
+    """Render one frame of ``env_id`` (before any evaluation episode, so a missing renderer
+    costs nothing and leaves eval.json alone); raise one-line :class:`EnvError` if it cannot."""
+    if env_id != "ContinuousCartPole-v0":
+        _render_episodes(env_id, kwargs, None, 1, 0, 1, [])
+
+
+def _first(e: BaseException) -> str:
+    return (str(e).splitlines() or [type(e).__name__])[0][:300]
+
+
+def _render_error(env_id: str, e: BaseException, mujoco: bool) -> EnvError:
+    text = _first(e)
+    if "pygame" in text:
+        hint = "; pip install 'optexp[video]' (pygame draws Gymnasium's classic-control tasks)"
+    elif mujoco or "GL" in text:
+        gl = os.environ.get("MUJOCO_GL", "")
+        hint = f"; MuJoCo renders headless with MUJOCO_GL=egl (MUJOCO_GL is {gl!r} here)"
+    else:
+        hint = ""
+    return EnvError(f"{env_id} could not render ({type(e).__name__}: {text}){hint}")
+
+
+def _render_episodes(
+    env_id: str,
+    kwargs: dict[str, Any],
+    agent: Agent | None,
+    episodes: int,
+    seed: int,
+    max_frames: int,
+    frames: list[np.ndarray],
+) -> list[float]:
+    """Deterministic episodes of a Gymnasium env with ``render_mode="rgb_array"``, frames
+    appended to ``frames``; ``agent`` None: one frame after reset only (a probe)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    returns: list[float] = []
+    err: EnvError | None = None
+    env = None
+    hook = sys.unraisablehook
+    try:
+        env = _render_env(env_id, kwargs)
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            ret, done = 0.0, False
+            while not done and len(frames) < max_frames:
+                frame = env.render()
+                if frame is None:
+                    raise EnvError(f"{env_id} rendered no frame (render_mode rgb_array)")
+                frames.append(np.asarray(frame))
+                if agent is None:
+                    break
+                obs, r, term, trunc, _ = env.step(agent.predict(obs))
+                ret += float(r)
+                done = bool(term or trunc)
+            returns.append(ret)
+    except EnvError:
+        raise
+    except Exception as e:  # a renderer failure (no GL context, no pygame, ...)
+        sys.unraisablehook = lambda _u: None  # the half-built renderer dies with ``e``: its
+        # __del__ would print "Exception ignored" tracebacks
+        mujoco = env is not None and hasattr(getattr(env, "unwrapped", env), "mujoco_renderer")
+        err = _render_error(env_id, e, mujoco)
+    finally:
+        if env is not None:
+            with contextlib.suppress(Exception):
+                env.close()
+    if err is not None:  # raised here, outside the handler, so nothing keeps the failed
+        env = None  # renderer alive until exit
+        try:
+            gc.collect()
+        finally:
+            sys.unraisablehook = hook
+        raise err
+    return returns
 
 
 def _fps(env_id: str) -> int:

@@ -30,6 +30,7 @@ from optexp.envs.make import make_env
 from optexp.run import run_dir as rd
 from optexp.run.checkpoint import load_latest, save_checkpoint, set_aside_newer
 from optexp.run.logger import RunLogger, progress_prefix, read_progress
+from optexp.run.resources import check_network_memory
 from optexp.run.resume import (
     apply_resume_overrides,
     check_consistent,
@@ -72,6 +73,7 @@ def build(cfg: TrainConfig) -> Components:
     torch.manual_seed(cfg.seed)
     env = make_env(cfg.env, cfg.num_envs, seed=cfg.seed, backend=cfg.vec_env, **cfg.env_kwargs)
     try:
+        check_network_memory(cfg, env)  # before any allocation
         algo = get_algorithm(cfg.algo).from_config(cfg, env)
     except BaseException:
         env.close()
