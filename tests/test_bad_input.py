@@ -713,7 +713,19 @@ def _assert_one_line(r: subprocess.CompletedProcess, needle: str) -> None:
     assert needle in lines[0], lines[0]
 
 
-@pytest.mark.parametrize("args,needle", SUBPROCESS_CASES, ids=[c[1][:40] for c in SUBPROCESS_CASES])
+SUBPROCESS_IDS = [
+    "env-reset",
+    "env-step",
+    "env-obs",
+    "env-reward",
+    "video-proc",
+    "export-proc",
+    "export-proc-sub",
+    "huge-net",
+]
+
+
+@pytest.mark.parametrize("args,needle", SUBPROCESS_CASES, ids=SUBPROCESS_IDS)
 def test_former_tracebacks_are_one_line_in_a_real_process(args, needle, good_run, tmp_path):
     if "65536" in args:
         from optexp.run.resources import available_memory
