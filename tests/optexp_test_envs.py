@@ -154,3 +154,8 @@ class Faulty(Drift):
 
 def make_faulty(fault: str = "step", at: int = 3) -> gym.Env:
     return Faulty(fault=fault, at=at)
+
+
+def make_huge_reward(value: float = 1e300, at: int = 5) -> gym.Env:
+    """A Drift whose ``at``-th step's reward is ``value`` (finite, beyond float32)."""
+    return Drift(bad_step=at, bad_value=value)

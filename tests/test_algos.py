@@ -230,7 +230,9 @@ def test_natural_step_is_fixed_multiple_of_inverse_fisher_gradient():
     stats = NaturalGradientRule(step_size=0.3, cg_iters=50).step(prob)
     expect = 0.3 * torch.linalg.solve(_explicit_fisher(pol, b.obs), g)
     torch.testing.assert_close(flat_params(pol) - theta0, expect, rtol=1e-7, atol=1e-10)
-    assert stats.step_accepted == 1.0 and stats.line_search_steps == 1.0
+    assert stats.step_accepted == 1.0
+    # no line search: nothing that reads as one (issue 23)
+    assert math.isnan(stats.line_search_steps) and stats.step_fraction == 1.0
 
 
 # Mutant: the natural-gradient rule ignores its cg_iters (always the default 10).

@@ -181,6 +181,24 @@ ENV_CASES = [
         "bad option for optexp_test_envs:make_drift",
     ),
     (["train", "--env-kwargs", '{"nope": 1}'], "bad option for ContinuousCartPole-v0"),
+    # issue 23, item 8: accepted without a word before
+    (
+        ["train", "--env-kwargs", '{"max_steps": -5}'],
+        "bad option for ContinuousCartPole-v0: max_steps must be an integer >= 1 (the episode's "
+        "time limit), got -5",
+    ),
+    (["train", "--env-kwargs", '{"max_steps": 2.5}'], "max_steps must be an integer >= 1"),
+    (["train", "--env-kwargs", '{"hide_velocities": 1}'], "hide_velocities must be true or"),
+    (
+        ["train", "--sampling", "vine", "--vine-q-values", "3"],
+        "vine_q_values 3 gives no rollout-set state: each state takes K = 4 Q-values",
+    ),
+    (["train", "--out", ""], "--out '' is empty: give a folder"),
+    (["train", "--out", "  "], "--out '  ' is empty"),
+    (
+        ["train", "--env", "optexp_test_envs:make_huge_reward"],
+        "returned a reward of 1e+300 in sub-environment 0: finite, but beyond float32's range",
+    ),
 ]
 try:
     import Box2D  # noqa: F401
@@ -763,6 +781,15 @@ def test_network_memory_check_counts_the_parameters(tmp_path):
     with pytest.raises(optexp.ConfigError, match="--policy-hidden 7 5 makes a network of 87 par"):
         resources.check_network_memory(cfg, c.env, available=need - 1)
     c.env.close()
+
+
+def test_train_checks_network_memory_before_building(tmp_path, monkeypatch):
+    from optexp.run import resources
+
+    monkeypatch.setattr(resources, "available_memory", lambda: 1000)
+    with pytest.raises(optexp.ConfigError, match="GB of memory is available: use smaller layers"):
+        optexp.train(out=str(tmp_path / "r"), policy_hidden=(7, 5), num_envs=2, progress=False)
+    assert not (tmp_path / "r").exists()
 
 
 def test_video_failures_come_before_any_episode(good_run, tmp_path):

@@ -380,7 +380,8 @@ def test_help_version_print_config(tmp_path, monkeypatch, capsys):
 def test_presets_lists_env_presets_and_files(capsys):
     main(["presets"])
     out = capsys.readouterr().out
-    assert "Hopper-v5" in out and "steps_per_iter=2048" in out
+    assert "Hopper-v5" in out and "--steps-per-iter 2048" in out
+    assert "--policy-hidden 64 64 " in out and "--normalize-obs" in out  # as the flags take them
     assert "cartpole-quick" in out and "a quick check" in out
     cfg = optexp.make_config(config_file="cartpole-quick")
     assert cfg.iters == 20 and cfg.target_return == 950.0

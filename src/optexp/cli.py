@@ -218,6 +218,11 @@ def _config_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 def _train(args: argparse.Namespace) -> None:
     overrides = _config_overrides(args)
+    if "out" in overrides and not str(overrides["out"]).strip():
+        raise ConfigError(
+            f"--out {overrides['out']!r} is empty: give a folder, or leave --out out for the "
+            "default runs/<env>-<algo>-s<seed>"
+        )
     if args.print_config:
         print(json.dumps(_effective_config(args, overrides).to_dict(), indent=2))
         return
@@ -311,11 +316,11 @@ def _plot(args: argparse.Namespace) -> None:
 
 def _presets(args: argparse.Namespace) -> None:
     print(
-        "Per-environment presets (applied under --config and flags; any other id gets the "
-        "generic one):"
+        "Per-environment presets, as the flags that set them (applied under --config and "
+        "flags; any other id gets the generic one):"
     )
     for env, p in [*PRESETS.items(), ("(any other Gymnasium id)", GENERIC_PRESET)]:
-        keys = " ".join(f"{k}={_short(v)}" for k, v in p.items()) or "(field defaults)"
+        keys = " ".join(_as_flag(k, v) for k, v in p.items()) or "(field defaults)"
         print(f"  {env:<28} {keys}")
     named = named_presets()
     print("\nNamed presets (optexp train --config NAME; copy a file to edit it):")
@@ -326,8 +331,14 @@ def _presets(args: argparse.Namespace) -> None:
         print(f"  {'':<28} {path.resolve()}")
 
 
-def _short(v: Any) -> str:
-    return ",".join(map(str, v)) if isinstance(v, tuple) else str(v)
+def _as_flag(name: str, v: Any) -> str:
+    """A preset value as the flag that sets it: ``--policy-hidden 64 64``, ``--no-progress``."""
+    flag = "--" + name.replace("_", "-")
+    if isinstance(v, bool):
+        return flag if v else "--no-" + name.replace("_", "-")
+    if isinstance(v, tuple):
+        return " ".join([flag, *map(str, v)])
+    return f"{flag} {v}"
 
 
 def _export(args: argparse.Namespace) -> None:

@@ -11,6 +11,7 @@ Each returns the same typed :class:`PolicyStepStats`, so every algorithm logs th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -34,9 +35,11 @@ class PolicyStepStats:
         surrogate_gain: L(θ_new) − L(θ_old).
         expected_gain: the linear model's gᵀΔθ, g = ∇L(θ_old) and Δθ = θ_new − θ_old (every
             rule logs the same quantity; 0 when the step is rejected).
-        line_search_steps: candidate steps evaluated (1 for fixed steps).
+        line_search_steps: candidate steps evaluated by trpo's line search (NaN for npg, which
+            has none; vpg logs its number of gradient steps).
         step_accepted: 1 if θ moved.
-        step_fraction: accepted fraction of the maximal step.
+        step_fraction: accepted fraction of the maximal step (npg: 1 when its fixed step is
+            taken, 0 when not; vpg: 1).
         cg_residual: final ‖g − As‖² of conjugate gradient (NaN for first-order rules).
         cg_iterations: CG iterations run.
         cg_nonpositive_curvature: 1 if CG met pᵀAp ≤ 0 and stopped there.
@@ -164,7 +167,9 @@ class NaturalGradientRule(_Stateless):
             self.cg_iters,
             params=problem.params,
         )
-        return _from_result(problem, res, t_setup)
+        # no line search: NaN (an empty progress.csv cell), not "1 step" that reads as a line
+        # search that accepted its first try; step_fraction stays the fraction taken (1 or 0)
+        return dataclasses.replace(_from_result(problem, res, t_setup), line_search_steps=math.nan)
 
 
 class FirstOrderRule:

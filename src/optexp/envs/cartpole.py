@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 from optexp.envs.base import StepResult
+from optexp.errors import EnvError
 
 GRAVITY = 9.8
 MASS_CART = 1.0
@@ -36,6 +37,16 @@ class ContinuousCartPole:
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise EnvError(
+                f"bad option for ContinuousCartPole-v0: max_steps must be an integer >= 1 (the "
+                f"episode's time limit), got {max_steps!r}"
+            )
+        if not isinstance(hide_velocities, bool):
+            raise EnvError(
+                "bad option for ContinuousCartPole-v0: hide_velocities must be true or false, "
+                f"got {hide_velocities!r}"
+            )
         self.num_envs = num_envs
         self.max_steps = max_steps
         self.hide_velocities = hide_velocities

@@ -15,7 +15,9 @@ import numpy as np
 from optexp.envs.backends import register_backend, resolve_backend
 from optexp.envs.base import StepResult, VecEnv
 from optexp.envs.cartpole import ContinuousCartPole
-from optexp.errors import EnvError
+from optexp.errors import EnvError, NonFiniteError
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 ENV_ALIASES = {
     "ContinuousCartPole-v0": "ContinuousCartPole-v0",
@@ -62,13 +64,21 @@ class GymVecEnv:
             raise
         except Exception as e:
             raise env_failure(self.name, "step()", e, self.single_observation_space) from None
+        rew = np.asarray(rew, dtype=np.float64)
+        big = np.isfinite(rew) & (np.abs(rew) > FLOAT32_MAX)  # finite, but inf once in a batch
+        if big.any():
+            i = int(np.flatnonzero(big)[0])
+            raise NonFiniteError(
+                f"{self.name} returned a reward of {rew[i]:g} in sub-environment {i}: finite, but "
+                "beyond float32's range (optexp's batches are float32: |reward| <= 3.4e38)"
+            )
         done = term | trunc
         final_obs = obs
         if done.any():
             final_obs = obs.copy()
             for i in np.flatnonzero(done):
                 final_obs[i] = info["final_obs"][i]
-        return StepResult(obs, np.asarray(rew, dtype=np.float64), term, trunc & ~term, final_obs)
+        return StepResult(obs, rew, term, trunc & ~term, final_obs)
 
     def get_state(self) -> dict[str, Any]:
         return {"envs": [_env_state(e) for e in self.env.envs]}

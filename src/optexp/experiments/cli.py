@@ -85,7 +85,8 @@ def add_reproduce_parser(sub: argparse._SubParsersAction) -> None:
         type=_positive,
         default=None,
         help="policy iterations per run (figure8: the heat map reads the return after this "
-        "many, default 20; figure9/10: default the scale's)",
+        "many, default 20; figure9/10: default the scale's; figure4 takes none: its "
+        "iterations come from --scale)",
     )
     r.add_argument(
         "--steps",
@@ -172,7 +173,10 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
         from optexp.experiments import figure4
 
         if args.iters is not None:
-            raise ConfigError("--iters does not apply to figure4 (use --scale)")
+            raise ConfigError(
+                "--iters does not apply to figure4: its iterations come from --scale (small or "
+                "thesis)"
+            )
         paths = figure4.reproduce(
             out=out,
             scale=args.scale,

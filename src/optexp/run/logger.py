@@ -63,6 +63,25 @@ CONSOLE = (
     ("time_policy", "pol", "{:>5.2f}"),
     ("time_value", "vf", "{:>5.2f}"),
 )
+# the population methods' (CEM, CMA-ES) own columns in place of the policy-gradient ones
+CONSOLE_POPULATION = (
+    ("iteration", "iter", "{:>4.0f}"),
+    ("env_steps", "steps", "{:>8.0f}"),
+    ("return_mean", "return", "{:>8.1f}"),
+    ("episode_length_mean", "len", "{:>6.0f}"),
+    ("population_best", "best", "{:>8.1f}"),
+    ("elite_return_mean", "elite", "{:>8.1f}"),
+    ("search_std_mean", "sigma", "{:>7.3f}"),
+    ("steps_per_second", "st/s", "{:>6.0f}"),
+    ("time_sampling", "samp", "{:>5.2f}"),
+    ("time_policy", "pol", "{:>5.2f}"),
+)
+
+
+def console_columns(row: dict[str, Any]) -> tuple[tuple[str, str, str], ...]:
+    """The console table's columns for a run whose first row is ``row``."""
+    v = row.get("population_best")
+    return CONSOLE_POPULATION if isinstance(v, int | float) and not _isnan(v) else CONSOLE
 
 
 def read_progress(path: Path) -> list[dict[str, float]]:
@@ -189,7 +208,7 @@ class RunLogger:
             )
             self.task = self.progress.add_task("train", total=total_iters, completed=start_iter)
             self.progress.start()
-            self.progress.console.print(" ".join(f"{h:>{len(f.format(0))}}" for _, h, f in CONSOLE))
+        self.table: tuple[tuple[str, str, str], ...] | None = None  # chosen by the first row
 
     def log(self, row: dict[str, Any]) -> None:
         self.writer.writerow([_fmt(row.get(c)) for c in self.columns])
@@ -201,8 +220,12 @@ class RunLogger:
                     self.tb.add_scalar(k, v, step)
             self.tb.flush()
         if self.progress is not None:
+            if self.table is None:
+                self.table = console_columns(row)
+                head = " ".join(f"{h:>{len(f.format(0))}}" for _, h, f in self.table)
+                self.progress.console.print(head)
             cells = []
-            for c, _, f in CONSOLE:
+            for c, _, f in self.table:
                 v = row.get(c, math.nan)
                 cells.append(
                     f.format(v)

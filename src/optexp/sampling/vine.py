@@ -146,6 +146,14 @@ class VineSampler:
                 f"{cfg.env}'s discrete actions enumerates them or draws them from a uniform q: "
                 "use --fisher analytic or hessian"
             )
+        if cfg.vine_q_values < k:  # q_values // k rollout-set states: none at all
+            from optexp.config import ConfigError
+
+            raise ConfigError(
+                f"vine_q_values {cfg.vine_q_values} gives no rollout-set state: each state "
+                f"takes K = {k} Q-values ({cfg.env}'s vine actions per state); use "
+                f"--vine-q-values {k} or more (a multiple of {k})"
+            )
         per_round = max(1, cfg.vine_branch_envs // k)
         branch = check_restorable(
             make_env(cfg.env, k * per_round, seed=cfg.seed + 3, backend=cfg.vec_env), cfg.env
