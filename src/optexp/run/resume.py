@@ -112,19 +112,25 @@ def record_changes(run_dir: Path, changes: list[str]) -> None:
 
 
 def finished_reason(
-    cfg: TrainConfig, start: int, stopped: str | None, saved_target: float | None
+    cfg: TrainConfig, start: int, stopped: str | None, saved_target: float | None, steps: int = 0
 ) -> str | None:
     """Why a run that has done ``start`` iterations has nothing left to do under ``cfg``, or
     ``None`` if it continues.
 
     A run stopped by its ``target_return`` continues only when the target is changed (``none``
-    clears it): with the same target its last return already meets it.
+    clears it): with the same target its last return already meets it. ``steps`` is the
+    environment steps done (a run whose ``max_env_steps`` is spent is finished).
     """
     if stopped == "target_return" and cfg.target_return == saved_target:
         return (
             f"it reached target_return {saved_target} at iteration {start - 1}; to continue "
             "it, resume with --target-return none (or a higher target)"
             + (" and a larger --iters or --total-steps" if start >= cfg.iters else "")
+        )
+    if cfg.max_env_steps is not None and steps >= cfg.max_env_steps:
+        return (
+            f"{steps} environment steps reach max_env_steps {cfg.max_env_steps}; it cannot be "
+            "continued (max_env_steps is part of the run's setting)"
         )
     if start >= cfg.iters:
         return (

@@ -98,7 +98,8 @@ class RunResult:
         run_dir: the run folder.
         rows: its progress rows.
         status: ``"completed"`` (all iterations), ``"target_reached"`` (stopped at
-            ``target_return``) or ``"already_finished"`` (a resume with nothing left to do).
+            ``target_return``), ``"budget_reached"`` (stopped at ``max_env_steps``) or
+            ``"already_finished"`` (a resume with nothing left to do).
     """
 
     run_dir: Path
@@ -209,7 +210,7 @@ def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
             start, steps, wall = st["next_iter"], st["env_steps"], st["wall_time"]
             stopped = st.get("stopped")
             progress_prefix(run_dir / "progress.csv", start)  # missing or short: refused
-        why = finished_reason(cfg, start, stopped, saved_target)
+        why = finished_reason(cfg, start, stopped, saved_target, steps)
         if why is not None:
             if changes:  # nothing would use them: refuse rather than record a no-op
                 raise ConfigError(
@@ -279,7 +280,8 @@ def _loop(
             logger.log(row)
             last = it + 1 == cfg.iters
             reached = cfg.target_return is not None and row["return_mean"] >= cfg.target_return
-            if (it + 1) % cfg.checkpoint_every == 0 or last or reached:
+            spent = cfg.max_env_steps is not None and env_steps >= cfg.max_env_steps
+            if (it + 1) % cfg.checkpoint_every == 0 or last or reached or spent:
                 with deferred():  # a stop never lands between a checkpoint and its checksum
                     save_checkpoint(
                         run_dir,
@@ -291,13 +293,20 @@ def _loop(
                             "components": c.state_dict(),
                             "torch_rng": torch.get_rng_state(),
                             "config": cfg.to_dict(),
-                            "stopped": "target_return" if reached else None,
+                            "stopped": "target_return"
+                            if reached
+                            else "max_env_steps"
+                            if spent
+                            else None,
                         },
                         keep=cfg.keep_checkpoints,
                     )
                     last_saved = it + 1
             if reached:
                 status = "target_reached"
+                break
+            if spent:
+                status = "budget_reached"
                 break
     except (KeyboardInterrupt, BrokenPipeError) as e:
         with contextlib.suppress(BrokenPipeError):
