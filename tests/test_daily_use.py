@@ -1,0 +1,29 @@
+"""Small mismatches of daily use (issue 23, item 9)."""
+
+from __future__ import annotations
+
+import math
+
+import optexp
+from optexp.run.logger import CONSOLE, CONSOLE_POPULATION, console_columns
+
+
+def test_console_shows_the_population_methods_own_columns(tmp_path, capsys):
+    optexp.train(
+        out=str(tmp_path / "cem"), algo="cem", population=4, iters=2, steps_per_iter=100,
+        num_envs=2, progress=True,
+    )  # fmt: skip
+    head = next(ln for ln in capsys.readouterr().out.splitlines() if ln.lstrip().startswith("iter"))
+    assert head.split() == [h for _, h, _ in CONSOLE_POPULATION]
+    assert {"best", "elite", "sigma"} <= set(head.split()) and "kl" not in head.split()
+    optexp.train(out=str(tmp_path / "trpo"), iters=1, steps_per_iter=200, num_envs=2)
+    head = next(ln for ln in capsys.readouterr().out.splitlines() if ln.lstrip().startswith("iter"))
+    assert head.split() == [h for _, h, _ in CONSOLE]
+    assert console_columns({"population_best": math.nan}) is CONSOLE
+
+
+def test_npg_logs_no_line_search(tmp_path):
+    res = optexp.train(out=str(tmp_path / "r"), algo="npg", iters=1, steps_per_iter=200,
+                       num_envs=2, progress=False)  # fmt: skip
+    assert math.isnan(res.rows[0]["line_search_steps"])
+    assert res.rows[0]["step_fraction"] == 1.0 and res.rows[0]["step_accepted"] == 1.0
