@@ -577,6 +577,19 @@ def test_nan_at_first_iteration_leaves_no_folder(in_tmp, capsys):
     _expect_one_line(argv, "iteration 0", capsys, in_tmp)
 
 
+def test_failed_start_removes_the_empty_parents_it_made(in_tmp, capsys):
+    """--out x/y/z/run and the default runs/...: a start that fails leaves no empty folders."""
+    base = ["train", "--env", "optexp_test_envs:make_bad_second", "--env-kwargs"]
+    argv = [*base, '{"bad_step": 3}', *SMALL]
+    _expect_one_line(
+        [*argv, "--out", str(in_tmp / "x" / "y" / "z" / "run")], "iteration 0", capsys, in_tmp
+    )
+    _expect_one_line(argv, "iteration 0", capsys, in_tmp)  # runs/<name>
+    (in_tmp / "x").mkdir()  # a parent that existed before stays
+    _expect_one_line([*argv, "--out", str(in_tmp / "x" / "run")], "iteration 0", capsys, in_tmp)
+    assert (in_tmp / "x").is_dir()
+
+
 def test_nonfinite_parameters_stop_the_update(in_tmp, capsys, monkeypatch):
     """An update that writes NaN parameters stops the run; nothing NaN is checkpointed."""
     import torch
