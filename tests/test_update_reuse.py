@@ -4,6 +4,8 @@ line search's accepted pass serves the logged KL and entropy."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -49,7 +51,9 @@ def test_step_makes_one_full_pass_per_line_search_try_plus_one(rule):
     assert stats.step_accepted == 1.0
     # θ_old (π_old, g, L(θ_old)) + one per candidate step; the logged KL and entropy reuse
     # the accepted candidate's pass
-    assert sum(calls) == 1 + int(stats.line_search_steps)
+    # npg has no line search (line_search_steps NaN): its one fixed step is one candidate
+    tries = 1 if math.isnan(stats.line_search_steps) else int(stats.line_search_steps)
+    assert sum(calls) == 1 + tries
     with torch.no_grad():
         new = pol(b.obs)
         kl = prob.dist_old.kl(new)
