@@ -126,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="continue a run from its newest good checkpoint; only --iters, --total-steps, "
         "--target-return, --progress, --checkpoint-every and --keep-checkpoints may change "
-        "(logged in the run's changes.log)",
+        "(written to config.json and the run's changes.log; a change that would not make a "
+        "finished run continue is refused); --target-return none clears a target",
     )
     t.add_argument(
         "--print-config",
