@@ -22,6 +22,7 @@ import pytest
 import optexp
 from optexp.cli import main
 from optexp.config import TrainConfig, constraint
+from optexp.run.build import build_algorithm
 
 SMALL = ["--steps-per-iter", "200", "--num-envs", "2", "--no-progress"]
 TESTS = Path(__file__).parent
@@ -137,24 +138,27 @@ FLAG_CASES = [
     # flags the chosen algorithm does not read: an explicit non-default value is refused
     (
         ["train", "--algo", "npg", "--kl", "max"],
-        "--kl 'max' has no effect with --algo npg (only trpo's line search",
+        "--kl 'max' has no effect with --algo npg --sampling single_path --baseline "
+        "value_function: "
+        "no selected component reads it (it belongs to TrustRegionOptions); it is read by --algo "
+        "trpo",
     ),
-    (["train", "--algo", "vpg", "--kl", "max"], "leave --kl at 'mean', or use --algo trpo"),
+    (["train", "--algo", "vpg", "--kl", "max"], "it is read by --algo trpo; leave it at 'mean'"),
     (
         ["train", "--algo", "vpg", "--fisher", "empirical"],
         "--fisher 'empirical' has no effect with --algo vpg",
     ),
     (
         ["train", "--algo", "cem", "--sampling", "vine"],
-        "--sampling 'vine' has no effect with --algo cem (population methods",
+        "--sampling 'vine' has no effect with --algo cem: no selected component reads it",
     ),
     (["train", "--algo", "cma", "--fisher", "hessian"], "--fisher 'hessian' has no effect"),
-    (["train", "--algo", "cem", "--baseline", "time"], "leave --baseline at 'value_function'"),
+    (["train", "--algo", "cem", "--baseline", "time"], "leave it at 'value_function'"),
     (
         ["train", "--algo", "cma", "--vf-target", "monte_carlo"],
         "--vf-target 'monte_carlo' has no effect with --algo cma",
     ),
-    (["train", "--algo", "cem", "--kl", "max"], "or use --algo trpo, npg or vpg"),
+    (["train", "--algo", "cem", "--kl", "max"], "(it belongs to TrustRegionOptions)"),
     (["train", "--algo", "cem", "--vf-fit", "adam"], "--vf-fit 'adam' has no effect"),
     (["train", "--env-kwargs", "{bad json"], "env_kwargs must be a JSON object"),
     (["train", "--env-kwargs", "[1, 2]"], "env_kwargs must be a JSON object"),
@@ -327,7 +331,12 @@ def _expect_one_line(argv: list[str], needle: str, capsys, root: Path) -> None:
 
 
 def _train_argv(args: list[str]) -> list[str]:
-    return [args[0], *SMALL, *args[1:]] if args[0] == "train" else args
+    if args[0] != "train":
+        return args
+    small = SMALL
+    if any(a in ("cem", "cma") for a in args):  # population methods have no batch size
+        small = SMALL[2:]
+    return [args[0], *small, *args[1:]]
 
 
 @pytest.fixture
@@ -371,11 +380,14 @@ def test_inert_flags_set_by_defaults_or_presets_are_not_errors(tmp_path):
     from optexp.run.resume import apply_resume_overrides
 
     assert make_config({"algo": "cem"}, "thesis-hopper-vine").sampling == "vine"
-    assert make_config({"algo": "cma", "env": "Hopper-v5"}).vf_fit == "adam"
+    # the MuJoCo preset's value-fit keys are dropped for cma, which fits no value function
+    assert make_config({"algo": "cma", "env": "Hopper-v5"}).vf_fit == "trust_region"
     assert make_config({"algo": "npg", "kl": "mean", "fisher": "hessian"}).kl == "mean"
+    from optexp.config import owned_only
+
     for task in TASKS:
         for setting in expand_settings(SETTINGS, task):
-            make_config(setting_config(task, setting, "small"))
+            make_config(owned_only(setting_config(task, setting, "small")))  # as grid cells run
     saved = {**TrainConfig().to_dict(), "algo": "cem", "baseline": "time", "kl": "max"}
     cfg = config_from_dict(saved, "config.json")
     assert (cfg.algo, cfg.baseline, cfg.kl) == ("cem", "time", "max")
@@ -398,42 +410,123 @@ def _other_value(name: str):
         if d is None:  # an optional count, off by default
             return max(c.lo, 1000)
         return d + 1 if d + 1 <= c.hi else d - 1
+    if isinstance(d, tuple):
+        return (*d, 7)
+    if d is None:
+        return c.coerce(name, 5)
     return c.coerce(name, d * 0.5)
 
 
-INERT_CASES = [
-    (algo, name)
-    for row in __import__("optexp.config", fromlist=["INERT"]).INERT
-    for algo in row.algos
-    for name in row.fields
-]
+def _combinations() -> list[dict]:
+    """Every (algorithm, sampler, baseline) a run can select."""
+    from optexp.algos.base import algorithm_names, get_algorithm
+    from optexp.sampling.registry import sampler_names
+
+    out: list[dict] = []
+    for algo in algorithm_names():
+        if not get_algorithm(algo).uses_sampler:
+            out.append({"algo": algo})
+            continue
+        for sampling in sampler_names():
+            baselines = ("value_function", "time", "none") if sampling == "single_path" else ()
+            for b in baselines or (None,):
+                c = {"algo": algo, "sampling": sampling, **({"baseline": b} if b else {})}
+                if b == "none":
+                    c["advantage"] = "returns"  # raw Q̂ (GAE needs V)
+                out.append(c)
+    return out
 
 
-@pytest.mark.parametrize(("algo", "name"), INERT_CASES, ids=lambda x: str(x))
-def test_every_inert_flag_is_refused_and_really_does_nothing(algo, name):
-    """Each entry of ``optexp.config.INERT``: an explicit non-default value is one ConfigError
-    naming the flag and the value; the default passes; and the table is true — with the check
-    off, the value leaves one iteration's policy (and V) bit for bit unchanged."""
+def _unowned_cases() -> list[tuple[dict, str]]:
+    from optexp.config import FIELD_NAMES, TrainConfig, owned_keys
+
+    cases = []
+    for combo in _combinations():
+        owned = owned_keys(TrainConfig(**combo))
+        cases += [(combo, k) for k in FIELD_NAMES if k not in owned]
+    return cases
+
+
+INERT_CASES = _unowned_cases()
+
+
+def _run_cases() -> list[tuple[dict, str]]:
+    """Per key, the first combination of each family (policy gradient, population) where it
+    is unowned: the bit-for-bit "does nothing" runs (every case gets the refusal check)."""
+    seen: set[tuple[str, bool]] = set()
+    out = []
+    for combo, key in INERT_CASES:
+        fam = (key, "sampling" in combo)
+        if fam not in seen:
+            seen.add(fam)
+            out.append((combo, key))
+    return out
+
+
+RUN_INERT = {(tuple(sorted(c.items())), k) for c, k in _run_cases()}
+
+
+def test_the_ownership_map_covers_the_old_inert_gaps():
+    """The gaps the hand-written table left (issue #18) are all refused now."""
+    got = {(tuple(sorted(c.items())), k) for c, k in INERT_CASES}
+    sp = {"sampling": "single_path", "baseline": "value_function"}
+    for combo, key in [
+        ({"algo": "trpo", "sampling": "vine"}, "lam"),
+        ({"algo": "trpo", "sampling": "vine"}, "normalize_rewards"),
+        ({"algo": "trpo", "sampling": "vine"}, "vf_target"),
+        ({"algo": "trpo", "sampling": "vine"}, "steps_per_iter"),
+        ({"algo": "cem"}, "lam"),
+        ({"algo": "cma"}, "gamma"),
+        ({"algo": "cem"}, "normalize_rewards"),
+        ({"algo": "cma"}, "normalize_advantages"),
+        ({"algo": "cem"}, "steps_per_iter"),
+        ({"algo": "trpo", "sampling": "single_path", "baseline": "time"}, "vf_iters"),
+        ({"algo": "npg", **sp}, "max_kl"),
+    ]:
+        assert (tuple(sorted(combo.items())), key) in got, (combo, key)
+
+
+@pytest.mark.parametrize(("combo", "name"), INERT_CASES, ids=lambda x: str(x))
+def test_every_unowned_key_is_refused_and_really_does_nothing(combo, name):
+    """For every (algorithm, sampler, baseline) and every key no selected component owns: an
+    explicit non-default value is one ConfigError naming the flag and the value; the default
+    passes; and the ownership map is true — with the check off, the value leaves one iteration's
+    policy (and V) bit for bit unchanged."""
     import dataclasses
 
     import torch
 
-    from optexp.algos import get_algorithm
     from optexp.config import make_config
     from optexp.envs.make import make_env
 
-    base: dict = {"algo": algo, "steps_per_iter": 60, "num_envs": 2}
+    algo = combo["algo"]
+    base: dict = {**combo, "num_envs": 2}
+    if combo.get("sampling") == "single_path":
+        base["steps_per_iter"] = 400 if combo.get("baseline") == "time" else 60
     if algo in ("cem", "cma"):
         base["population"] = 3  # small; population is no inert field for them
-    value = _other_value(name)
+    if name in ("out", "env", "env_kwargs", "vec_env", "seed"):
+        pytest.skip("owned by every run")
+    import re
+
+    try:
+        value = _other_value(name)
+    except StopIteration:
+        pytest.skip(f"{name} has no second valid value")
     flag = "--" + name.replace("_", "-")
-    with pytest.raises(optexp.ConfigError, match=f"^{flag} {value!r} has no effect with --"):
+    with pytest.raises(
+        optexp.ConfigError, match="^" + re.escape(f"{flag} {value!r} has no effect with --")
+    ):
         make_config({**base, name: value})
     ref_cfg = make_config(base)
+    if (tuple(sorted(combo.items())), name) not in RUN_INERT or (
+        name == "baseline" and combo.get("sampling") == "vine"  # refused outright
+    ):
+        return  # refused; the bit-for-bit run is made for one combination per key and family
 
     def after_one_iteration(cfg):
         torch.manual_seed(0)
-        a = get_algorithm(algo).from_config(cfg, make_env(cfg.env, cfg.num_envs, seed=cfg.seed))
+        a = build_algorithm(cfg, make_env(cfg.env, cfg.num_envs, seed=cfg.seed))[0]
         a.iteration()
         return {k: v for k, v in a.state_dict().items() if k in ("policy", "vf")}
 
