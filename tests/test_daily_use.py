@@ -10,8 +10,7 @@ from optexp.run.logger import CONSOLE, CONSOLE_POPULATION, console_columns
 
 def test_console_shows_the_population_methods_own_columns(tmp_path, capsys):
     optexp.train(
-        out=str(tmp_path / "cem"), algo="cem", population=4, iters=2, steps_per_iter=100,
-        num_envs=2, progress=True,
+        out=str(tmp_path / "cem"), algo="cem", population=4, iters=2, num_envs=2, progress=True,
     )  # fmt: skip
     head = next(ln for ln in capsys.readouterr().out.splitlines() if ln.lstrip().startswith("iter"))
     assert head.split() == [h for _, h, _ in CONSOLE_POPULATION]
