@@ -193,10 +193,6 @@ ENV_CASES = [
     ),
     (["train", "--env-kwargs", '{"max_steps": 2.5}'], "max_steps must be an integer >= 1"),
     (["train", "--env-kwargs", '{"hide_velocities": 1}'], "hide_velocities must be true or"),
-    (
-        ["train", "--sampling", "vine", "--vine-q-values", "3"],
-        "vine_q_values 3 gives no rollout-set state: each state takes K = 4 Q-values",
-    ),
     (["train", "--out", ""], "--out '' is empty: give a folder"),
     (["train", "--out", "  "], "--out '  ' is empty"),
     (
@@ -668,6 +664,12 @@ def test_nan_at_first_iteration_leaves_no_folder(in_tmp, capsys):
         *SMALL,
     ]
     _expect_one_line(argv, "iteration 0", capsys, in_tmp)
+
+
+def test_vine_q_values_below_k_is_refused(in_tmp, capsys):
+    argv = ["train", "--sampling", "vine", "--vine-q-values", "3", "--no-progress"]
+    needle = "vine_q_values 3 gives no rollout-set state: each state takes K = 4 Q-values"
+    _expect_one_line([*argv, "--num-envs", "2"], needle, capsys, in_tmp)
 
 
 def test_failed_start_removes_the_empty_parents_it_made(in_tmp, capsys):
