@@ -185,6 +185,20 @@ ENV_CASES = [
         "bad option for optexp_test_envs:make_drift",
     ),
     (["train", "--env-kwargs", '{"nope": 1}'], "bad option for ContinuousCartPole-v0"),
+    # issue 23, item 8: accepted without a word before
+    (
+        ["train", "--env-kwargs", '{"max_steps": -5}'],
+        "bad option for ContinuousCartPole-v0: max_steps must be an integer >= 1 (the episode's "
+        "time limit), got -5",
+    ),
+    (["train", "--env-kwargs", '{"max_steps": 2.5}'], "max_steps must be an integer >= 1"),
+    (["train", "--env-kwargs", '{"hide_velocities": 1}'], "hide_velocities must be true or"),
+    (["train", "--out", ""], "--out '' is empty: give a folder"),
+    (["train", "--out", "  "], "--out '  ' is empty"),
+    (
+        ["train", "--env", "optexp_test_envs:make_huge_reward"],
+        "returned a reward of 1e+300 in sub-environment 0: finite, but beyond float32's range",
+    ),
 ]
 try:
     import Box2D  # noqa: F401
@@ -652,6 +666,25 @@ def test_nan_at_first_iteration_leaves_no_folder(in_tmp, capsys):
     _expect_one_line(argv, "iteration 0", capsys, in_tmp)
 
 
+def test_vine_q_values_below_k_is_refused(in_tmp, capsys):
+    argv = ["train", "--sampling", "vine", "--vine-q-values", "3", "--no-progress"]
+    needle = "vine_q_values 3 gives no rollout-set state: each state takes K = 4 Q-values"
+    _expect_one_line([*argv, "--num-envs", "2"], needle, capsys, in_tmp)
+
+
+def test_failed_start_removes_the_empty_parents_it_made(in_tmp, capsys):
+    """--out x/y/z/run and the default runs/...: a start that fails leaves no empty folders."""
+    base = ["train", "--env", "optexp_test_envs:make_bad_second", "--env-kwargs"]
+    argv = [*base, '{"bad_step": 3}', *SMALL]
+    _expect_one_line(
+        [*argv, "--out", str(in_tmp / "x" / "y" / "z" / "run")], "iteration 0", capsys, in_tmp
+    )
+    _expect_one_line(argv, "iteration 0", capsys, in_tmp)  # runs/<name>
+    (in_tmp / "x").mkdir()  # a parent that existed before stays
+    _expect_one_line([*argv, "--out", str(in_tmp / "x" / "run")], "iteration 0", capsys, in_tmp)
+    assert (in_tmp / "x").is_dir()
+
+
 def test_nonfinite_parameters_stop_the_update(in_tmp, capsys, monkeypatch):
     """An update that writes NaN parameters stops the run; nothing NaN is checkpointed."""
     import torch
@@ -728,3 +761,182 @@ def test_max_kl_with_empirical_fisher_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and "--fisher analytic" in err[0]
     assert not (tmp_path / "r").exists()
+
+
+RESUME_REFUSALS = [  # issue 23, items 2-3: (mutation, extra flags, expected text)
+    (
+        lambda d: (d / "progress.csv").unlink(),
+        [],
+        "is missing but the newest checkpoint has done 2",
+    ),
+    (
+        lambda d: (d / "progress.csv").write_bytes(
+            b"".join((d / "progress.csv").read_bytes().splitlines(keepends=True)[:-1])
+        ),
+        ["--iters", "3"],
+        "holds rows for 1 of the 2 iterations the newest checkpoint has done",
+    ),
+    (None, ["--target-return", "60"], "target_return None -> 60.0 would not continue it"),
+    (None, ["--keep-checkpoints", "1"], "keep_checkpoints 3 -> 1 would not continue it"),
+    (None, ["--iters", "1"], "iters 2 -> 1 would not continue it, so nothing was changed"),
+]
+
+
+@pytest.mark.parametrize(
+    "mutate,flags,needle", RESUME_REFUSALS, ids=[c[2][:30] for c in RESUME_REFUSALS]
+)
+def test_resume_refusals(mutate, flags, needle, good_run, in_tmp, capsys):
+    d = _copy(good_run, in_tmp / "run")
+    if mutate is not None:
+        mutate(d)
+    _expect_one_line(["train", "--resume", str(d), *flags], needle, capsys, in_tmp)
+
+
+# --- issue 23, item 5: the last tracebacks, each through a real process --------------------
+
+FAULTY = "optexp_test_envs:make_faulty"
+SUBPROCESS_CASES = [
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "reset"}'],
+        "optexp_test_envs:make_faulty: reset() raised RuntimeError: the simulator failed to start",
+    ),
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "step"}'],
+        "step() raised RuntimeError: the simulator diverged",
+    ),
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "obs"}'],
+        "(its observation does not match its observation_space Box(-inf, inf, (2,), float32))",
+    ),
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "reward"}'],
+        "could not convert string to float: 'high' (its reward must be a number)",
+    ),
+    (["evaluate", "{d}", "--episodes", "1", "--video", "/proc/x.gif"], "folder '/proc' is"),
+    (["export", "{d}", "/proc/x.pt2"], "cannot write '/proc/x.pt2': folder '/proc' is not"),
+    (["export", "{d}", "/proc/sub/x.pt2"], "cannot write '/proc/sub/x.pt2': folder '/proc' is"),
+    (
+        ["train", "--policy-hidden", "65536", "65536"],
+        "--policy-hidden 65536 65536 makes a network of 4.3e+09 parameters (17.2 GB as float32",
+    ),
+]
+
+
+def _run_cli(args: list[str], cwd: Path, **env: str) -> subprocess.CompletedProcess:
+    path = os.pathsep.join([str(TESTS.parent / "src"), str(TESTS)])
+    return subprocess.run(
+        [sys.executable, "-m", "optexp.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONPATH": path, **env},
+    )
+
+
+def _assert_one_line(r: subprocess.CompletedProcess, needle: str) -> None:
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, r.stderr
+    assert len(lines) == 1 and lines[0].startswith("optexp: error: "), r.stderr
+    assert needle in lines[0], lines[0]
+
+
+SUBPROCESS_IDS = [
+    "env-reset",
+    "env-step",
+    "env-obs",
+    "env-reward",
+    "video-proc",
+    "export-proc",
+    "export-proc-sub",
+    "huge-net",
+]
+
+
+@pytest.mark.parametrize("args,needle", SUBPROCESS_CASES, ids=SUBPROCESS_IDS)
+def test_former_tracebacks_are_one_line_in_a_real_process(args, needle, good_run, tmp_path):
+    if "65536" in args:
+        from optexp.run.resources import available_memory
+
+        mem = available_memory()
+        if mem is None or mem > 100e9:  # the check would pass, and the test allocate 17 GB
+            pytest.skip("this machine could hold a 65536x65536 network")
+    d = _copy(good_run, tmp_path / "run")
+    before = _snapshot(tmp_path)
+    argv = [a.replace("{d}", str(d)) for a in args]
+    if argv[0] == "train":
+        argv += [*SMALL, "--out", str(tmp_path / "new")]
+    _assert_one_line(_run_cli(argv, tmp_path), needle)
+    assert _snapshot(tmp_path) == before  # nothing left behind, eval.json not written
+
+
+def test_network_memory_check_counts_the_parameters(tmp_path):
+    """The estimate is the networks' real parameter count (policy mean net + log-std aside)."""
+    from optexp.config import make_config
+    from optexp.run import resources
+    from optexp.run.trainer import build
+
+    cfg = make_config({"policy_hidden": (7, 5), "vf_hidden": (6,), "num_envs": 2})
+    c = build(cfg)
+    obs, act = 4, 1
+    assert resources.mlp_parameters([obs, 7, 5, act]) == (4 * 7 + 7) + (7 * 5 + 5) + (5 + 1)
+    n_policy = sum(p.numel() for p in c.policy.parameters())
+    assert n_policy <= resources.mlp_parameters([obs, 7, 5, 2 * act])
+    need = (
+        4
+        * resources.TRAINING_COPIES
+        * (resources.mlp_parameters([obs, 7, 5, 2]) + resources.mlp_parameters([obs + 1, 6, 1]))
+    )
+    resources.check_network_memory(cfg, c.env, available=need)
+    with pytest.raises(optexp.ConfigError, match="--policy-hidden 7 5 makes a network of 87 par"):
+        resources.check_network_memory(cfg, c.env, available=need - 1)
+    c.env.close()
+
+
+def test_train_checks_network_memory_before_building(tmp_path, monkeypatch):
+    from optexp.run import resources
+
+    monkeypatch.setattr(resources, "available_memory", lambda: 1000)
+    with pytest.raises(optexp.ConfigError, match="GB of memory is available: use smaller layers"):
+        optexp.train(out=str(tmp_path / "r"), policy_hidden=(7, 5), num_envs=2, progress=False)
+    assert not (tmp_path / "r").exists()
+
+
+def test_video_failures_come_before_any_episode(good_run, tmp_path):
+    """A classic-control task without pygame, and MuJoCo with a GL backend that is missing:
+    one line with the right hint, before evaluation (eval.json untouched), and none of
+    MuJoCo's "Exception ignored" tracebacks at exit."""
+    import importlib.util
+
+    if importlib.util.find_spec("pygame") is None:
+        d = tmp_path / "cp"
+        optexp.train(out=str(d), env="CartPole-v1", iters=1, steps_per_iter=200, num_envs=2)
+        r = _run_cli(["evaluate", str(d), "--video", str(tmp_path / "v.gif")], tmp_path)
+        _assert_one_line(r, "pip install 'optexp[video]' (pygame draws Gymnasium's classic")
+        assert not (d / "eval.json").exists() and not (tmp_path / "v.gif").exists()
+    d = tmp_path / "hop"
+    hopper = {"env": "Hopper-v5", "steps_per_iter": 64, "num_envs": 2, "policy_hidden": (4,)}
+    optexp.train(out=str(d), iters=1, vf_hidden=(4,), progress=False, **hopper)
+    r = _run_cli(
+        ["evaluate", str(d), "--video", str(tmp_path / "h.gif")], tmp_path, MUJOCO_GL="osmesa"
+    )
+    if r.returncode == 0:
+        pytest.skip("OSMesa renders on this machine")
+    _assert_one_line(r, "Hopper-v5 could not render (")
+    assert "MUJOCO_GL=egl (MUJOCO_GL is 'osmesa' here)" in r.stderr
+    assert "Exception ignored" not in r.stderr + r.stdout
+    assert not (d / "eval.json").exists()
+
+
+def test_predict_on_an_empty_batch_and_a_nan_observation(good_run):
+    import numpy as np
+
+    from optexp.errors import NonFiniteError
+
+    agent = optexp.load(good_run)
+    empty = agent.predict(np.zeros((0, 4), np.float32))
+    assert empty.shape == (0, 1) and empty.dtype == agent.predict(np.zeros(4)).dtype
+    with pytest.raises(NonFiniteError, match=r"obs holds a non-finite value \(nan at"):
+        agent.predict(np.array([0.0, np.nan, 0.0, 0.0]))
+    with pytest.raises(NonFiniteError, match="inf at index"):
+        agent.predict(np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, np.inf, 0.0]]))

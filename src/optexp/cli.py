@@ -7,6 +7,7 @@ each field's metadata). Every bad input ends as one line on stderr and exit stat
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import sys
@@ -126,7 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="continue a run from its newest good checkpoint; only "
         + ", ".join("--" + k.replace("_", "-") for k in RESUMABLE)
-        + " may change (logged in the run's changes.log; the options declared resumable)",
+        + " may change (the options declared resumable; written to config.json and the run's "
+        "changes.log; a change that would not make a finished run continue is refused); "
+        "--target-return none clears a target",
     )
     t.add_argument(
         "--print-config",
@@ -218,6 +221,11 @@ def _config_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 def _train(args: argparse.Namespace) -> None:
     overrides = _config_overrides(args)
+    if "out" in overrides and not str(overrides["out"]).strip():
+        raise ConfigError(
+            f"--out {overrides['out']!r} is empty: give a folder, or leave --out out for the "
+            "default runs/<env>-<algo>-s<seed>"
+        )
     if args.print_config:
         print(json.dumps(_effective_config(args, overrides).to_dict(), indent=2))
         return
@@ -249,12 +257,16 @@ def _effective_config(args: argparse.Namespace, overrides: dict[str, Any]) -> Tr
 
 
 def _evaluate(args: argparse.Namespace) -> None:
-    from optexp.run.evaluate import check_video_path, evaluate, record_video
+    from optexp.run.evaluate import check_renders, check_video_path, evaluate, record_video
 
     if args.video is not None:
         check_video_path(args.video)
         if not 1 <= args.video_episodes <= 1000:
             raise ConfigError(f"--video-episodes must be in [1, 1000], got {args.video_episodes}")
+        from optexp.agent import load
+
+        cfg = load(args.run_dir).config
+        check_renders(cfg.env, cfg.env_kwargs)  # a missing renderer fails before any episode
     modes: tuple[str, ...] = ("stochastic", "deterministic")
     if args.deterministic and not args.stochastic:
         modes = ("deterministic",)
@@ -309,11 +321,11 @@ def _presets(args: argparse.Namespace) -> None:
     from optexp.config.presets import preset_source
 
     print(
-        "Per-environment presets (applied under --config and flags; any other id gets the "
-        "generic one):"
+        "Per-environment presets, as the flags that set them (applied under --config and "
+        "flags; any other id gets the generic one):"
     )
     for env, p in [*PRESETS.items(), ("(any other Gymnasium id)", GENERIC_PRESET)]:
-        keys = " ".join(f"{k}={_short(v)}" for k, v in p.items()) or "(field defaults)"
+        keys = " ".join(_as_flag(k, v) for k, v in p.items()) or "(field defaults)"
         print(f"  {env:<28} {keys}")
         if not env.startswith("("):
             print(f"  {'':<28} (gets {preset_source(env)}; config/defaults.toml)")
@@ -326,8 +338,14 @@ def _presets(args: argparse.Namespace) -> None:
         print(f"  {'':<28} {path.resolve()}")
 
 
-def _short(v: Any) -> str:
-    return ",".join(map(str, v)) if isinstance(v, tuple) else str(v)
+def _as_flag(name: str, v: Any) -> str:
+    """A preset value as the flag that sets it: ``--policy-hidden 64 64``, ``--no-progress``."""
+    flag = "--" + name.replace("_", "-")
+    if isinstance(v, bool):
+        return flag if v else "--no-" + name.replace("_", "-")
+    if isinstance(v, tuple):
+        return " ".join([flag, *map(str, v)])
+    return f"{flag} {v}"
 
 
 def _export(args: argparse.Namespace) -> None:
@@ -338,11 +356,21 @@ def _export(args: argparse.Namespace) -> None:
         raise ConfigError(f"export file {str(out)!r} must end in .pt2 (a torch.export program)")
     if out.is_dir():
         raise ConfigError(f"export file {str(out)!r} is a folder")
+    from optexp.run.evaluate import can_create_in
+
+    folder = out.absolute().parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir() or not can_create_in(folder):
+        raise ConfigError(f"cannot write {str(out)!r}: folder {str(folder)!r} is not writable")
     agent = load(args.run_dir)
     try:
         path = agent.export(out)
     except OSError as e:
         raise ConfigError(f"cannot write {str(out)!r}: {e.strerror}") from None
+    except RuntimeError as e:  # torch's zip writer reports a failed open as RuntimeError
+        first = (str(e).splitlines() or [""])[0]
+        raise ConfigError(f"cannot write {str(out)!r}: {first}") from None
     shape = ", ".join(["B", *map(str, agent.obs_shape)])  # [B, *obs_shape]
     print(f"exported: {path} (obs [{shape}] float32 -> deterministic action)")
 
@@ -357,6 +385,22 @@ def _pgvar(args: argparse.Namespace) -> None:
     from optexp.experiments.cli import run_pgvar
 
     run_pgvar(args)
+
+
+def _quiet_stdout(e: BaseException) -> None:
+    """After a broken pipe, point stdout at /dev/null so Python's final flush is silent."""
+    import os
+
+    if exit_status(e) == 141:
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def exit_status(e: BaseException) -> int:
+    """128 + the signal that stopped the command (130 Ctrl-C, 143 SIGTERM, 141 broken pipe)."""
+    from optexp.run.signals import exit_status as status
+
+    return status(e)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -377,11 +421,16 @@ def main(argv: list[str] | None = None) -> None:
     except OptexpError as e:
         sys.stderr.write(f"optexp: error: {e}\n")
         sys.exit(2)
-    except RunInterrupted:
-        sys.exit(130)  # train() printed the run folder and the resume command
-    except KeyboardInterrupt:
-        sys.stderr.write("optexp: interrupted\n")
-        sys.exit(130)
+    except RunInterrupted as e:
+        _quiet_stdout(e)
+        sys.exit(exit_status(e))  # train() printed the run folder and the resume command
+    except (KeyboardInterrupt, BrokenPipeError) as e:
+        _quiet_stdout(e)
+        from optexp.run.signals import signal_name, signum_of
+
+        what = "interrupted" if exit_status(e) == 130 else f"stopped by {signal_name(signum_of(e))}"
+        sys.stderr.write(f"optexp: {what}\n")
+        sys.exit(exit_status(e))
 
 
 if __name__ == "__main__":
