@@ -27,9 +27,15 @@ from optexp.config import ConfigError, TrainConfig, make_config
 from optexp.core.guards import NonFiniteError, check_params_finite
 from optexp.run import run_dir as rd
 from optexp.run.build import Components, build
-from optexp.run.checkpoint import load_latest, save_checkpoint
-from optexp.run.logger import RunLogger, read_progress
-from optexp.run.resume import apply_resume_overrides, check_consistent
+from optexp.run.checkpoint import load_latest, save_checkpoint, set_aside_newer
+from optexp.run.logger import RunLogger, progress_prefix, read_progress
+from optexp.run.resume import (
+    apply_resume_overrides,
+    check_consistent,
+    finished_reason,
+    record_changes,
+)
+from optexp.run.signals import deferred, signum_of, stop_message, stop_on_signals
 
 
 def iteration(c: Components) -> dict[str, float]:
@@ -64,13 +70,16 @@ class RunResult:
 
 
 class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C during :func:`train`; ``message`` names the run folder and the resume command."""
+    """Ctrl-C, SIGTERM, SIGHUP or a closed output pipe during :func:`train`; ``message`` names
+    the run folder and the resume command, ``signum`` the signal (:mod:`optexp.run.signals`)."""
 
-    def __init__(self, message: str) -> None:
+    def __init__(self, message: str, signum: int = 2) -> None:
         super().__init__(message)
         self.message = message
+        self.signum = signum
 
 
+@stop_on_signals
 def train(
     config: TrainConfig | None = None,
     *,
@@ -108,12 +117,13 @@ def train(
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
     c = build(cfg)  # a bad env, a missing dependency or an unsupported space fails here
-    created = not run_dir.exists()
+    created, parents = not run_dir.exists(), rd.missing_parents(run_dir)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         lock = rd.RunLock(run_dir=run_dir).acquire()
     except BaseException as e:
         c.env.close()
+        rd.remove_empty(parents)
         if isinstance(e, OSError):
             raise ConfigError(f"cannot create run folder {str(run_dir)!r}: {e.strerror}") from None
         raise
@@ -131,6 +141,7 @@ def train(
             (run_dir / rd.LOCK).unlink(missing_ok=True)
             with contextlib.suppress(OSError):
                 run_dir.rmdir()
+        rd.remove_empty(parents)  # and the empty folders above it that this start made
         raise
     finally:
         lock.release()
@@ -144,7 +155,8 @@ def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
         read_progress(run_dir / "progress.csv")  # a damaged file is refused before any write
         loaded = load_latest(run_dir)
         cfg = check_consistent(run_dir, saved, loaded)
-        cfg, changes = apply_resume_overrides(run_dir, cfg, overrides)
+        saved_target = cfg.target_return
+        cfg, changes = apply_resume_overrides(run_dir, cfg, overrides, log=False)
         if loaded is None:
             sys.stderr.write(
                 f"optexp: {run_dir} has no checkpoint yet: starting it again from iteration 0\n"
@@ -154,20 +166,19 @@ def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
             st = loaded.state
             start, steps, wall = st["next_iter"], st["env_steps"], st["wall_time"]
             stopped = st.get("stopped")
-        spent = cfg.max_env_steps is not None and steps >= cfg.max_env_steps
-        if start >= cfg.iters or (stopped == "target_return" and not changes) or spent:
-            why = (
-                f"reached target_return {cfg.target_return} at iteration {start - 1}"
-                if stopped == "target_return"
-                else f"{steps} environment steps reach max_env_steps {cfg.max_env_steps}"
-                if spent
-                else f"{start} of {cfg.iters} iterations done"
-            )
-            print(
-                f"run {run_dir} is already finished ({why}); to continue it, resume with a "
-                "larger --iters or --total-steps"
-            )
+            progress_prefix(run_dir / "progress.csv", start)  # missing or short: refused
+        why = finished_reason(cfg, start, stopped, saved_target, steps)
+        if why is not None:
+            if changes:  # nothing would use them: refuse rather than record a no-op
+                raise ConfigError(
+                    f"run {run_dir} is already finished ({why}); {'; '.join(changes)} would not "
+                    "continue it, so nothing was changed"
+                )
+            print(f"run {run_dir} is already finished ({why})")
             return RunResult(run_dir, read_progress(run_dir / "progress.csv"), "already_finished")
+        record_changes(run_dir, changes)
+        if loaded is not None:
+            set_aside_newer(run_dir, loaded.path)
         rd.write_config_json(run_dir, cfg.to_dict())
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
@@ -242,44 +253,41 @@ def _loop(
             reached = cfg.target_return is not None and row["return_mean"] >= cfg.target_return
             spent = cfg.max_env_steps is not None and env_steps >= cfg.max_env_steps
             if (it + 1) % cfg.checkpoint_every == 0 or last or reached or spent:
-                save_checkpoint(
-                    run_dir,
-                    it + 1,
-                    {
-                        "next_iter": it + 1,
-                        "env_steps": env_steps,
-                        "wall_time": wall,
-                        "components": c.state_dict(),
-                        "torch_rng": torch.get_rng_state(),
-                        "config": cfg.to_dict(),
-                        "stopped": "target_return"
-                        if reached
-                        else "max_env_steps"
-                        if spent
-                        else None,
-                    },
-                    keep=cfg.keep_checkpoints,
-                )
-                last_saved = it + 1
+                with deferred():  # a stop never lands between a checkpoint and its checksum
+                    save_checkpoint(
+                        run_dir,
+                        it + 1,
+                        {
+                            "next_iter": it + 1,
+                            "env_steps": env_steps,
+                            "wall_time": wall,
+                            "components": c.state_dict(),
+                            "torch_rng": torch.get_rng_state(),
+                            "config": cfg.to_dict(),
+                            "stopped": "target_return"
+                            if reached
+                            else "max_env_steps"
+                            if spent
+                            else None,
+                        },
+                        keep=cfg.keep_checkpoints,
+                    )
+                    last_saved = it + 1
             if reached:
                 status = "target_reached"
                 break
             if spent:
                 status = "budget_reached"
                 break
-    except KeyboardInterrupt:
-        logger.close()  # stop the progress bar before the message
-        if last_saved is None:
-            msg = f"interrupted in iteration {it}, before the first checkpoint: nothing was kept"
-        else:
-            msg = (
-                f"interrupted in iteration {it}; run folder {run_dir} holds {last_saved} "
-                f"iterations; resume with: optexp train --resume {run_dir}"
-            )
+    except (KeyboardInterrupt, BrokenPipeError) as e:
+        with contextlib.suppress(BrokenPipeError):
+            logger.close()  # stop the progress bar before the message
+        msg = stop_message(e, it, last_saved, run_dir)
         sys.stderr.write(f"optexp: {msg}\n")
-        raise RunInterrupted(msg) from None
+        raise RunInterrupted(msg, signum_of(e)) from None
     finally:
-        logger.close()
+        with contextlib.suppress(BrokenPipeError):
+            logger.close()
         c.env.close()
     rows = read_progress(run_dir / "progress.csv")
     try:
