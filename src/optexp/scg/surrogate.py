@@ -219,7 +219,7 @@ def _surrogate(
                 per = per + rec.log_prob * adv  # Corollary 1 / Theorem 2
             else:
                 per = per + torch.exp(rec.log_prob - rec.log_prob.detach()) * adv  # ratio form
-    fit = baseline_fit_loss(sample, per) if baselines and fit_baselines else None
+    fit = baseline_fit_loss(sample, per) if baselines and fit_baselines and b else None
     if fit is not None:
         per = per + fit
     return sample.check_finite(_reduce(sample, per, reduction))
