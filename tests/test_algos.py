@@ -15,6 +15,7 @@ from optexp.core.networks import flat_params, trainable
 from optexp.core.optim.fisher import empirical_fvp, per_state_kl_curvature
 from optexp.data import UpdateBatch
 from optexp.models.policies import CategoricalPolicy, GaussianPolicy
+from optexp.run.build import build_algorithm
 
 
 def _linear_gaussian(obs_dim=3, act_dim=2, log_std=-0.5, seed=0):
@@ -230,7 +231,9 @@ def test_natural_step_is_fixed_multiple_of_inverse_fisher_gradient():
     stats = NaturalGradientRule(step_size=0.3, cg_iters=50).step(prob)
     expect = 0.3 * torch.linalg.solve(_explicit_fisher(pol, b.obs), g)
     torch.testing.assert_close(flat_params(pol) - theta0, expect, rtol=1e-7, atol=1e-10)
-    assert stats.step_accepted == 1.0 and stats.line_search_steps == 1.0
+    assert stats.step_accepted == 1.0
+    # no line search: nothing that reads as one (issue 23)
+    assert math.isnan(stats.line_search_steps) and stats.step_fraction == 1.0
 
 
 # Mutant: the natural-gradient rule ignores its cg_iters (always the default 10).
@@ -333,7 +336,7 @@ def test_first_order_rule_takes_its_number_of_steps(optimizer):
 # Mutants: vpg / npg ignore the config's optimizer, step size, steps or CG iterations.
 def test_vpg_and_npg_rules_follow_the_config():
     from optexp.config import make_config
-    from optexp.run.trainer import build
+    from optexp.run.build import build
 
     base = {"env": "cartpole", "num_envs": 1, "steps_per_iter": 100, "progress": False}
     c = build(make_config({**base, "algo": "vpg", "pg_optimizer": "sgd", "pg_lr": 0.07,
@@ -469,7 +472,7 @@ def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
     import dataclasses
 
     import optexp
-    from optexp.algos import PolicyGradientCounters, PopulationStats, get_algorithm
+    from optexp.algos import PolicyGradientCounters, PopulationStats
     from optexp.config import make_config
     from optexp.envs.make import make_env
     from optexp.run.logger import COLUMNS
@@ -477,8 +480,9 @@ def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
     small = {"steps_per_iter": 100, "num_envs": 2, "progress": False}
     if algo in ("cem", "cma"):
         small["population"] = 4
+        del small["steps_per_iter"]  # population methods have no batch size
     cfg = make_config({"algo": algo, **small})
-    stats = get_algorithm(algo).from_config(cfg, make_env(cfg.env, 2, seed=0)).iteration()
+    stats = build_algorithm(cfg, make_env(cfg.env, 2, seed=0))[0].iteration()
     row = stats.row()
     assert stats.extra == {}
     part: PopulationStats | PolicyGradientCounters | None

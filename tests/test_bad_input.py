@@ -22,6 +22,7 @@ import pytest
 import optexp
 from optexp.cli import main
 from optexp.config import TrainConfig, constraint
+from optexp.run.build import build_algorithm
 
 SMALL = ["--steps-per-iter", "200", "--num-envs", "2", "--no-progress"]
 TESTS = Path(__file__).parent
@@ -137,24 +138,27 @@ FLAG_CASES = [
     # flags the chosen algorithm does not read: an explicit non-default value is refused
     (
         ["train", "--algo", "npg", "--kl", "max"],
-        "--kl 'max' has no effect with --algo npg (only trpo's line search",
+        "--kl 'max' has no effect with --algo npg --sampling single_path --baseline "
+        "value_function: "
+        "no selected component reads it (it belongs to TrustRegionOptions); it is read by --algo "
+        "trpo",
     ),
-    (["train", "--algo", "vpg", "--kl", "max"], "leave --kl at 'mean', or use --algo trpo"),
+    (["train", "--algo", "vpg", "--kl", "max"], "it is read by --algo trpo; leave it at 'mean'"),
     (
         ["train", "--algo", "vpg", "--fisher", "empirical"],
         "--fisher 'empirical' has no effect with --algo vpg",
     ),
     (
         ["train", "--algo", "cem", "--sampling", "vine"],
-        "--sampling 'vine' has no effect with --algo cem (population methods",
+        "--sampling 'vine' has no effect with --algo cem: no selected component reads it",
     ),
     (["train", "--algo", "cma", "--fisher", "hessian"], "--fisher 'hessian' has no effect"),
-    (["train", "--algo", "cem", "--baseline", "time"], "leave --baseline at 'value_function'"),
+    (["train", "--algo", "cem", "--baseline", "time"], "leave it at 'value_function'"),
     (
         ["train", "--algo", "cma", "--vf-target", "monte_carlo"],
         "--vf-target 'monte_carlo' has no effect with --algo cma",
     ),
-    (["train", "--algo", "cem", "--kl", "max"], "or use --algo trpo, npg or vpg"),
+    (["train", "--algo", "cem", "--kl", "max"], "(it belongs to TrustRegionOptions)"),
     (["train", "--algo", "cem", "--vf-fit", "adam"], "--vf-fit 'adam' has no effect"),
     (["train", "--env-kwargs", "{bad json"], "env_kwargs must be a JSON object"),
     (["train", "--env-kwargs", "[1, 2]"], "env_kwargs must be a JSON object"),
@@ -181,6 +185,20 @@ ENV_CASES = [
         "bad option for optexp_test_envs:make_drift",
     ),
     (["train", "--env-kwargs", '{"nope": 1}'], "bad option for ContinuousCartPole-v0"),
+    # issue 23, item 8: accepted without a word before
+    (
+        ["train", "--env-kwargs", '{"max_steps": -5}'],
+        "bad option for ContinuousCartPole-v0: max_steps must be an integer >= 1 (the episode's "
+        "time limit), got -5",
+    ),
+    (["train", "--env-kwargs", '{"max_steps": 2.5}'], "max_steps must be an integer >= 1"),
+    (["train", "--env-kwargs", '{"hide_velocities": 1}'], "hide_velocities must be true or"),
+    (["train", "--out", ""], "--out '' is empty: give a folder"),
+    (["train", "--out", "  "], "--out '  ' is empty"),
+    (
+        ["train", "--env", "optexp_test_envs:make_huge_reward"],
+        "returned a reward of 1e+300 in sub-environment 0: finite, but beyond float32's range",
+    ),
 ]
 try:
     import Box2D  # noqa: F401
@@ -309,7 +327,12 @@ def _expect_one_line(argv: list[str], needle: str, capsys, root: Path) -> None:
 
 
 def _train_argv(args: list[str]) -> list[str]:
-    return [args[0], *SMALL, *args[1:]] if args[0] == "train" else args
+    if args[0] != "train":
+        return args
+    small = SMALL
+    if any(a in ("cem", "cma") for a in args):  # population methods have no batch size
+        small = SMALL[2:]
+    return [args[0], *small, *args[1:]]
 
 
 @pytest.fixture
@@ -353,11 +376,14 @@ def test_inert_flags_set_by_defaults_or_presets_are_not_errors(tmp_path):
     from optexp.run.resume import apply_resume_overrides
 
     assert make_config({"algo": "cem"}, "thesis-hopper-vine").sampling == "vine"
-    assert make_config({"algo": "cma", "env": "Hopper-v5"}).vf_fit == "adam"
+    # the MuJoCo preset's value-fit keys are dropped for cma, which fits no value function
+    assert make_config({"algo": "cma", "env": "Hopper-v5"}).vf_fit == "trust_region"
     assert make_config({"algo": "npg", "kl": "mean", "fisher": "hessian"}).kl == "mean"
+    from optexp.config import owned_only
+
     for task in TASKS:
         for setting in expand_settings(SETTINGS, task):
-            make_config(setting_config(task, setting, "small"))
+            make_config(owned_only(setting_config(task, setting, "small")))  # as grid cells run
     saved = {**TrainConfig().to_dict(), "algo": "cem", "baseline": "time", "kl": "max"}
     cfg = config_from_dict(saved, "config.json")
     assert (cfg.algo, cfg.baseline, cfg.kl) == ("cem", "time", "max")
@@ -380,42 +406,123 @@ def _other_value(name: str):
         if d is None:  # an optional count, off by default
             return max(c.lo, 1000)
         return d + 1 if d + 1 <= c.hi else d - 1
+    if isinstance(d, tuple):
+        return (*d, 7)
+    if d is None:
+        return c.coerce(name, 5)
     return c.coerce(name, d * 0.5)
 
 
-INERT_CASES = [
-    (algo, name)
-    for row in __import__("optexp.config", fromlist=["INERT"]).INERT
-    for algo in row.algos
-    for name in row.fields
-]
+def _combinations() -> list[dict]:
+    """Every (algorithm, sampler, baseline) a run can select."""
+    from optexp.algos.base import algorithm_names, get_algorithm
+    from optexp.sampling.registry import sampler_names
+
+    out: list[dict] = []
+    for algo in algorithm_names():
+        if not get_algorithm(algo).uses_sampler:
+            out.append({"algo": algo})
+            continue
+        for sampling in sampler_names():
+            baselines = ("value_function", "time", "none") if sampling == "single_path" else ()
+            for b in baselines or (None,):
+                c = {"algo": algo, "sampling": sampling, **({"baseline": b} if b else {})}
+                if b == "none":
+                    c["advantage"] = "returns"  # raw Q̂ (GAE needs V)
+                out.append(c)
+    return out
 
 
-@pytest.mark.parametrize(("algo", "name"), INERT_CASES, ids=lambda x: str(x))
-def test_every_inert_flag_is_refused_and_really_does_nothing(algo, name):
-    """Each entry of ``optexp.config.INERT``: an explicit non-default value is one ConfigError
-    naming the flag and the value; the default passes; and the table is true — with the check
-    off, the value leaves one iteration's policy (and V) bit for bit unchanged."""
+def _unowned_cases() -> list[tuple[dict, str]]:
+    from optexp.config import FIELD_NAMES, TrainConfig, owned_keys
+
+    cases = []
+    for combo in _combinations():
+        owned = owned_keys(TrainConfig(**combo))
+        cases += [(combo, k) for k in FIELD_NAMES if k not in owned]
+    return cases
+
+
+INERT_CASES = _unowned_cases()
+
+
+def _run_cases() -> list[tuple[dict, str]]:
+    """Per key, the first combination of each family (policy gradient, population) where it
+    is unowned: the bit-for-bit "does nothing" runs (every case gets the refusal check)."""
+    seen: set[tuple[str, bool]] = set()
+    out = []
+    for combo, key in INERT_CASES:
+        fam = (key, "sampling" in combo)
+        if fam not in seen:
+            seen.add(fam)
+            out.append((combo, key))
+    return out
+
+
+RUN_INERT = {(tuple(sorted(c.items())), k) for c, k in _run_cases()}
+
+
+def test_the_ownership_map_covers_the_old_inert_gaps():
+    """The gaps the hand-written table left (issue #18) are all refused now."""
+    got = {(tuple(sorted(c.items())), k) for c, k in INERT_CASES}
+    sp = {"sampling": "single_path", "baseline": "value_function"}
+    for combo, key in [
+        ({"algo": "trpo", "sampling": "vine"}, "lam"),
+        ({"algo": "trpo", "sampling": "vine"}, "normalize_rewards"),
+        ({"algo": "trpo", "sampling": "vine"}, "vf_target"),
+        ({"algo": "trpo", "sampling": "vine"}, "steps_per_iter"),
+        ({"algo": "cem"}, "lam"),
+        ({"algo": "cma"}, "gamma"),
+        ({"algo": "cem"}, "normalize_rewards"),
+        ({"algo": "cma"}, "normalize_advantages"),
+        ({"algo": "cem"}, "steps_per_iter"),
+        ({"algo": "trpo", "sampling": "single_path", "baseline": "time"}, "vf_iters"),
+        ({"algo": "npg", **sp}, "max_kl"),
+    ]:
+        assert (tuple(sorted(combo.items())), key) in got, (combo, key)
+
+
+@pytest.mark.parametrize(("combo", "name"), INERT_CASES, ids=lambda x: str(x))
+def test_every_unowned_key_is_refused_and_really_does_nothing(combo, name):
+    """For every (algorithm, sampler, baseline) and every key no selected component owns: an
+    explicit non-default value is one ConfigError naming the flag and the value; the default
+    passes; and the ownership map is true — with the check off, the value leaves one iteration's
+    policy (and V) bit for bit unchanged."""
     import dataclasses
 
     import torch
 
-    from optexp.algos import get_algorithm
     from optexp.config import make_config
     from optexp.envs.make import make_env
 
-    base: dict = {"algo": algo, "steps_per_iter": 60, "num_envs": 2}
+    algo = combo["algo"]
+    base: dict = {**combo, "num_envs": 2}
+    if combo.get("sampling") == "single_path":
+        base["steps_per_iter"] = 400 if combo.get("baseline") == "time" else 60
     if algo in ("cem", "cma"):
         base["population"] = 3  # small; population is no inert field for them
-    value = _other_value(name)
+    if name in ("out", "env", "env_kwargs", "vec_env", "seed"):
+        pytest.skip("owned by every run")
+    import re
+
+    try:
+        value = _other_value(name)
+    except StopIteration:
+        pytest.skip(f"{name} has no second valid value")
     flag = "--" + name.replace("_", "-")
-    with pytest.raises(optexp.ConfigError, match=f"^{flag} {value!r} has no effect with --"):
+    with pytest.raises(
+        optexp.ConfigError, match="^" + re.escape(f"{flag} {value!r} has no effect with --")
+    ):
         make_config({**base, name: value})
     ref_cfg = make_config(base)
+    if (tuple(sorted(combo.items())), name) not in RUN_INERT or (
+        name == "baseline" and combo.get("sampling") == "vine"  # refused outright
+    ):
+        return  # refused; the bit-for-bit run is made for one combination per key and family
 
     def after_one_iteration(cfg):
         torch.manual_seed(0)
-        a = get_algorithm(algo).from_config(cfg, make_env(cfg.env, cfg.num_envs, seed=cfg.seed))
+        a = build_algorithm(cfg, make_env(cfg.env, cfg.num_envs, seed=cfg.seed))[0]
         a.iteration()
         return {k: v for k, v in a.state_dict().items() if k in ("policy", "vf")}
 
@@ -559,6 +666,25 @@ def test_nan_at_first_iteration_leaves_no_folder(in_tmp, capsys):
     _expect_one_line(argv, "iteration 0", capsys, in_tmp)
 
 
+def test_vine_q_values_below_k_is_refused(in_tmp, capsys):
+    argv = ["train", "--sampling", "vine", "--vine-q-values", "3", "--no-progress"]
+    needle = "vine_q_values 3 gives no rollout-set state: each state takes K = 4 Q-values"
+    _expect_one_line([*argv, "--num-envs", "2"], needle, capsys, in_tmp)
+
+
+def test_failed_start_removes_the_empty_parents_it_made(in_tmp, capsys):
+    """--out x/y/z/run and the default runs/...: a start that fails leaves no empty folders."""
+    base = ["train", "--env", "optexp_test_envs:make_bad_second", "--env-kwargs"]
+    argv = [*base, '{"bad_step": 3}', *SMALL]
+    _expect_one_line(
+        [*argv, "--out", str(in_tmp / "x" / "y" / "z" / "run")], "iteration 0", capsys, in_tmp
+    )
+    _expect_one_line(argv, "iteration 0", capsys, in_tmp)  # runs/<name>
+    (in_tmp / "x").mkdir()  # a parent that existed before stays
+    _expect_one_line([*argv, "--out", str(in_tmp / "x" / "run")], "iteration 0", capsys, in_tmp)
+    assert (in_tmp / "x").is_dir()
+
+
 def test_nonfinite_parameters_stop_the_update(in_tmp, capsys, monkeypatch):
     """An update that writes NaN parameters stops the run; nothing NaN is checkpointed."""
     import torch
@@ -635,3 +761,182 @@ def test_max_kl_with_empirical_fisher_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and "--fisher analytic" in err[0]
     assert not (tmp_path / "r").exists()
+
+
+RESUME_REFUSALS = [  # issue 23, items 2-3: (mutation, extra flags, expected text)
+    (
+        lambda d: (d / "progress.csv").unlink(),
+        [],
+        "is missing but the newest checkpoint has done 2",
+    ),
+    (
+        lambda d: (d / "progress.csv").write_bytes(
+            b"".join((d / "progress.csv").read_bytes().splitlines(keepends=True)[:-1])
+        ),
+        ["--iters", "3"],
+        "holds rows for 1 of the 2 iterations the newest checkpoint has done",
+    ),
+    (None, ["--target-return", "60"], "target_return None -> 60.0 would not continue it"),
+    (None, ["--keep-checkpoints", "1"], "keep_checkpoints 3 -> 1 would not continue it"),
+    (None, ["--iters", "1"], "iters 2 -> 1 would not continue it, so nothing was changed"),
+]
+
+
+@pytest.mark.parametrize(
+    "mutate,flags,needle", RESUME_REFUSALS, ids=[c[2][:30] for c in RESUME_REFUSALS]
+)
+def test_resume_refusals(mutate, flags, needle, good_run, in_tmp, capsys):
+    d = _copy(good_run, in_tmp / "run")
+    if mutate is not None:
+        mutate(d)
+    _expect_one_line(["train", "--resume", str(d), *flags], needle, capsys, in_tmp)
+
+
+# --- issue 23, item 5: the last tracebacks, each through a real process --------------------
+
+FAULTY = "optexp_test_envs:make_faulty"
+SUBPROCESS_CASES = [
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "reset"}'],
+        "optexp_test_envs:make_faulty: reset() raised RuntimeError: the simulator failed to start",
+    ),
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "step"}'],
+        "step() raised RuntimeError: the simulator diverged",
+    ),
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "obs"}'],
+        "(its observation does not match its observation_space Box(-inf, inf, (2,), float32))",
+    ),
+    (
+        ["train", "--env", FAULTY, "--env-kwargs", '{"fault": "reward"}'],
+        "could not convert string to float: 'high' (its reward must be a number)",
+    ),
+    (["evaluate", "{d}", "--episodes", "1", "--video", "/proc/x.gif"], "folder '/proc' is"),
+    (["export", "{d}", "/proc/x.pt2"], "cannot write '/proc/x.pt2': folder '/proc' is not"),
+    (["export", "{d}", "/proc/sub/x.pt2"], "cannot write '/proc/sub/x.pt2': folder '/proc' is"),
+    (
+        ["train", "--policy-hidden", "65536", "65536"],
+        "--policy-hidden 65536 65536 makes a network of 4.3e+09 parameters (17.2 GB as float32",
+    ),
+]
+
+
+def _run_cli(args: list[str], cwd: Path, **env: str) -> subprocess.CompletedProcess:
+    path = os.pathsep.join([str(TESTS.parent / "src"), str(TESTS)])
+    return subprocess.run(
+        [sys.executable, "-m", "optexp.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONPATH": path, **env},
+    )
+
+
+def _assert_one_line(r: subprocess.CompletedProcess, needle: str) -> None:
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, r.stderr
+    assert len(lines) == 1 and lines[0].startswith("optexp: error: "), r.stderr
+    assert needle in lines[0], lines[0]
+
+
+SUBPROCESS_IDS = [
+    "env-reset",
+    "env-step",
+    "env-obs",
+    "env-reward",
+    "video-proc",
+    "export-proc",
+    "export-proc-sub",
+    "huge-net",
+]
+
+
+@pytest.mark.parametrize("args,needle", SUBPROCESS_CASES, ids=SUBPROCESS_IDS)
+def test_former_tracebacks_are_one_line_in_a_real_process(args, needle, good_run, tmp_path):
+    if "65536" in args:
+        from optexp.run.resources import available_memory
+
+        mem = available_memory()
+        if mem is None or mem > 100e9:  # the check would pass, and the test allocate 17 GB
+            pytest.skip("this machine could hold a 65536x65536 network")
+    d = _copy(good_run, tmp_path / "run")
+    before = _snapshot(tmp_path)
+    argv = [a.replace("{d}", str(d)) for a in args]
+    if argv[0] == "train":
+        argv += [*SMALL, "--out", str(tmp_path / "new")]
+    _assert_one_line(_run_cli(argv, tmp_path), needle)
+    assert _snapshot(tmp_path) == before  # nothing left behind, eval.json not written
+
+
+def test_network_memory_check_counts_the_parameters(tmp_path):
+    """The estimate is the networks' real parameter count (policy mean net + log-std aside)."""
+    from optexp.config import make_config
+    from optexp.run import resources
+    from optexp.run.trainer import build
+
+    cfg = make_config({"policy_hidden": (7, 5), "vf_hidden": (6,), "num_envs": 2})
+    c = build(cfg)
+    obs, act = 4, 1
+    assert resources.mlp_parameters([obs, 7, 5, act]) == (4 * 7 + 7) + (7 * 5 + 5) + (5 + 1)
+    n_policy = sum(p.numel() for p in c.policy.parameters())
+    assert n_policy <= resources.mlp_parameters([obs, 7, 5, 2 * act])
+    need = (
+        4
+        * resources.TRAINING_COPIES
+        * (resources.mlp_parameters([obs, 7, 5, 2]) + resources.mlp_parameters([obs + 1, 6, 1]))
+    )
+    resources.check_network_memory(cfg, c.env, available=need)
+    with pytest.raises(optexp.ConfigError, match="--policy-hidden 7 5 makes a network of 87 par"):
+        resources.check_network_memory(cfg, c.env, available=need - 1)
+    c.env.close()
+
+
+def test_train_checks_network_memory_before_building(tmp_path, monkeypatch):
+    from optexp.run import resources
+
+    monkeypatch.setattr(resources, "available_memory", lambda: 1000)
+    with pytest.raises(optexp.ConfigError, match="GB of memory is available: use smaller layers"):
+        optexp.train(out=str(tmp_path / "r"), policy_hidden=(7, 5), num_envs=2, progress=False)
+    assert not (tmp_path / "r").exists()
+
+
+def test_video_failures_come_before_any_episode(good_run, tmp_path):
+    """A classic-control task without pygame, and MuJoCo with a GL backend that is missing:
+    one line with the right hint, before evaluation (eval.json untouched), and none of
+    MuJoCo's "Exception ignored" tracebacks at exit."""
+    import importlib.util
+
+    if importlib.util.find_spec("pygame") is None:
+        d = tmp_path / "cp"
+        optexp.train(out=str(d), env="CartPole-v1", iters=1, steps_per_iter=200, num_envs=2)
+        r = _run_cli(["evaluate", str(d), "--video", str(tmp_path / "v.gif")], tmp_path)
+        _assert_one_line(r, "pip install 'optexp[video]' (pygame draws Gymnasium's classic")
+        assert not (d / "eval.json").exists() and not (tmp_path / "v.gif").exists()
+    d = tmp_path / "hop"
+    hopper = {"env": "Hopper-v5", "steps_per_iter": 64, "num_envs": 2, "policy_hidden": (4,)}
+    optexp.train(out=str(d), iters=1, vf_hidden=(4,), progress=False, **hopper)
+    r = _run_cli(
+        ["evaluate", str(d), "--video", str(tmp_path / "h.gif")], tmp_path, MUJOCO_GL="osmesa"
+    )
+    if r.returncode == 0:
+        pytest.skip("OSMesa renders on this machine")
+    _assert_one_line(r, "Hopper-v5 could not render (")
+    assert "MUJOCO_GL=egl (MUJOCO_GL is 'osmesa' here)" in r.stderr
+    assert "Exception ignored" not in r.stderr + r.stdout
+    assert not (d / "eval.json").exists()
+
+
+def test_predict_on_an_empty_batch_and_a_nan_observation(good_run):
+    import numpy as np
+
+    from optexp.errors import NonFiniteError
+
+    agent = optexp.load(good_run)
+    empty = agent.predict(np.zeros((0, 4), np.float32))
+    assert empty.shape == (0, 1) and empty.dtype == agent.predict(np.zeros(4)).dtype
+    with pytest.raises(NonFiniteError, match=r"obs holds a non-finite value \(nan at"):
+        agent.predict(np.array([0.0, np.nan, 0.0, 0.0]))
+    with pytest.raises(NonFiniteError, match="inf at index"):
+        agent.predict(np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, np.inf, 0.0]]))

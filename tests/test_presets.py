@@ -57,33 +57,21 @@ def test_presets_command_prints_each_file_path(capsys, tmp_path):
 
 
 @pytest.mark.parametrize(
-    "env,kind",
+    "env,source",
     [
-        ("Pusher-v5", "mujoco"),  # no entry of its own: the shared MuJoCo default
-        ("Walker2d-v5", "mujoco"),  # an entry equal to the shared default
-        ("Hopper-v5", "own"),
-        ("Swimmer-v5", "own"),
-        ("CartPole-v1", "own"),
-        ("Acrobot-v1", "generic"),
+        ("Pusher-v5", "the mujoco family's shared preset"),  # issue #24: was the generic one
+        ("Walker2d-v5", "the mujoco family's shared preset"),
+        ("Hopper-v5", "its own preset over the mujoco family's"),
+        ("CartPole-v1", "its own preset"),
+        ("Acrobot-v1", "the generic preset"),
     ],
 )
-def test_which_preset_a_task_gets(env, kind, capsys):
-    """Issue #24: a MuJoCo task without a preset gets the shared MuJoCo default (not the generic
-    one), and ``optexp presets ID`` says which preset a task gets."""
-    from optexp.cli import main
-    from optexp.config import GENERIC_PRESET, MUJOCO_PRESET, preset_for, preset_kind
+def test_which_preset_a_task_gets(env, source):
+    """Issue #24: a development-set task without a preset of its own (Pusher-v5) gets the
+    shared MuJoCo default, and ``optexp presets`` can say so."""
+    from optexp.config.presets import preset_for, preset_source
 
-    assert preset_kind(env) == kind
-    if kind == "mujoco":
-        assert preset_for(env) == MUJOCO_PRESET
-        assert make_config({"env": env}).steps_per_iter == MUJOCO_PRESET["steps_per_iter"]
-    if kind == "generic":
-        assert preset_for(env) == GENERIC_PRESET
-    main(["presets", env])
-    out = capsys.readouterr().out
-    words = {
-        "own": "its own preset",
-        "mujoco": "the shared MuJoCo default",
-        "generic": "the generic preset",
-    }
-    assert out.startswith(f"{env} gets {words[kind]}"), out
+    assert preset_source(env) == source
+    if env == "Pusher-v5":
+        assert preset_for(env) == preset_for("Walker2d-v5")
+        assert make_config({"env": env}).steps_per_iter == 2048

@@ -18,7 +18,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from optexp.config import ConfigError
+from optexp.errors import ConfigError
 from optexp.run.checkpoint import atomic_write_bytes
 
 LOCK = "run.lock"
@@ -149,6 +149,23 @@ class RunLock:
         if self.fd is not None:
             os.close(self.fd)  # closing drops the flock
             self.fd = None
+
+
+def missing_parents(path: Path) -> list[Path]:
+    """The folders above ``path`` that do not exist yet (deepest first): a start that fails
+    removes those it made (:func:`remove_empty`), so ``--out x/y/z/run`` leaves no ``x/y/z``."""
+    out, p = [], Path(path).absolute().parent
+    while not p.exists() and p != p.parent:
+        out.append(p)
+        p = p.parent
+    return out
+
+
+def remove_empty(folders: list[Path]) -> None:
+    """Remove each folder of ``folders`` (deepest first) that is empty; keep the others."""
+    for p in folders:
+        with contextlib.suppress(OSError):
+            p.rmdir()
 
 
 def remove_new_run(path: Path, created: bool) -> None:

@@ -9,6 +9,7 @@ batch before anything reads it.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -24,7 +25,11 @@ from optexp.core.advantages import (
 from optexp.core.guards import check_batch_finite
 from optexp.core.normalization import Normalizer
 from optexp.data import Batch, EpisodeStats, Sample, UpdateBatch
+from optexp.envs.base import VecEnv
 from optexp.models.values import ValueFunction
+from optexp.options import Choice, Flag, Int, Real, option
+from optexp.sampling.protocol import DiscountOptions
+from optexp.sampling.registry import SamplerSpec, register_sampler
 from optexp.sampling.single_path import SinglePathSampler
 
 VF_TARGETS: tuple[str, ...] = ("td_lambda", "monte_carlo")
@@ -177,3 +182,88 @@ class SinglePathGAE:
 
     def set_state(self, state: dict[str, Any]) -> None:
         self.sampler.set_state(state)
+
+
+@dataclass(kw_only=True)
+class SinglePathOptions(DiscountOptions):
+    """Single-path sampling with GAE (sec. 3.5.1, Eq. 26): batch, λ, targets, baseline."""
+
+    steps_per_iter: int = option(
+        "environment steps per iteration (batch size; a multiple of num_envs)",
+        check=Int(lo=1, hi=10**7),
+        default=20000,
+    )
+    lam: float = option("GAE λ (Eq. 26)", check=Real(lo=0.0, hi=1.0), default=0.97)
+    vf_target: str = option(
+        "value-fit targets: td_lambda (V + GAE, sec. 4.5's footnote) or monte_carlo (the "
+        "discounted return, Eq. 32)",
+        check=Choice(options=("td_lambda", "monte_carlo")),
+        default="td_lambda",
+    )
+    advantage: str = option(
+        "single-path advantage estimator: gae (GAE(γ, λ) from V, Eq. 26) or returns (chapter "
+        "3's Q̂, the discounted sum of future rewards along the trajectory, sec. 3.5.1, minus "
+        "--baseline)",
+        check=Choice(options=("gae", "returns")),
+        default="gae",
+    )
+    baseline: str = option(
+        "policy-gradient baseline: value_function (a fitted V: GAE's δ, or Q̂ − V with "
+        "--advantage returns, Algorithm 2), time (sec. 4.6.3's 'No VF': the batch's mean return "
+        "at each timestep; always on returns, no value function is fitted) or none (raw Q̂; "
+        "needs --advantage returns)",
+        check=Choice(options=("value_function", "time", "none")),
+        default="value_function",
+    )
+    normalize_rewards: bool = option(
+        "scale rewards by the running std of the discounted return", check=Flag(), default=False
+    )
+
+
+def build_single_path(
+    cfg: Any, env: VecEnv, normalizer: Normalizer, vf: ValueFunction | None
+) -> SinglePathGAE:
+    """The single-path source for ``cfg`` (its :class:`SinglePathOptions`, γ and seed)."""
+    sampler = SinglePathSampler(
+        env=env,
+        normalizer=normalizer,
+        seed=cfg.seed,
+        reward_scale_gamma=cfg.gamma if cfg.normalize_rewards else None,
+        return_gamma=cfg.gamma,  # the scale TRPO's step compares the advantages with
+    )
+    return SinglePathGAE(
+        sampler=sampler,
+        vf=vf,
+        steps=cfg.steps_per_iter,
+        gamma=cfg.gamma,
+        lam=cfg.lam,
+        vf_target=cfg.vf_target,
+        baseline=cfg.baseline,
+        advantage=cfg.advantage,
+    )
+
+
+def _single_path_unread(cfg: Any) -> tuple[str, ...]:
+    """Keys of the single-path options this baseline does not read."""
+    if cfg.baseline == "time":  # always on returns: no λ, no estimator choice, no V targets
+        return ("lam", "vf_target", "advantage")
+    if cfg.baseline == "none":  # raw Q̂ (advantage returns): no λ, no V
+        return ("lam", "vf_target")
+    return ()
+
+
+def _single_path_steps(cfg: Any, source: SinglePathGAE) -> int:
+    n = source.sampler.env.num_envs
+    return -(-source.steps // n) * n  # T = ⌈steps / N⌉ vector steps of N environments
+
+
+register_sampler(
+    SamplerSpec(
+        name="single_path",
+        options=(SinglePathOptions,),
+        uses_value_function=lambda cfg: cfg.baseline == "value_function",
+        unread=_single_path_unread,
+        max_steps=_single_path_steps,
+        build=build_single_path,
+    )
+)
