@@ -18,8 +18,10 @@ on it (``__torch_function__``) gives a ``Tracked`` result that carries
   - ``detached``: a gradient cut outright — ``.detach()``, an op under ``torch.no_grad()``, or
     ``Distribution.sample()`` of a distribution whose parameters require grad outside
     ``scg.sample``. Always wrong in a cost or a distribution.
-  - ``nan``: an op that produced NaN in a value that carries a gradient (``sqrt`` of a negative,
-    later masked by ``torch.where``): the value may be finite, its gradient is NaN.
+  - ``nan``: a NaN in a value that carries a gradient, hidden by an op that selects around it
+    (``torch.where(x > 0, sqrt(x), 0)``, ``masked_fill``, indexing, ``nan_to_num``, ``clamp``):
+    the value is finite, its gradient NaN. A NaN that is not hidden reaches the cost, whose
+    finiteness check names it.
 
 A *sink* — a recorded cost, or the parameters of a distribution given to ``scg.sample`` — is
 checked by :func:`check_sink`: a ``detached`` or ``nan`` hazard raises; a ``step`` hazard raises
@@ -230,6 +232,14 @@ def _grad_inputs(args: tuple) -> list[Tensor]:
     return out
 
 
+# Ops whose result can leave out some of their input's elements (and so hide a NaN in it).
+_SELECTS = frozenset(
+    {"where", "masked_fill", "masked_fill_", "masked_select", "masked_scatter", "__getitem__",
+     "gather", "index_select", "take", "take_along_dim", "nan_to_num", "nan_to_num_", "nansum",
+     "nanmean", "fmax", "fmin", "clamp", "clip", "relu", "select", "narrow"}
+)  # fmt: skip
+
+
 def _new_hazards(name: str, args: tuple, out: Any, prov: frozenset, haz: tuple) -> tuple:
     """``(hazards of the result, step hazard of its gradient-free parts or None)``."""
     ins = _grad_inputs(args)
@@ -251,13 +261,25 @@ def _new_hazards(name: str, args: tuple, out: Any, prov: frozenset, haz: tuple) 
         if drops_gradient(outs)
         else None
     )
-    if not any(h.kind == "nan" for h in haz):
-        for o in outs:
-            if not _dead(o) and o.is_floating_point() and bool(o.isnan().any()):
+    if name in _SELECTS and not any(h.kind == "nan" for h in haz):
+        # A NaN in a value that carries a gradient disappears from the forward values only
+        # through an op that selects around it; elsewhere it reaches the cost, whose finiteness
+        # check names it. Checking the selecting ops' inputs costs one reduction per selection.
+        for i in ins:
+            if i.is_floating_point() and bool(i.isnan().any()):
                 return _merge(
-                    haz, (Hazard(kind="nan", op=name, targets=tuple(ins), sites=prov),)
+                    haz,
+                    (Hazard(kind="nan", op=_producer(i, name), targets=tuple(ins), sites=prov),),
                 ), step
     return haz, step
+
+
+def _producer(t: Tensor, default: str) -> str:
+    """The op that made ``t`` (from its autograd node, past aliases and views): ``"sqrt"``."""
+    fn = t.grad_fn
+    while fn is not None and type(fn).__name__.startswith(("Alias", "View")) and fn.next_functions:
+        fn = fn.next_functions[0][0]
+    return type(fn).__name__.split("Backward")[0].lower() if fn is not None else default
 
 
 def _dead(o: Tensor) -> bool:
