@@ -149,8 +149,8 @@ breaks = [
     (
         "no_grad hazard",
         "src/optexp/scg/tracked.py",
-        '    if not torch.is_grad_enabled():\n        return _merge(haz, (Hazard("detached"',
-        '    if False:\n        return _merge(haz, (Hazard("detached"',
+        "    if not torch.is_grad_enabled():\n        return _merge(",
+        "    if False:\n        return _merge(",
         "round_trips",
     ),
     (
