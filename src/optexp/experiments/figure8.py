@@ -59,6 +59,7 @@ def setting(gamma: float, lam: float) -> str:
 
 VF_TARGETS = ("monte_carlo", "td_lambda")
 TARGET_LABEL = {"monte_carlo": "Monte Carlo V targets (Eq. 32)", "td_lambda": "TD(λ) V targets"}
+SHORT_LABEL = {"monte_carlo": "MC V targets", "td_lambda": "TD(λ) V targets"}
 
 
 def _check_target(vf_target: str) -> None:
@@ -203,6 +204,7 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
     groups = collect(grid, out)
     gammas = tuple(sorted({float(c.config["gamma"]) for c in grid if c.setting != NO_VF}))
     label = TARGET_LABEL[str(grid[0].config["vf_target"])]
+    short = SHORT_LABEL[str(grid[0].config["vf_target"])]
     m, se, n = heat_values(groups, gammas, lams, iters)
     lines = [
         f"Mean episode return after {iters} iterations (mean ± s.e. over seeds; n seeds); {label}.",
@@ -262,7 +264,7 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
             ["λ sweep"],
             [*(f"λ={lm:g}" for lm in lams), "No VF"],
             out / "figure8-curves.png",
-            title=f"Figure 8 left (optexp): cart-pole, γ = {CURVE_GAMMA:g}, {label}",
+            title=f"Figure 8 left (optexp): γ = {CURVE_GAMMA:g}, {short}",
         )
     if np.isfinite(m).any():
         paths["heatmap"] = plot_heatmap(
@@ -272,6 +274,6 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
             out / "figure8-heatmap.png",
             row_label="γ",
             col_label="λ",
-            title=f"Figure 8 right (optexp): return after {iters} iterations, {label}",
+            title=f"Figure 8 right (optexp): return after {iters} iterations, {short}",
         )
     return paths

@@ -179,6 +179,7 @@ def reproduce(
     if groups:
         paths["plot"] = plot_panels(
             groups, shown, settings, out / f"{figure}.png",
-            title=f"{figure.capitalize()} (optexp): γ = {GAMMA:g}, {label}, mean ± s.e.",
+            title=f"{figure.capitalize()}: γ = {GAMMA:g}, "
+            + ("MC V targets" if vf_target == "monte_carlo" else "TD(λ) V targets"),
         )  # fmt: skip
     return paths
