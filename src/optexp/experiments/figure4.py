@@ -373,7 +373,7 @@ def summarize(
     if plot_groups:
         paths["plot"] = plot_panels(
             plot_groups, tasks, curve_names, out / "figure4.png",
-            title="Figure 4 (optexp): chapter 3's estimator, equal step budgets",
+            title="Figure 4 (optexp), equal step budgets",
             x="env_steps",
         )  # fmt: skip
     return paths
