@@ -74,8 +74,10 @@ def stale_keys(cell: Cell, out: Path) -> list[str]:
         return []
     stored = json.loads(path.read_text())
     done = (cell.folder(out) / DONE).is_file()
+    from optexp.config import owned_only
+
     bad = []
-    for key, want in cell.config.items():
+    for key, want in owned_only(cell.config).items():  # the keys its run reads
         if key == "iters" and not done:
             continue
         if key not in stored or _jsonable(key, want) != stored[key]:
@@ -124,7 +126,9 @@ def run_cell(cell: Cell, out: str) -> dict[str, Any]:
     (d / FAILED).unlink(missing_ok=True)
     t0 = time.perf_counter()
     try:
-        cfg = {**cell.config, "seed": cell.seed, "progress": False}
+        from optexp.config import owned_only
+
+        cfg = owned_only({**cell.config, "seed": cell.seed, "progress": False})
         if cell_status(cell, Path(out)) == "partial":
             res = optexp.train(resume=run, iters=cfg.get("iters"), progress=False)
         else:
