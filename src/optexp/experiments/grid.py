@@ -336,6 +336,10 @@ def plot_panels(
             ax.fill_between(xs, m - se, m + se, color=f"C{i % 10}", alpha=0.2, lw=0)
         ax.set_title(t)
         ax.set_xlabel(x.replace("_", " "))
+        if x == "env_steps":  # 120k, not 120000: the tick labels must not run together
+            from matplotlib.ticker import FuncFormatter
+
+            ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v / 1000:g}k"))
         ax.set_ylabel("mean episode return")
         ax.grid(alpha=0.3)
     handles: dict[str, Any] = {}
