@@ -234,7 +234,7 @@ def test_resume_extends_updates_config_and_logs(run3, tmp_path, capsys):
     assert "resume: iters 3 -> 5" in (d / "changes.log").read_text()
     res = optexp.train(resume=d, progress=False)
     assert res.status == "already_finished"
-    assert "is already finished (5 of 5 iterations done)" in capsys.readouterr().out
+    assert "is already finished (5 of 5 iterations done; to continue it" in capsys.readouterr().out
     # the same value as saved is not a change, and is accepted
     assert optexp.train(resume=d, seed=0, max_kl=0.01, progress=False).status == "already_finished"
     with pytest.raises(optexp.ConfigError, match="cannot change --max-kl when resuming"):
@@ -263,7 +263,7 @@ def test_failed_start_leaves_nothing_and_alias_names_the_same_folder(tmp_path, m
     assert folder_name("cartpole", "trpo", 0) == folder_name("ContinuousCartPole-v0", "trpo", 0)
     with pytest.raises(Exception, match="non-finite"):
         optexp.train(env="optexp_test_envs:make_bad_second", env_kwargs={"bad_step": 3}, **SMALL)
-    assert not any((tmp_path / "runs").iterdir())
+    assert not (tmp_path / "runs").exists()  # nor the empty runs/ it made
     res = optexp.train(env="cartpole", iters=1, **SMALL)
     assert res.run_dir == Path("runs/ContinuousCartPole-v0-trpo-s0")  # not ...-2
     res2 = optexp.train(env="ContinuousCartPole-v0", iters=1, **SMALL)
@@ -380,7 +380,8 @@ def test_help_version_print_config(tmp_path, monkeypatch, capsys):
 def test_presets_lists_env_presets_and_files(capsys):
     main(["presets"])
     out = capsys.readouterr().out
-    assert "Hopper-v5" in out and "steps_per_iter=2048" in out
+    assert "Hopper-v5" in out and "--steps-per-iter 2048" in out
+    assert "--policy-hidden 64 64 " in out and "--normalize-obs" in out  # as the flags take them
     assert "cartpole-quick" in out and "a quick check" in out
     cfg = optexp.make_config(config_file="cartpole-quick")
     assert cfg.iters == 20 and cfg.target_return == 950.0
