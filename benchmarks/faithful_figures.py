@@ -36,7 +36,7 @@ def diff(a: tuple[float, float, int], b: tuple[float, float, int]) -> str:
 def figure4_rows() -> None:
     settings = ("trpo", "trpo-gae", "trpo-time", "trpo-vf", "vine", "npg", "empirical", "max-kl",
                 "cem", "cma")  # fmt: skip
-    tasks = ("cartpole", "hopper", "walker")
+    tasks = ("cartpole", "swimmer", "hopper", "walker")
     grid = figure4.cells(tasks=tasks, settings=settings)
     groups = collect(grid, OUT / "figure4-ch3")
     print("Figure 4 (return over the last 10% of the steps; steps used; median KL per step)")
