@@ -132,3 +132,19 @@ def test_a_signal_inside_deferred_waits_for_the_block(monkeypatch):
         work()
     assert done == ["checkpoint", "checksum"] and e.value.signum == signal.SIGTERM
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+
+
+def test_an_ignored_signal_stays_ignored():
+    """Under ``nohup`` SIGHUP is ignored: a run must not start stopping on it."""
+    old = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+
+        @signals.stop_on_signals
+        def work() -> object:
+            os.kill(os.getpid(), signal.SIGHUP)  # ignored: no Stopped
+            return signal.getsignal(signal.SIGHUP), signal.getsignal(signal.SIGTERM)
+
+        hup, term = work()
+        assert hup is signal.SIG_IGN and term is signals._handler
+    finally:
+        signal.signal(signal.SIGHUP, old)

@@ -67,8 +67,8 @@ def _installed() -> Iterator[None]:
     old = {}
     for s in SIGNALS:
         prev = signal.getsignal(s)
-        if s == signal.SIGINT and prev is signal.SIG_IGN:
-            continue  # a background job that ignores Ctrl-C keeps ignoring it
+        if prev is signal.SIG_IGN:
+            continue  # ignored on purpose (nohup ignores SIGHUP, `cmd &` SIGINT): stays ignored
         old[s] = prev
         signal.signal(s, _handler)
     _active[0] += 1
