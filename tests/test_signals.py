@@ -141,10 +141,14 @@ def test_an_ignored_signal_stays_ignored():
 
         @signals.stop_on_signals
         def work() -> object:
-            os.kill(os.getpid(), signal.SIGHUP)  # ignored: no Stopped
+            try:
+                os.kill(os.getpid(), signal.SIGHUP)  # ignored: no Stopped
+                time.sleep(0.05)
+            except signals.Stopped:
+                return "stopped"
             return signal.getsignal(signal.SIGHUP), signal.getsignal(signal.SIGTERM)
 
-        hup, term = work()
-        assert hup is signal.SIG_IGN and term is signals._handler
+        got = work()
+        assert got == (signal.SIG_IGN, signals._handler), got
     finally:
         signal.signal(signal.SIGHUP, old)
