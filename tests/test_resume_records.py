@@ -106,6 +106,18 @@ def test_a_change_that_would_not_run_is_refused_and_nothing_written(change, run2
     assert after == before  # no changes.log line, config.json as it was
 
 
+def test_progress_flag_on_a_finished_run_is_no_error(run2, tmp_path, capsys):
+    """--progress only says how this command shows the run: a finished run shows nothing,
+    so scripts that always pass it get the "already finished" answer, and nothing is written."""
+    d = _copy(run2, tmp_path / "run")
+    before = _state(d)
+    assert optexp.train(resume=d, progress=True).status == "already_finished"
+    assert "is already finished" in capsys.readouterr().out
+    after = _state(d)
+    after.pop("run.lock", None), before.pop("run.lock", None)
+    assert after == before
+
+
 def test_iters_after_total_steps_records_the_cleared_budget(tmp_path, capsys):
     d = tmp_path / "run"
     optexp.train(out=str(d), total_steps=400, **SMALL)

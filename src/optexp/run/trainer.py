@@ -169,7 +169,10 @@ def _resume(run_dir: Path, overrides: dict[str, Any]) -> RunResult:
             progress_prefix(run_dir / "progress.csv", start)  # missing or short: refused
         why = finished_reason(cfg, start, stopped, saved_target, steps)
         if why is not None:
-            if changes:  # nothing would use them: refuse rather than record a no-op
+            # nothing would use them: refuse rather than record a no-op (--progress only says
+            # how this command shows a run, and a finished run shows nothing)
+            changes = [ch for ch in changes if not ch.startswith("progress ")]
+            if changes:
                 raise ConfigError(
                     f"run {run_dir} is already finished ({why}); {'; '.join(changes)} would not "
                     "continue it, so nothing was changed"
