@@ -330,6 +330,24 @@ class TrainConfig:
         check=Choice(options=_vec_envs, what="vector-env backend"),
         default="auto",
     )
+    backend: str = _doc(
+        "where single-path sampling runs: local (this process) or ray (--workers Ray actors, "
+        "each with its own vector env; the observation normalizer is then updated once per "
+        "batch; pip install 'optexp[ray]')",
+        check=Choice(options=("local", "ray")),
+        default="local",
+    )
+    workers: int = _doc(
+        "Ray sampling actors for --backend ray (each steps num_envs / workers environments)",
+        check=Int(lo=1, hi=4096),
+        default=2,
+    )
+    ray_address: str = _doc(
+        "Ray cluster address for --backend ray (e.g. from `ray start --head`; default: start "
+        "a local Ray)",
+        check=Text(),
+        default="",
+    )
     seed: int = _doc(
         "one seed for environments, sampling and initialization",
         check=Int(lo=0, hi=2**31 - 1),
@@ -544,6 +562,7 @@ class TrainConfig:
             )
         if check_inert:
             self._check_inert(inherited or {})
+        self._check_backend(check_inert)
         if self.kl == "max" and self.fisher == "empirical":
             raise ConfigError(
                 "--kl max constrains every state's own KL, whose Hessian is the analytic Fisher: "
@@ -561,6 +580,30 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def _check_backend(self, check_inert: bool) -> None:
+        """``--backend ray`` runs single-path sampling of the policy-gradient family; its
+        options mean nothing to ``--backend local``."""
+        if self.backend == "local":
+            for name in ("workers", "ray_address"):
+                if check_inert and getattr(self, name) != _default(name):
+                    flag = "--" + name.replace("_", "-")
+                    raise ConfigError(
+                        f"{flag} {getattr(self, name)!r} has no effect with --backend local: "
+                        "add --backend ray, or leave it out"
+                    )
+            return
+        if self.algo not in _PG or self.sampling != "single_path":
+            what = f"--algo {self.algo}" if self.algo not in _PG else "--sampling vine"
+            raise ConfigError(
+                f"--backend {self.backend} samples single paths for trpo, npg or vpg, not "
+                f"{what}: use --backend local"
+            )
+        if self.workers > self.num_envs:
+            raise ConfigError(
+                f"--workers {self.workers} is more than num_envs {self.num_envs} (each Ray "
+                "worker steps at least one environment): lower --workers or raise --num-envs"
+            )
 
     def _check_inert(self, inherited: dict[str, Any]) -> None:
         """One-line :class:`ConfigError` for an explicit value of a flag this run ignores."""

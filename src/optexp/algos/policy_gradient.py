@@ -25,7 +25,7 @@ from optexp.core.normalization import Normalizer
 from optexp.models.actor import actor_from_config, obs_size
 from optexp.models.values import ValueFitter, ValueFunction
 from optexp.sampling.gae import SinglePathGAE
-from optexp.sampling.protocol import SampleSource, check_source
+from optexp.sampling.protocol import SampleSource, StepSampler, check_source
 from optexp.sampling.single_path import SinglePathSampler
 
 if TYPE_CHECKING:
@@ -102,9 +102,15 @@ class PolicyGradientAlgorithm:
 
             source = VineSampler.from_config(cfg, env, normalizer)
         else:
-            sampler = SinglePathSampler(
-                env=env, normalizer=normalizer, seed=cfg.seed, reward_scale_gamma=reward_gamma
-            )
+            sampler: StepSampler
+            if cfg.backend == "ray":  # Ray actors (optexp.sampling.ray_sampler)
+                from optexp.sampling.ray_sampler import RaySampler
+
+                sampler = RaySampler.from_config(cfg, env, normalizer)
+            else:
+                sampler = SinglePathSampler(
+                    env=env, normalizer=normalizer, seed=cfg.seed, reward_scale_gamma=reward_gamma
+                )
             source = SinglePathGAE(
                 sampler=sampler,
                 vf=vf,

@@ -134,6 +134,19 @@ def add_reproduce_parser(sub: argparse._SubParsersAction) -> None:
         help="parallel worker processes (default: min(2, CPU cores))",
     )
     r.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="run the cells as local processes (default) or as Ray tasks (--workers in flight; "
+        "pip install 'optexp[ray]')",
+    )
+    r.add_argument(
+        "--ray-address",
+        default="",
+        help="Ray cluster address for --backend ray (e.g. from `ray start --head`; default: "
+        "start a local Ray); --out must be on a file system every node sees",
+    )
+    r.add_argument(
         "--retry-failed",
         action="store_true",
         help="rerun cells that failed before (their error is in <cell>/failed.txt); by default "
@@ -165,6 +178,8 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
         "figure9": ("--steps", "--tasks", "--algos"),
         "figure10": ("--steps", "--tasks", "--algos"),
     }[fig]
+    if args.ray_address and args.backend != "ray":
+        raise ConfigError("--ray-address has no effect with --backend local: add --backend ray")
     for flag, v in given.items():
         if v is not None and flag not in allowed:
             raise ConfigError(f"{flag} does not apply to {fig} (it takes {', '.join(allowed)})")
@@ -181,6 +196,8 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             settings=_check_subset("setting", args.algos, figure4.SETTINGS, fig),
             workers=args.workers,
             retry_failed=args.retry_failed,
+            backend=args.backend,
+            ray_address=args.ray_address,
         )
     elif fig == "figure8":
         from optexp.experiments import figure8
@@ -196,6 +213,8 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             steps=args.steps,
             workers=args.workers,
             retry_failed=args.retry_failed,
+            backend=args.backend,
+            ray_address=args.ray_address,
         )
     else:
         from optexp.experiments import figure9
@@ -211,6 +230,8 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             steps=args.steps,
             workers=args.workers,
             retry_failed=args.retry_failed,
+            backend=args.backend,
+            ray_address=args.ray_address,
         )
     return paths
 

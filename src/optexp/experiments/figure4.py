@@ -174,6 +174,8 @@ def reproduce(
     settings: tuple[str, ...] = SETTINGS,
     workers: int = 2,
     retry_failed: bool = False,
+    backend: str = "local",
+    ray_address: str = "",
     log: Any = print,
 ) -> dict[str, Path]:
     """Run (or continue) the grid, then write ``figure4.png``, ``summary.md`` and
@@ -189,7 +191,15 @@ def reproduce(
         msg = r.get("error") or f"final return {r['final_return']:.1f}"
         log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
 
-    run_grid(grid, out, workers=workers, retry_failed=retry_failed, on_done=done)
+    run_grid(
+        grid,
+        out,
+        workers=workers,
+        retry_failed=retry_failed,
+        on_done=done,
+        backend=backend,
+        ray_address=ray_address,
+    )
     return summarize(grid, out, tasks, settings)
 
 

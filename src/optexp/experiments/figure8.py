@@ -118,6 +118,8 @@ def reproduce(
     steps: int | None = None,
     workers: int = 1,
     retry_failed: bool = False,
+    backend: str = "local",
+    ray_address: str = "",
     log: Any = print,
 ) -> dict[str, Path]:
     """Run (or continue) the grid, then write ``figure8-curves.png``, ``figure8-heatmap.png``,
@@ -134,7 +136,15 @@ def reproduce(
         msg = r.get("error") or f"final return {r['final_return']:.1f}"
         log(f"  [{n_done[0]}] {r['setting']}/s{r['seed']}: {msg}")
 
-    run_grid(grid, out, workers=workers, retry_failed=retry_failed, on_done=done)
+    run_grid(
+        grid,
+        out,
+        workers=workers,
+        retry_failed=retry_failed,
+        on_done=done,
+        backend=backend,
+        ray_address=ray_address,
+    )
     return summarize(grid, out, iters=iters, lams=lams)
 
 

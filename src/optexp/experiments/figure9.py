@@ -136,6 +136,8 @@ def reproduce(
     steps: int | None = None,
     workers: int = 1,
     retry_failed: bool = False,
+    backend: str = "local",
+    ray_address: str = "",
     log: Any = print,
 ) -> dict[str, Path]:
     """Run (or continue) the grid, then write ``<figure>.png``, ``summary.md`` and
@@ -153,7 +155,15 @@ def reproduce(
         msg = r.get("error") or f"final return {r['final_return']:.1f}"
         log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
 
-    run_grid(grid, out, workers=workers, retry_failed=retry_failed, on_done=done)
+    run_grid(
+        grid,
+        out,
+        workers=workers,
+        retry_failed=retry_failed,
+        on_done=done,
+        backend=backend,
+        ray_address=ray_address,
+    )
     shown = tuple(dict.fromkeys(c.task for c in grid))
     groups = collect(grid, out)
     (out / "summary.md").write_text(summary_table(groups, shown, settings) + "\n")

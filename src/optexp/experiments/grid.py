@@ -167,13 +167,18 @@ def run_grid(
     workers: int = 1,
     retry_failed: bool = False,
     on_done: Callable[[dict[str, Any]], None] | None = None,
+    backend: str = "local",
+    ray_address: str = "",
 ) -> list[dict[str, Any]]:
     """Run every unfinished cell, ``workers`` processes at a time; return their summaries.
 
     Finished cells are skipped; cells with a checkpoint resume; failed cells are skipped unless
     ``retry_failed`` (their error is in ``failed.txt``). Raises :class:`StaleCellError` before
-    running anything if a cell's folder holds a run made with other settings.
+    running anything if a cell's folder holds a run made with other settings. With
+    ``backend="ray"`` the cells are Ray tasks (:func:`run_grid_ray`) instead of local processes.
     """
+    if backend not in ("local", "ray"):
+        raise ValueError(f"grid backend {backend!r} unknown: use local or ray")
     out = Path(out)
     check_not_stale(cells, out)
     todo = []
@@ -187,6 +192,8 @@ def run_grid(
     results: list[dict[str, Any]] = []
     if not todo:
         return results
+    if backend == "ray":
+        return run_grid_ray(todo, out, workers=workers, address=ray_address, on_done=on_done)
     if workers <= 1:
         for c in todo:
             r = run_cell(c, str(out))
@@ -204,6 +211,44 @@ def run_grid(
                 results.append(r)
                 if on_done:
                     on_done(r)
+    return results
+
+
+def run_grid_ray(
+    todo: Sequence[Cell],
+    out: Path,
+    *,
+    workers: int,
+    address: str = "",
+    on_done: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """:func:`run_cell` for each cell as a Ray task (one CPU each), at most ``workers`` in
+    flight, on the cluster at ``address`` (empty: a local Ray). ``out`` must be a folder every
+    node sees (a shared file system). A task whose worker dies is retried by Ray, and
+    :func:`run_cell` resumes the cell from its newest checkpoint, as a rerun of the grid does."""
+    from optexp.ray_cluster import init_ray
+
+    ray = init_ray(address)
+    task = ray.remote(num_cpus=1, max_retries=3)(run_cell)
+    queue = list(todo)
+    pending: dict[Any, Cell] = {}
+    results: list[dict[str, Any]] = []
+    while queue or pending:
+        while queue and len(pending) < max(1, workers):
+            c = queue.pop(0)
+            pending[task.remote(c, str(out.resolve()))] = c
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            c = pending.pop(ref)
+            try:
+                r = ray.get(ref)
+            except ray.exceptions.RayError as e:  # retries spent: recorded like a failed cell
+                msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+                (c.folder(out) / FAILED).write_text(f"{type(e).__name__}: {msg}\n")
+                r = {"task": c.task, "setting": c.setting, "seed": c.seed, "error": msg}
+            results.append(r)
+            if on_done:
+                on_done(r)
     return results
 
 

@@ -22,6 +22,8 @@ RESUMABLE = (
     "progress",
     "checkpoint_every",
     "keep_checkpoints",
+    "workers",  # --backend ray: the batch does not depend on the number of actors
+    "ray_address",
 )
 _IGNORED = ("out",)  # the folder may have been moved
 

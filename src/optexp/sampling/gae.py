@@ -18,7 +18,7 @@ from optexp.core.guards import check_batch_finite
 from optexp.core.normalization import Normalizer
 from optexp.data import Batch, EpisodeStats, Sample, UpdateBatch
 from optexp.models.values import ValueFunction
-from optexp.sampling.single_path import SinglePathSampler
+from optexp.sampling.protocol import StepSampler
 
 VF_TARGETS: tuple[str, ...] = ("td_lambda", "monte_carlo")
 BASELINES: tuple[str, ...] = ("value_function", "time")
@@ -45,7 +45,7 @@ class SinglePathGAE:
     def __init__(
         self,
         *,
-        sampler: SinglePathSampler,
+        sampler: StepSampler,
         vf: ValueFunction | None,
         steps: int,
         gamma: float,

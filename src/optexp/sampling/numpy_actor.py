@@ -71,17 +71,30 @@ class NumpyActor:
                 np.tanh(h, out=h)
         return h
 
+    def noise(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+        """The random draws :meth:`act_with` turns into actions for ``shape`` states:
+        ``[*shape, d]`` standard normals (Gaussian) or ``[*shape, 1]`` uniforms (categorical).
+        Drawing ``(T, N)`` at once gives the draws of ``T`` successive ``(N,)`` calls."""
+        if self.kind == "gaussian":
+            assert self.log_std is not None
+            return rng.standard_normal((*shape, self.log_std.size))
+        return rng.random((*shape, 1))
+
     def act(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Returns actions (``[N, d]`` float32 or ``[N]`` int64) and log π(a|s) ``[N]``."""
+        return self.act_with(obs, self.noise(rng, (obs.shape[0],)))
+
+    def act_with(self, obs: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`act` with the draws given (``noise`` from :meth:`noise`, ``[N, ·]``)."""
         out = self._net(obs)
         if self.kind == "gaussian":
-            z = rng.standard_normal(out.shape)
+            z = noise
             a = out + z * self.std
             logp = -0.5 * (z * z).sum(-1) + self.logp_const
             return a.astype(np.float32), logp
         out = out - out.max(-1, keepdims=True)
         logp_all = out - np.log(np.exp(out).sum(-1, keepdims=True))
-        u = rng.random((out.shape[0], 1))
+        u = noise
         a = (np.exp(logp_all).cumsum(-1) < u).sum(-1)
         a = np.minimum(a, out.shape[1] - 1)
         return a.astype(np.int64), logp_all[np.arange(out.shape[0]), a]

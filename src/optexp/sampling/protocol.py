@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from torch import nn
 
     from optexp.core.normalization import Normalizer
-    from optexp.data import Sample
+    from optexp.data import Batch, Sample
 
 
 @runtime_checkable
@@ -38,6 +38,21 @@ class SampleSource(Protocol):
         ...
 
     def collect(self, policy: nn.Module) -> Sample: ...
+
+    def get_state(self) -> dict[str, Any]: ...
+
+    def set_state(self, state: dict[str, Any]) -> None: ...
+
+
+class StepSampler(Protocol):
+    """The raw single-path simulator under :class:`~optexp.sampling.gae.SinglePathGAE`:
+    :class:`~optexp.sampling.single_path.SinglePathSampler` (this process) or
+    :class:`~optexp.sampling.ray_sampler.RaySampler` (Ray actors)."""
+
+    @property
+    def normalizer(self) -> Normalizer: ...
+
+    def collect(self, policy: nn.Module, n_steps: int) -> Batch: ...
 
     def get_state(self) -> dict[str, Any]: ...
 
