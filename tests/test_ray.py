@@ -79,6 +79,7 @@ def test_ray_batches_equal_the_local_samplers_and_survive_a_killed_actor(monkeyp
     """Hopper-v5, 5 environments over 2 actors (3 + 2), reward scaling on: three batches bit
     for bit the local sampler's; then one actor is killed (SIGKILL) while the next batch is in
     flight: it is replaced, its share collected again, and the batches stay the local ones."""
+    pytest.importorskip("mujoco", reason="the mujoco extra is not installed")
     env, local = _sampler("Hopper-v5", 5)
     ref = _batches(local, _policy(env), 5, 1500)
     assert sum(len(b.episode_returns) for b in ref) > 5  # episodes end and reset within batches

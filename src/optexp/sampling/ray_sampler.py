@@ -128,6 +128,7 @@ class EnvWorker:
         full = np.zeros((self.num_envs, *obs_shape), np.float64)  # the local sampler's layout
         o = norm(self.raw_obs)
         t_env = 0.0
+        cpu0, wall0 = time.process_time(), time.perf_counter()
         for t in range(T):
             full[lo:hi] = o
             a_full, logp_full = actor.act_with(full, noise[t])
@@ -159,6 +160,8 @@ class EnvWorker:
             "raw_obs": np.array(self.raw_obs),
             "env_states": self.env_states(),
             "time_env": t_env,
+            "cpu": time.process_time() - cpu0,
+            "wall": time.perf_counter() - wall0,
         }
 
 
@@ -215,6 +218,8 @@ class RaySampler:
         self.max_replacements = max_replacements
         self.replacements = 0  # actors replaced over the run (a diagnostic)
         self.time_env = 0.0  # seconds the actors spent in env.step, summed, last batch
+        self.worker_cpu: list[float] = []  # CPU seconds of each actor's share, last batch
+        self.worker_wall: list[float] = []  # and its wall-clock seconds
         self.ray = init_ray(address, min_cpus=workers)
         self._actor_cls = self.ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(EnvWorker)
         self.workers = [self._new_worker(w) for w in range(len(self.blocks))]
@@ -271,6 +276,8 @@ class RaySampler:
         )  # the one broadcast of the iteration: weights, normalizer state, action noise
         parts = self._gather(shared, T)
         self.time_env = sum(p["time_env"] for p in parts)
+        self.worker_cpu = [p["cpu"] for p in parts]
+        self.worker_wall = [p["wall"] for p in parts]
         cat = {k: np.concatenate([p[k] for p in parts], axis=1) for k in _JOINED}
         self.raw_obs = np.concatenate([p["raw_obs"] for p in parts], axis=0)
         self.env_states = [s for p in parts for s in p["env_states"]]
