@@ -67,7 +67,7 @@ def main() -> None:
         b_ray = ray_s.collect(policy, a.steps)
         c3, t3 = time.process_time(), time.perf_counter()
         if i == 0:
-            print(f"warm-up: Ray start and first batch {t3 - t0:.1f} s, local batch {t2 - t1:.2f} s")
+            print(f"warm-up: Ray start + first batch {t3 - t0:.1f} s, local batch {t2 - t1:.2f} s")
             continue
         times["local"].append(t2 - t1)
         times["ray"].append(t3 - t2)

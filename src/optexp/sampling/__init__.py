@@ -7,6 +7,8 @@
   :class:`~optexp.sampling.vine.VineSampler` (sec. 3.5.2).
 * :class:`SinglePathSampler` — the raw single-path simulator under ``SinglePathGAE``:
   ``collect(policy, n_steps) -> Batch``, time-major ``[T, N]`` steps.
+  :class:`~optexp.sampling.ray_sampler.RaySampler` (``--backend ray``) has the same interface
+  and gives the same batches from Ray actors (imported only when chosen: it needs Ray).
 """
 
 from optexp.data import Batch
