@@ -36,16 +36,19 @@ def test_a_local_run_and_grid_never_import_ray(tmp_path):
 @pytest.mark.parametrize(
     ("overrides", "match"),
     [
-        ({"workers": 3}, r"--workers 3 has no effect with --backend local"),
-        ({"ray_address": "auto"}, r"--ray-address 'auto' has no effect with --backend local"),
-        ({"backend": "ray", "algo": "cem"}, r"not --algo cem: use --backend local"),
-        ({"backend": "ray", "sampling": "vine"}, r"not --sampling vine"),
+        ({"workers": 3}, r"--workers 3 has no effect .* read with --backend ray"),
+        ({"ray_address": "auto"}, r"--ray-address 'auto' has no effect .* with --backend ray"),
+        ({"backend": "ray", "algo": "cem"}, r"--backend 'ray' has no effect with --algo cem"),
+        (
+            {"backend": "ray", "sampling": "vine"},
+            r"--backend 'ray' has no effect .*--sampling vine",
+        ),
         ({"backend": "ray", "workers": 5, "num_envs": 4}, r"--workers 5 is more than num_envs 4"),
         ({"backend": "dask"}, r"backend"),
     ],
 )
 def test_bad_backend_options_are_one_line_errors(overrides, match):
-    base = {"env": "cartpole", "num_envs": 4, "steps_per_iter": 400}
+    base = {"env": "cartpole", "num_envs": 4}
     with pytest.raises(ConfigError, match=match):
         make_config({**base, **overrides})
 

@@ -74,8 +74,10 @@ def stale_keys(cell: Cell, out: Path) -> list[str]:
         return []
     stored = json.loads(path.read_text())
     done = (cell.folder(out) / DONE).is_file()
+    from optexp.config import owned_only
+
     bad = []
-    for key, want in cell.config.items():
+    for key, want in owned_only(cell.config).items():  # the keys its run reads
         if key == "iters" and not done:
             continue
         if key not in stored or _jsonable(key, want) != stored[key]:
@@ -124,7 +126,9 @@ def run_cell(cell: Cell, out: str) -> dict[str, Any]:
     (d / FAILED).unlink(missing_ok=True)
     t0 = time.perf_counter()
     try:
-        cfg = {**cell.config, "seed": cell.seed, "progress": False}
+        from optexp.config import owned_only
+
+        cfg = owned_only({**cell.config, "seed": cell.seed, "progress": False})
         if cell_status(cell, Path(out)) == "partial":
             res = optexp.train(resume=run, iters=cfg.get("iters"), progress=False)
         else:
@@ -313,6 +317,11 @@ def curves(runs: list[dict[str, Any]], x: str = "iteration") -> tuple[np.ndarray
         return np.zeros(0), np.zeros(0), np.zeros(0)
     xs = np.array([row[x] for row in runs[0]["rows"][:n]], dtype=float)
     Y = np.array([[row["return_mean"] for row in r["rows"][:n]] for r in runs], dtype=float)
+    each_x = [np.array([row[x] for row in r["rows"]], dtype=float) for r in runs]
+    if x != "iteration" and not all(
+        len(e) == len(each_x[0]) and np.array_equal(e, each_x[0]) for e in each_x
+    ):
+        xs, Y = _on_common_x(runs, each_x)
     keep = np.isfinite(Y).any(0)
     Y = Y[:, keep]  # [seeds, n']
     ok = np.isfinite(Y)
@@ -321,6 +330,25 @@ def curves(runs: list[dict[str, Any]], x: str = "iteration") -> tuple[np.ndarray
     var = np.where(ok, (Y - m) ** 2, 0.0).sum(0) / np.maximum(k - 1, 1)
     se = np.where(k > 1, np.sqrt(var / k), 0.0)
     return xs[keep], m, se
+
+
+def _on_common_x(
+    runs: list[dict[str, Any]], each_x: list[np.ndarray], points: int = 100
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each run's ``return_mean`` linearly interpolated onto ``points`` x values spanning the
+    range every run covers (runs whose iterations take different numbers of environment
+    steps, as CEM's): (x ``[points]``, Y ``[runs, points]``, NaN where a run has no finite
+    value on both sides)."""
+    lo = max(float(e[0]) for e in each_x)
+    hi = min(float(e[-1]) for e in each_x)
+    grid = np.linspace(lo, hi, points) if hi > lo else np.array([hi])
+    Y = np.full((len(runs), grid.size), np.nan)
+    for i, (r, e) in enumerate(zip(runs, each_x, strict=True)):
+        y = np.array([row["return_mean"] for row in r["rows"]], dtype=float)
+        ok = np.isfinite(y)
+        if ok.any():
+            Y[i] = np.interp(grid, e[ok], y[ok], left=np.nan, right=np.nan)
+    return grid, Y
 
 
 def plot_panels(

@@ -197,6 +197,7 @@ class RaySampler:
         from optexp.ray_cluster import init_ray
 
         n = env.num_envs
+        self.env = env  # the driver's copy: its spaces and num_envs; never stepped
         self.blocks = split(n, workers)
         self.num_envs = n
         self.env_id = env_id
