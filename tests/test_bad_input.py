@@ -396,6 +396,8 @@ def _other_value(name: str):
         return (*d, 7)
     if d is None:
         return c.coerce(name, 5)
+    if isinstance(d, str):  # a text option (e.g. ray_address)
+        return c.coerce(name, d + "x")
     return c.coerce(name, d * 0.5)
 
 
