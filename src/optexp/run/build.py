@@ -20,6 +20,7 @@ from optexp.envs.base import VecEnv
 from optexp.envs.make import make_env
 from optexp.models.actor import actor_from_config, obs_size
 from optexp.models.values import ValueFitter, ValueFunction
+from optexp.run.resources import check_network_memory
 from optexp.sampling.registry import get_sampler
 
 
@@ -123,6 +124,7 @@ def build(cfg: Any) -> Components:
     torch.manual_seed(cfg.seed)
     env = make_env(cfg.env, cfg.num_envs, seed=cfg.seed, backend=cfg.vec_env, **cfg.env_kwargs)
     try:
+        check_network_memory(cfg, env)  # before any allocation
         algo, max_steps = build_algorithm(cfg, env)
     except BaseException:
         env.close()
