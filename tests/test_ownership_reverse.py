@@ -23,6 +23,9 @@ OUTPUT_KEYS = {
     "env_kwargs", "vec_env", "seed", "policy_torso", "vf_torso",
     # speed only: how many branch rollouts run side by side (the same rollouts either way)
     "vine_branch_envs",
+    # where sampling runs: Ray actors give the local batches (test_ray; the normalizer is
+    # updated per batch there, so with normalize_obs the run differs, by design)
+    "backend",
 }  # fmt: skip
 # keys whose effect shows from the second iteration on (a schedule's slope; a normalizer the
 # population methods freeze while a population is evaluated)
