@@ -27,8 +27,8 @@ from optexp.core.normalization import Normalizer
 from optexp.data import Batch, EpisodeStats, Sample, UpdateBatch
 from optexp.envs.base import VecEnv
 from optexp.models.values import ValueFunction
-from optexp.options import Choice, Flag, Int, Real, option
-from optexp.sampling.protocol import DiscountOptions
+from optexp.options import Choice, Flag, Int, Real, Text, option
+from optexp.sampling.protocol import DiscountOptions, StepSampler
 from optexp.sampling.registry import SamplerSpec, register_sampler
 from optexp.sampling.single_path import SinglePathSampler
 
@@ -65,7 +65,7 @@ class SinglePathGAE:
     def __init__(
         self,
         *,
-        sampler: SinglePathSampler,
+        sampler: StepSampler,
         vf: ValueFunction | None,
         steps: int,
         gamma: float,
@@ -208,18 +208,44 @@ class SinglePathOptions(DiscountOptions):
     normalize_rewards: bool = option(
         "scale rewards by the running std of the discounted return", check=Flag(), default=False
     )
+    backend: str = option(
+        "where single-path sampling runs: local (this process) or ray (--workers Ray actors, "
+        "each with its own vector env; the observation normalizer is then updated once per "
+        "batch; pip install 'optexp[ray]')",
+        check=Choice(options=("local", "ray")),
+        default="local",
+    )
+    workers: int = option(
+        "Ray sampling actors for --backend ray (each steps num_envs / workers environments)",
+        check=Int(lo=1, hi=4096),
+        resumable=True,  # the batch does not depend on the number of actors
+        default=2,
+    )
+    ray_address: str = option(
+        "Ray cluster address for --backend ray (e.g. from `ray start --head`; default: start "
+        "a local Ray)",
+        check=Text(),
+        resumable=True,
+        default="",
+    )
 
 
 def build_single_path(
     cfg: Any, env: VecEnv, normalizer: Normalizer, vf: ValueFunction | None
 ) -> SinglePathGAE:
     """The single-path source for ``cfg`` (its :class:`SinglePathOptions`, γ and seed)."""
-    sampler = SinglePathSampler(
-        env=env,
-        normalizer=normalizer,
-        seed=cfg.seed,
-        reward_scale_gamma=cfg.gamma if cfg.normalize_rewards else None,
-    )
+    sampler: StepSampler
+    if cfg.backend == "ray":  # Ray actors (optexp.sampling.ray_sampler; imports Ray)
+        from optexp.sampling.ray_sampler import RaySampler
+
+        sampler = RaySampler.from_config(cfg, env, normalizer)
+    else:
+        sampler = SinglePathSampler(
+            env=env,
+            normalizer=normalizer,
+            seed=cfg.seed,
+            reward_scale_gamma=cfg.gamma if cfg.normalize_rewards else None,
+        )
     return SinglePathGAE(
         sampler=sampler,
         vf=vf,
@@ -233,12 +259,13 @@ def build_single_path(
 
 
 def _single_path_unread(cfg: Any) -> tuple[str, ...]:
-    """Keys of the single-path options this baseline does not read."""
+    """Keys of the single-path options this baseline (and backend) does not read."""
+    ray = () if cfg.backend == "ray" else ("workers", "ray_address")
     if cfg.baseline == "time":  # always on returns: no λ, no estimator choice, no V targets
-        return ("lam", "vf_target", "advantage")
+        return ("lam", "vf_target", "advantage", *ray)
     if cfg.baseline == "none":  # raw Q̂ (advantage returns): no λ, no V
-        return ("lam", "vf_target")
-    return ()
+        return ("lam", "vf_target", *ray)
+    return ray
 
 
 def _single_path_steps(cfg: Any, source: SinglePathGAE) -> int:
