@@ -69,13 +69,15 @@ class RunningNormalizer:
 
 
 class Identity:
-    """The no-op normalizer: float32 pass-through."""
+    """The no-op normalizer: float32 pass-through; uint8 frames stay uint8 (the network
+    scales them, :mod:`optexp.models.cnn`)."""
 
     def update(self, x: np.ndarray) -> None:
         pass
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        return np.asarray(x, dtype=np.float32)
+        x = np.asarray(x)
+        return x if x.dtype == np.uint8 else x.astype(np.float32, copy=False)
 
     def state_dict(self) -> dict[str, Any]:
         return {}

@@ -27,7 +27,7 @@ from optexp.errors import EnvError
 MakeFn = Callable[[str, int, dict[str, Any]], VecEnv]
 
 # modules whose import registers the built-in backends (one line per backend file)
-BUILTIN_MODULES: tuple[str, ...] = ("optexp.envs.make",)
+BUILTIN_MODULES: tuple[str, ...] = ("optexp.envs.make", "optexp.envs.atari")
 
 
 def _always(env_id: str) -> str | None:
@@ -48,6 +48,8 @@ class Backend:
         supports: ``env_id -> None`` if it can run the id, else the reason it cannot (one line).
         auto: whether ``--vec-env auto`` should pick it for the id.
         priority: among backends whose ``auto`` accepts an id, the highest wins.
+        restorable: its copies save and restore states one at a time (vine sampling): when
+            a restorable env is asked for, ``auto`` ranks only the backends that say so.
     """
 
     name: str
@@ -55,6 +57,7 @@ class Backend:
     supports: Callable[[str], str | None] = _always
     auto: Callable[[str], bool] = _never
     priority: int = 0
+    restorable: bool = False
 
 
 BACKENDS: dict[str, Backend] = {}
@@ -66,6 +69,7 @@ def register_backend(
     supports: Callable[[str], str | None] = _always,
     auto: Callable[[str], bool] = _never,
     priority: int = 0,
+    restorable: bool = False,
 ) -> Callable[[MakeFn], MakeFn]:
     """Decorator: register ``make`` as the backend ``name``."""
 
@@ -73,7 +77,12 @@ def register_backend(
         if name in BACKENDS or name == "auto":
             raise ValueError(f"vector-env backend {name!r} is registered twice (or is 'auto')")
         BACKENDS[name] = Backend(
-            name=name, make=make, supports=supports, auto=auto, priority=priority
+            name=name,
+            make=make,
+            supports=supports,
+            auto=auto,
+            priority=priority,
+            restorable=restorable,
         )
         return make
 
@@ -92,12 +101,19 @@ def backend_names() -> tuple[str, ...]:
     return ("auto", *BACKENDS)
 
 
-def resolve_backend(env_id: str, requested: str = "auto") -> Backend:
-    """The backend that builds ``env_id``: ``requested``, or under ``auto`` the best one."""
+def resolve_backend(env_id: str, requested: str = "auto", *, restorable: bool = False) -> Backend:
+    """The backend that builds ``env_id``: ``requested``, or under ``auto`` the best one (with
+    ``restorable``, the best one among those registered as restorable)."""
     load_builtin_backends()
     if requested == "auto":
         ranked = sorted(
-            (b for b in BACKENDS.values() if b.auto(env_id) and b.supports(env_id) is None),
+            (
+                b
+                for b in BACKENDS.values()
+                if b.auto(env_id)
+                and b.supports(env_id) is None
+                and (b.restorable or not restorable)
+            ),
             key=lambda b: -b.priority,
         )
         return ranked[0] if ranked else BACKENDS["gymnasium"]

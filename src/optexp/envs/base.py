@@ -23,6 +23,8 @@ class StepResult:
         truncated: ``[N]`` bool, a time limit cut the episode (bootstrap from ``final_obs``).
         final_obs: ``[N, obs_dim]`` the state each step reached, before any reset: equal to
             ``obs`` where no episode ended.
+        scores: ``[N]`` float64 the game's own reward where ``rewards`` are transformed for
+            learning (Atari's clipped rewards); episode returns sum these. None: ``rewards``.
     """
 
     obs: np.ndarray
@@ -30,6 +32,12 @@ class StepResult:
     terminated: np.ndarray
     truncated: np.ndarray
     final_obs: np.ndarray
+    scores: np.ndarray | None = None
+
+    @property
+    def score(self) -> np.ndarray:
+        """``[N]`` what episode returns add up: ``scores``, else ``rewards``."""
+        return self.rewards if self.scores is None else self.scores
 
 
 class VecEnv(Protocol):

@@ -183,8 +183,14 @@ def _resolve_module_attr(env_id: str) -> tuple[str, Any]:
 
 
 def canonical_env_id(env_id: str) -> str:
-    """Resolve the alias (``cartpole``) without checking the id."""
-    return ENV_ALIASES.get(env_id, env_id)
+    """Resolve the alias (``cartpole``, a short Atari game name) without checking the id."""
+    if env_id in ENV_ALIASES:
+        return ENV_ALIASES[env_id]
+    if env_id in gym.registry or "/" in env_id or ":" in env_id:
+        return env_id
+    from optexp.envs.atari import resolve_alias
+
+    return resolve_alias(env_id) or env_id
 
 
 def check_env_id(env_id: str) -> str:
@@ -198,6 +204,11 @@ def check_env_id(env_id: str) -> str:
         return ENV_ALIASES[env_id]
     if env_id in gym.registry:
         return env_id
+    from optexp.envs.atari import resolve_alias  # ALE/<Game>-v5 and short game names
+
+    atari = resolve_alias(env_id)
+    if atari is not None:
+        return atari
     if ":" in env_id:
         _resolve_module_attr(env_id)
         return env_id
@@ -300,6 +311,7 @@ def make_env(
     seed: int | None = None,
     *,
     backend: str = "auto",
+    restorable: bool = False,
     **opts: Any,
 ) -> VecEnv:
     """Build ``num_envs`` copies of ``env_id`` as one :class:`VecEnv`, reset with ``seed``.
@@ -309,13 +321,14 @@ def make_env(
         num_envs: number of parallel copies ``N``.
         seed: seeds the reset (copy i of a Gymnasium vector env gets ``seed + i``).
         backend: the vector-env backend (:mod:`optexp.envs.backends`; ``auto`` picks one).
+        restorable: under ``auto``, pick a backend that saves and restores its copies (vine).
         **opts: passed to the environment's constructor (e.g. ``max_steps``, ``hide_velocities``
             for the cart-pole, or Gymnasium keyword arguments; ``--env-kwargs`` on the CLI).
     """
     if num_envs < 1:
         raise EnvError(f"num_envs must be a positive integer, got {num_envs}")
     canonical = check_env_id(env_id)
-    env = resolve_backend(canonical, backend).make(canonical, num_envs, opts)
+    env = resolve_backend(canonical, backend, restorable=restorable).make(canonical, num_envs, opts)
     try:
         check_spaces(canonical, env.single_observation_space, env.single_action_space)
     except EnvError:

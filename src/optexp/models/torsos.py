@@ -24,7 +24,7 @@ from optexp.errors import ConfigError
 TorsoFn = Callable[[tuple[int, ...], Sequence[int]], tuple[list[nn.Module], int]]
 
 # modules whose import registers the built-in torsos (one line per torso file)
-BUILTIN_MODULES: tuple[str, ...] = ()
+BUILTIN_MODULES: tuple[str, ...] = ("optexp.models.cnn",)
 
 TORSOS: dict[str, TorsoFn] = {}
 

@@ -64,7 +64,14 @@ class Components:
 def build(cfg: TrainConfig) -> Components:
     """Construct the environment and the ``--algo`` algorithm; all seeded from ``cfg.seed``."""
     torch.manual_seed(cfg.seed)
-    env = make_env(cfg.env, cfg.num_envs, seed=cfg.seed, backend=cfg.vec_env, **cfg.env_kwargs)
+    env = make_env(
+        cfg.env,
+        cfg.num_envs,
+        seed=cfg.seed,
+        backend=cfg.vec_env,
+        restorable=cfg.sampling == "vine",
+        **cfg.env_kwargs,
+    )
     try:
         algo = get_algorithm(cfg.algo).from_config(cfg, env)
     except BaseException:

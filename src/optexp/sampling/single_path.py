@@ -68,8 +68,10 @@ class SinglePathSampler:
         n = env.num_envs
         T = -(-n_steps // n)
         obs_shape = self.raw_obs.shape[1:]
-        obs = np.empty((T, n, *obs_shape), np.float32)
-        next_obs = np.empty((T, n, *obs_shape), np.float32)
+        o = norm(self.raw_obs)
+        # the normalized dtype: float32, or uint8 frames kept as they are (4x smaller)
+        obs = np.empty((T, n, *obs_shape), o.dtype)
+        next_obs = np.empty((T, n, *obs_shape), o.dtype)
         act_dtype = np.float32 if self.continuous else np.int64
         actions = np.empty((T, n, *self.act_shape), act_dtype)
         log_probs = np.empty((T, n), np.float32)
@@ -79,7 +81,6 @@ class SinglePathSampler:
         timesteps = np.empty((T, n), np.int64)
         ep_returns: list[float] = []
         ep_lengths: list[int] = []
-        o = norm(self.raw_obs)
         flat = len(obs_shape) == 1
         actor = NumpyActor.from_policy(policy) if self.numpy_inference and flat else None
         with torch.inference_mode():
@@ -108,7 +109,7 @@ class SinglePathSampler:
                     self.disc_return[res.terminated | res.truncated] = 0.0
                 terminated[t] = res.terminated
                 truncated[t] = res.truncated
-                self.ep_return += res.rewards
+                self.ep_return += res.score  # the game's score (Atari: unclipped)
                 self.ep_length += 1
                 if done.any():
                     for i in np.flatnonzero(done):

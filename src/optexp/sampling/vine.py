@@ -186,7 +186,7 @@ class VineSampler:
                 a = policy(torch.from_numpy(o)).sample(self.generator).numpy()
                 res = env.step(a)
                 self.normalizer.update(res.obs)
-                self.ep_return += res.rewards
+                self.ep_return += res.score  # the game's score (Atari: unclipped)
                 self.ep_length += 1
                 done = res.terminated | res.truncated
                 for i in np.flatnonzero(done):

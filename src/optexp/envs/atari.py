@@ -1,0 +1,648 @@
+"""Atari from pixels (thesis sec. 3.8.2, 3.13, Tables 1 and 3): ``ALE/<Game>-v5`` behind
+:class:`~optexp.envs.base.VecEnv`, with the Mnih et al. (2013) preprocessing and the factored
+action space of sec. 3.13.
+
+Two backends (:mod:`optexp.envs.backends`):
+
+* ``ale`` — ``ale_py.vector_env.AtariVectorEnv``: the emulators and the preprocessing run on
+  C++ threads (``threads``, default 2). Single path sampling uses it (``--vec-env auto``).
+* ``ale_clone`` — one Gymnasium ``AtariEnv`` per copy with ``AtariPreprocessing`` +
+  ``FrameStackObservation``: each emulator saves and restores its own state
+  (``ALEInterface.cloneState(include_rng=True)`` together with the frame stack and the
+  max-pool buffer), which vine sampling needs. ``--vec-env auto`` picks it for vine.
+
+Conventions where the thesis is silent (each is an ``--env-kwargs`` key, see
+:class:`AtariOptions`): grayscale 84×84 (ALE's resize of the whole screen, not 2013's crop of a
+110×84 image), a stack of 4, frame skip 4 with the max over the last two frames, up to 30 no-op
+actions at the start of each episode, a life loss is *not* terminal (the thesis notes no
+penalty is incurred when a life is lost), rewards clipped to their sign for learning while
+episode returns report the game score, sticky actions off, no FIRE at reset, and episodes cut at
+108,000 frames. One environment step is one *agent* step (4 frames): ``env_steps``, Table 3's
+"simulator steps" and ``--total-steps`` all count agent steps.
+
+Actions: the thesis's triple (horizontal ∈ {left, no-op, right}, vertical ∈ {up, no-op, down},
+fire ∈ {no, yes}) on ALE's full 18-action set via ``AtariEnv.map_action_idx(h, v, fire)``. A
+factor whose value never varies over the game's minimal action set is dropped and a factor keeps
+only the values the minimal set uses (the reduced product): Pong gets 3 × 2 = 6 actions, Q*bert
+3 × 3 × 2. The policy is a :class:`~optexp.core.distributions.FactoredCategorical` over them.
+
+Resume: neither backend serializes emulator states across processes (restoring an ALE state
+into a different emulator instance diverged on Q*bert and Tetris in ale-py 0.12.1). Instead each
+episode starts from a reset with a seed derived from ``(seed, copy, episode number)``, the
+actions since are logged, and :meth:`set_state` replays them; the replayed observation is
+checked against the saved one.
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+import sys
+import warnings
+from dataclasses import dataclass, fields
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from optexp.envs.backends import register_backend
+from optexp.envs.base import StepResult
+from optexp.errors import EnvError
+
+# Table 1's seven games (Mnih et al. 2013), by their ALE id names
+TABLE1_GAMES: tuple[str, ...] = (
+    "BeamRider",
+    "Breakout",
+    "Enduro",
+    "Pong",
+    "Qbert",
+    "Seaquest",
+    "SpaceInvaders",
+)
+_ID = re.compile(r"^ALE/([A-Za-z0-9]+)-v5$")
+_registered: list[bool] = []
+
+
+def _register() -> None:
+    """Import ale_py and register its ``ALE/...`` ids with Gymnasium (once)."""
+    if _registered:
+        return
+    try:
+        import ale_py
+    except ImportError:
+        raise EnvError(
+            "Atari environments need ale-py: pip install 'optexp[atari]'"
+        ) from None
+    gym.register_envs(ale_py)
+    _registered.append(True)
+
+
+def is_atari_id(env_id: str) -> bool:
+    """Whether ``env_id`` is an ``ALE/<Game>-v5`` id."""
+    return _ID.match(env_id) is not None
+
+
+def resolve_alias(name: str) -> str | None:
+    """``ALE/<Game>-v5`` for an ALE id or a short game name (``pong``, ``Pong``,
+    ``space_invaders``, ``SpaceInvaders``; case and underscores ignored), else None. Registers
+    the ALE ids when it answers."""
+    if not isinstance(name, str) or "/" in name.replace("ALE/", "", 1) or ":" in name:
+        return None
+    if is_atari_id(name):
+        _register()
+        return name if name in gym.registry else None
+    key = name.replace("_", "").lower()
+    if not key.isalnum():
+        return None
+    try:
+        from ale_py import roms
+    except ImportError:
+        return None
+    if key not in {r.replace("_", "") for r in roms.get_all_rom_ids()}:
+        return None
+    _register()
+    for env_id in gym.registry:
+        m = _ID.match(env_id)
+        if m and m.group(1).lower() == key:
+            return env_id
+    return None
+
+
+def game_of(env_id: str) -> str:
+    """``ALE/Pong-v5`` -> ``Pong``."""
+    m = _ID.match(env_id)
+    if m is None:
+        raise EnvError(f"{env_id!r} is not an Atari id: use ALE/<Game>-v5 or a game name")
+    return m.group(1)
+
+
+def rom_of(env_id: str) -> str:
+    """The ROM name ale_py uses: ``ALE/SpaceInvaders-v5`` -> ``space_invaders``."""
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", game_of(env_id)).lower()
+
+
+# ---------------------------------------------------------------------------------------------
+# Options
+
+
+@dataclass(frozen=True, kw_only=True)
+class AtariOptions:
+    """The preprocessing, each part a flag (``--env-kwargs '{"noop_max": 0}'``).
+
+    Attributes:
+        frameskip: emulator frames per agent step (Mnih: 4).
+        maxpool: pixel-wise max over the last two frames of a step (``ale`` only may turn it off).
+        stack: frames in an observation (Mnih: 4).
+        size: the square frame side after resizing (84).
+        noop_max: at most this many no-op steps at the start of an episode (0: none).
+        episodic_life: a life loss ends the episode (``terminated``).
+        clip_rewards: rewards for learning are sign(r); episode returns stay the game score.
+        sticky: ALE's repeat-action probability (0: deterministic given the actions).
+        fire_reset: press FIRE at reset (``ale`` only).
+        factored: the factored action space of sec. 3.13 (False: ALE's 18 actions, Discrete).
+        max_frames: episodes are truncated after this many frames.
+        threads: C++ threads of the ``ale`` backend.
+    """
+
+    frameskip: int = 4
+    maxpool: bool = True
+    stack: int = 4
+    size: int = 84
+    noop_max: int = 30
+    episodic_life: bool = False
+    clip_rewards: bool = True
+    sticky: float = 0.0
+    fire_reset: bool = False
+    factored: bool = True
+    max_frames: int = 108_000
+    threads: int = 2
+
+    @classmethod
+    def from_opts(cls, env_id: str, opts: dict[str, Any]) -> AtariOptions:
+        names = {f.name: f for f in fields(cls)}
+        bad = [k for k in opts if k not in names]
+        if bad:
+            raise EnvError(
+                f"unknown Atari option {bad[0]!r} for {env_id}: use {', '.join(names)}"
+            )
+        out: dict[str, Any] = {}
+        for k, v in opts.items():
+            kind = type(names[k].default)
+            if kind is bool and not isinstance(v, bool):
+                raise EnvError(f"Atari option {k} must be true or false, got {v!r}")
+            if kind is int and (isinstance(v, bool) or not isinstance(v, int)):
+                raise EnvError(f"Atari option {k} must be an integer, got {v!r}")
+            if kind is float and (isinstance(v, bool) or not isinstance(v, int | float)):
+                raise EnvError(f"Atari option {k} must be a number, got {v!r}")
+            out[k] = kind(v)
+        o = cls(**out)
+        for k, lo in (("frameskip", 1), ("stack", 1), ("size", 8), ("max_frames", 1)):
+            if getattr(o, k) < lo:
+                raise EnvError(f"Atari option {k} must be >= {lo}, got {getattr(o, k)}")
+        if o.noop_max < 0 or o.threads < 0:
+            raise EnvError(f"Atari options noop_max and threads must be >= 0, got {o}")
+        if not 0.0 <= o.sticky <= 1.0:
+            raise EnvError(f"Atari option sticky must be in [0, 1], got {o.sticky}")
+        return o
+
+
+# ---------------------------------------------------------------------------------------------
+# The factored action space (sec. 3.13)
+
+FACTOR_NAMES: tuple[str, ...] = ("horizontal", "vertical", "fire")
+FULL_VALUES: tuple[tuple[int, ...], ...] = ((-1, 0, 1), (-1, 0, 1), (0, 1))
+
+
+@dataclass(frozen=True)
+class FactoredActions:
+    """The reduced product of the (horizontal, vertical, fire) factors for one game.
+
+    Attributes:
+        names: the factors kept, e.g. ``("horizontal", "fire")`` for Pong.
+        values: per kept factor its values, in index order (horizontal: −1 left, 0, +1 right;
+            vertical: −1 down, 0, +1 up; fire: 0, 1).
+        table: ``[Π sizes]`` int32, the index into ALE's full action set of each factored
+            action (row-major over the factors).
+    """
+
+    names: tuple[str, ...]
+    values: tuple[tuple[int, ...], ...]
+    table: np.ndarray
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        return tuple(len(v) for v in self.values)
+
+    def to_ale(self, actions: np.ndarray) -> np.ndarray:
+        """``[N, n_factors]`` factor indices -> ``[N]`` int32 indices into the full set."""
+        a = np.asarray(actions)
+        if a.ndim != 2 or a.shape[1] != len(self.sizes):
+            raise EnvError(
+                f"Atari actions must be [N, {len(self.sizes)}] factor indices "
+                f"({', '.join(self.names)}), got shape {a.shape}"
+            )
+        flat = np.ravel_multi_index(tuple(a.T.astype(np.int64)), self.sizes, mode="clip")
+        return self.table[flat]
+
+    @classmethod
+    def for_game(cls, env_id: str, *, factored: bool = True) -> FactoredActions:
+        """The reduced product over the game's minimal action set (``factored=False``: one
+        factor, ALE's 18 actions)."""
+        from ale_py import Action, AtariEnv
+
+        full = list(Action)
+        if not factored:
+            return cls(("action",), (tuple(range(len(full))),), np.arange(len(full), np.int32))
+        minimal = _minimal_action_set(env_id)
+        triple = {
+            AtariEnv.map_action_idx(h, v, bool(f)): (h, v, f)
+            for h, v, f in itertools.product(*FULL_VALUES)
+        }
+        used = [sorted({triple[a][j] for a in minimal}) for j in range(3)]
+        keep = [j for j in range(3) if len(used[j]) > 1]
+        if not keep:
+            raise EnvError(f"{env_id}'s minimal action set {minimal} has no factor that varies")
+        values = tuple(tuple(used[j]) for j in keep)
+        table = np.empty(int(np.prod([len(v) for v in values])), np.int32)
+        for flat, combo in enumerate(itertools.product(*values)):
+            hvf = [0, 0, 0]
+            for j, x in zip(keep, combo, strict=True):
+                hvf[j] = x
+            table[flat] = full.index(AtariEnv.map_action_idx(hvf[0], hvf[1], bool(hvf[2])))
+        return cls(tuple(FACTOR_NAMES[j] for j in keep), values, table)
+
+    def space(self) -> gym.Space:
+        if len(self.sizes) == 1:
+            return gym.spaces.MultiDiscrete([self.sizes[0]])
+        return gym.spaces.MultiDiscrete(list(self.sizes))
+
+
+_MINIMAL: dict[str, list[Any]] = {}
+
+
+def _minimal_action_set(env_id: str) -> list[Any]:
+    if env_id not in _MINIMAL:
+        from ale_py import ALEInterface, LoggerMode, roms
+
+        ALEInterface.setLoggerMode(LoggerMode.Error)
+        ale = ALEInterface()
+        ale.loadROM(roms.get_rom_path(rom_of(env_id)))
+        _MINIMAL[env_id] = list(ale.getMinimalActionSet())
+    return _MINIMAL[env_id]
+
+
+# ---------------------------------------------------------------------------------------------
+# Episode seeds and the action log (replayed on resume)
+
+
+def episode_seed(base: int, copy: int, episode: int) -> int:
+    """The reset seed of episode ``episode`` of copy ``copy`` (a SeedSequence hash)."""
+    return int(np.random.SeedSequence([base, copy, episode]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+class _EpisodeLog:
+    """Per copy: the episode number and the ALE actions taken since its reset."""
+
+    def __init__(self, n: int, base: int) -> None:
+        self.base = base
+        self.episode = np.zeros(n, np.int64)
+        self.actions: list[list[int]] = [[] for _ in range(n)]
+
+    def seed(self, i: int) -> int:
+        return episode_seed(self.base, i, int(self.episode[i]))
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "base": self.base,
+            "episode": self.episode.copy(),
+            "actions": [np.asarray(a, np.uint8) for a in self.actions],
+        }
+
+    def load(self, s: dict[str, Any]) -> None:
+        self.base = int(s["base"])
+        self.episode = np.array(s["episode"], np.int64)
+        self.actions = [np.asarray(a).astype(int).tolist() for a in s["actions"]]
+
+
+def _clip(rewards: np.ndarray, on: bool) -> np.ndarray:
+    return np.sign(rewards) if on else rewards  # Mnih et al. 2013: rewards clipped to ±1
+
+
+# ---------------------------------------------------------------------------------------------
+# The threaded backend (single path)
+
+
+class AtariVecEnv:
+    """``AtariVectorEnv`` (C++ threads, preprocessing built in) behind :class:`VecEnv`.
+
+    Observations ``[N, stack, size, size]`` uint8; actions ``[N, n_factors]`` (factored) int64.
+    """
+
+    def __init__(self, env_id: str, num_envs: int, opts: AtariOptions) -> None:
+        from ale_py.vector_env import AtariVectorEnv
+
+        self.env_id = env_id
+        self.opts = opts
+        self.num_envs = num_envs
+        self.actions = FactoredActions.for_game(env_id, factored=opts.factored)
+        self.env = AtariVectorEnv(
+            rom_of(env_id),
+            num_envs,
+            num_threads=opts.threads,
+            autoreset_mode="SameStep",
+            full_action_space=True,
+            repeat_action_probability=opts.sticky,
+            img_height=opts.size,
+            img_width=opts.size,
+            stack_num=opts.stack,
+            frameskip=opts.frameskip,
+            maxpool=opts.maxpool,
+            noop_max=opts.noop_max,
+            episodic_life=opts.episodic_life,
+            reward_clipping=False,
+            use_fire_reset=opts.fire_reset,
+            max_num_frames_per_episode=opts.max_frames,
+        )
+        self.single_observation_space = self.env.single_observation_space
+        self.single_action_space = self.actions.space()
+        self.log = _EpisodeLog(num_envs, 0)
+        self.obs: np.ndarray | None = None
+        self._all = np.arange(num_envs)
+
+    def _reset_some(self, mask: np.ndarray) -> np.ndarray:
+        idx = np.flatnonzero(mask)
+        seeds = np.array([self.log.seed(int(i)) for i in idx], np.int64)
+        obs, _ = self.env.reset(seed=seeds, options={"reset_mask": mask})
+        for i in idx:
+            self.log.actions[int(i)] = []
+        return obs
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        self.log = _EpisodeLog(self.num_envs, 0 if seed is None else int(seed))
+        seeds = np.array([self.log.seed(i) for i in range(self.num_envs)], np.int64)
+        self.obs, _ = self.env.reset(seed=seeds)
+        return self.obs
+
+    def _raw_step(self, ids: np.ndarray) -> tuple[np.ndarray, ...]:
+        obs, rew, term, trunc, info = self.env.step(ids.astype(np.int32))
+        if not np.array_equal(info["env_id"], self._all):
+            raise EnvError(f"AtariVectorEnv returned environments {info['env_id']} out of order")
+        return obs, rew, term, trunc, info
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        ids = self.actions.to_ale(actions)
+        obs, rew, term, trunc, info = self._raw_step(ids)
+        for i in range(self.num_envs):
+            self.log.actions[i].append(int(ids[i]))
+        done = term | trunc
+        final_obs = obs
+        if done.any():
+            final_obs = obs.copy()
+            final_obs[done] = info["final_obs"][done]
+            self.log.episode[done] += 1
+            obs = self._reset_some(done)  # our seeded reset replaces ALE's own autoreset
+        self.obs = obs
+        score = np.asarray(rew, np.float64)
+        return StepResult(
+            obs,
+            _clip(score, self.opts.clip_rewards),
+            np.asarray(term, bool),
+            np.asarray(trunc & ~term, bool),
+            final_obs,
+            scores=score,
+        )
+
+    def get_state(self) -> dict[str, Any]:
+        assert self.obs is not None
+        return {"log": self.log.state(), "obs": self.obs.copy()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Replay every copy's current episode from its seeded reset (see the module doc)."""
+        self.log.load(state["log"])
+        lens = np.array([len(a) for a in self.log.actions])
+        L = int(lens.max(initial=0))
+        start = L - lens  # copy i is reset at vector step start[i], then replays its actions
+        logged = [list(a) for a in self.log.actions]
+        seeds = np.array([self.log.seed(i) for i in range(self.num_envs)], np.int64)
+        obs, _ = self.env.reset(seed=seeds)
+        for s in range(L):
+            fresh = (start == s) & (s > 0)
+            if fresh.any():
+                obs, _ = self.env.reset(seed=seeds[fresh], options={"reset_mask": fresh})
+            ids = np.array(
+                [logged[i][s - start[i]] if s >= start[i] else 0 for i in range(self.num_envs)],
+                np.int32,
+            )
+            obs, *_ = self._raw_step(ids)
+        late = start == L
+        if L > 0 and late.any():
+            obs, _ = self.env.reset(seed=seeds[late], options={"reset_mask": late})
+        self.log.actions = logged
+        _check_replay(self.env_id, obs, state["obs"])
+        self.obs = obs
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _check_replay(env_id: str, got: np.ndarray, want: np.ndarray) -> None:
+    if not np.array_equal(got, np.asarray(want)):
+        bad = [int(i) for i in range(len(got)) if not np.array_equal(got[i], want[i])]
+        warnings.warn(
+            f"{env_id}: replaying the episodes in progress did not reproduce the saved frames "
+            f"of copies {bad}: the resumed run is not bit-for-bit identical",
+            stacklevel=3,
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# The restorable backend (vine): one Gymnasium emulator per copy
+
+_instances = itertools.count(1)
+
+
+class AtariCloneVecEnv:
+    """One ``AtariEnv`` + ``AtariPreprocessing`` + ``FrameStackObservation`` per copy; each
+    copy saves and restores its own state (:meth:`get_env_state`).
+
+    A state restores only into the emulator *instance* it was cloned from
+    (:meth:`set_env_state` checks): in ale-py 0.12.1 restoring into a different instance
+    diverged within 30 steps in about 2-3% of Q*bert and Tetris snapshots. Vine sampling
+    therefore branches inside the trunk's own emulators
+    (:meth:`restores_same_instance_only`). ``allow_cross_instance=True`` lifts the check (with a
+    warning), e.g. to measure the divergence.
+    """
+
+    def __init__(
+        self, env_id: str, num_envs: int, opts: AtariOptions, *, allow_cross_instance: bool = False
+    ) -> None:
+        _register()
+        try:
+            import cv2  # noqa: F401  (AtariPreprocessing resizes with OpenCV)
+        except ImportError:
+            raise EnvError(
+                f"{env_id} with --vec-env ale_clone needs OpenCV: "
+                "pip install 'optexp[atari]' (opencv-python-headless)"
+            ) from None
+        if not opts.maxpool or opts.fire_reset:
+            raise EnvError(
+                "--vec-env ale_clone always max-pools and never presses FIRE at reset "
+                "(Gymnasium's AtariPreprocessing): use maxpool=true, fire_reset=false"
+            )
+        self.env_id = env_id
+        self.opts = opts
+        self.num_envs = num_envs
+        self.allow_cross_instance = allow_cross_instance
+        self.actions = FactoredActions.for_game(env_id, factored=opts.factored)
+        self.envs = [self._make() for _ in range(num_envs)]
+        self.tokens = [next(_instances) for _ in range(num_envs)]
+        self.single_observation_space = self.envs[0].observation_space
+        self.single_action_space = self.actions.space()
+        self.log = _EpisodeLog(num_envs, 0)
+        self.obs = np.zeros((num_envs, *self.single_observation_space.shape), np.uint8)
+
+    def _make(self) -> gym.Env:
+        o = self.opts
+        env = gym.make(
+            self.env_id,
+            frameskip=1,
+            repeat_action_probability=o.sticky,
+            full_action_space=True,
+            max_num_frames_per_episode=o.max_frames,
+        )
+        env = gym.wrappers.AtariPreprocessing(
+            env,
+            noop_max=o.noop_max,
+            frame_skip=o.frameskip,
+            screen_size=o.size,
+            terminal_on_life_loss=o.episodic_life,
+            grayscale_obs=True,
+        )
+        return gym.wrappers.FrameStackObservation(env, o.stack, padding_type="zero")
+
+    def _reset_one(self, i: int) -> np.ndarray:
+        obs, _ = self.envs[i].reset(seed=self.log.seed(i))
+        self.log.actions[i] = []
+        return np.asarray(obs)
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        self.log = _EpisodeLog(self.num_envs, 0 if seed is None else int(seed))
+        for i in range(self.num_envs):
+            self.obs[i] = self._reset_one(i)
+        return self.obs.copy()
+
+    def _step_one(self, i: int, a: int) -> tuple[np.ndarray, float, bool, bool]:
+        obs, r, term, trunc, _ = self.envs[i].step(a)
+        self.log.actions[i].append(a)
+        return np.asarray(obs), float(r), bool(term), bool(trunc)
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        ids = self.actions.to_ale(actions)
+        n = self.num_envs
+        score = np.zeros(n)
+        term = np.zeros(n, bool)
+        trunc = np.zeros(n, bool)
+        final_obs = np.empty_like(self.obs)
+        for i in range(n):
+            o, score[i], term[i], trunc[i] = self._step_one(i, int(ids[i]))
+            final_obs[i] = o
+            if term[i] or trunc[i]:
+                self.log.episode[i] += 1
+                o = self._reset_one(i)
+            self.obs[i] = o
+        return StepResult(
+            self.obs.copy(),
+            _clip(score, self.opts.clip_rewards),
+            term,
+            trunc & ~term,
+            final_obs,
+            scores=score,
+        )
+
+    # -- save and restore one emulator (vine) -------------------------------------------------
+    def supports_state_restore(self) -> bool:
+        return True
+
+    def restores_same_instance_only(self) -> bool:
+        return not self.allow_cross_instance
+
+    def get_env_state(self, i: int) -> dict[str, Any]:
+        """Emulator i's full state: the ALE state with its RNG, the frame stack, the max-pool
+        buffer, lives, the no-op RNG and the episode log (in-process objects: not for files)."""
+        stack = self.envs[i]
+        pre = stack.env
+        u = stack.unwrapped
+        return {
+            "instance": self.tokens[i],
+            "ale": u.ale.cloneState(include_rng=True),
+            "np_random": u.np_random.bit_generator.state,
+            "queue": [np.array(x, copy=True) for x in stack.obs_queue],
+            "obs_buffer": [np.array(x, copy=True) for x in pre.obs_buffer],
+            "lives": pre.lives,
+            "game_over": pre.game_over,
+            "obs": self.obs[i].copy(),
+            "episode": int(self.log.episode[i]),
+            "actions": list(self.log.actions[i]),
+        }
+
+    def set_env_state(self, i: int, s: dict[str, Any]) -> None:
+        if s["instance"] != self.tokens[i]:
+            if not self.allow_cross_instance:
+                raise EnvError(
+                    f"{self.env_id}: an emulator state restores only into the instance it was "
+                    f"cloned from (got one of instance {s['instance']} for copy {i}, instance "
+                    f"{self.tokens[i]}): in ale-py 0.12.1 cross-instance restores diverged in "
+                    "about 2-3% of Q*bert and Tetris snapshots; pass allow_cross_instance=True "
+                    "to accept that"
+                )
+            _warn_cross_instance(self.env_id)
+        stack = self.envs[i]
+        pre = stack.env
+        u = stack.unwrapped
+        u.ale.restoreState(s["ale"])
+        u.np_random.bit_generator.state = s["np_random"]
+        stack.obs_queue.clear()
+        stack.obs_queue.extend(np.array(x, copy=True) for x in s["queue"])
+        for buf, x in zip(pre.obs_buffer, s["obs_buffer"], strict=True):
+            buf[...] = x
+        pre.lives = s["lives"]
+        pre.game_over = s["game_over"]
+        self.obs[i] = s["obs"]
+        self.log.episode[i] = s["episode"]
+        self.log.actions[i] = list(s["actions"])
+
+    # -- resume: replay from the seeded reset ---------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        return {"log": self.log.state(), "obs": self.obs.copy()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.log.load(state["log"])
+        for i in range(self.num_envs):
+            logged = list(self.log.actions[i])
+            o = self._reset_one(i)
+            for a in logged:
+                o, *_ = self._step_one(i, a)
+            self.obs[i] = o
+        _check_replay(self.env_id, self.obs, state["obs"])
+
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()
+
+
+_warned: list[str] = []
+
+
+def _warn_cross_instance(env_id: str) -> None:
+    if env_id not in _warned:
+        _warned.append(env_id)
+        sys.stderr.write(
+            f"optexp: warning: {env_id}: restoring emulator states into other instances "
+            "(allow_cross_instance): ale-py 0.12.1 diverged in about 2-3% of such restores on "
+            "Q*bert and Tetris\n"
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Backend registration
+
+
+def _supports(env_id: str) -> str | None:
+    return None if is_atari_id(env_id) else "it runs only ALE/<Game>-v5 ids"
+
+
+@register_backend("ale", supports=_supports, auto=is_atari_id, priority=60)
+def make_ale(env_id: str, num_envs: int, opts: dict[str, Any]) -> AtariVecEnv:
+    """ALE's threaded vector env with the thesis's preprocessing (single path)."""
+    _register()
+    return AtariVecEnv(env_id, num_envs, AtariOptions.from_opts(env_id, opts))
+
+
+@register_backend("ale_clone", supports=_supports, auto=is_atari_id, priority=50, restorable=True)
+def make_ale_clone(env_id: str, num_envs: int, opts: dict[str, Any]) -> AtariCloneVecEnv:
+    """One restorable emulator per copy (vine)."""
+    opts = dict(opts)
+    cross = bool(opts.pop("allow_cross_instance", False))
+    return AtariCloneVecEnv(
+        env_id, num_envs, AtariOptions.from_opts(env_id, opts), allow_cross_instance=cross
+    )

@@ -1,0 +1,86 @@
+"""The convolutional torso for Atari frames (thesis sec. 3.8.2, Figure 3; ``--policy-torso cnn``).
+
+The thesis: "two convolutional layers with 16 channels and stride 2, followed by one
+fully-connected layer with 20 units, yielding 33,500 parameters"; the figure with the filter
+sizes did not survive. On the 84×84 frames of the Mnih preprocessing no filter sizes reach that
+count (two stride-2 layers leave at least 13×13×16 features, and any choice has ≥ 93,532
+parameters), so this torso first averages 2×2 pixel blocks (no parameters) and then applies:
+
+    uint8 [B, 4, 84, 84] / 255 → avg-pool 2×2 → [B, 4, 42, 42]
+    → conv 4×4, stride 2, 16 channels, ReLU → [B, 16, 20, 20]
+    → conv 4×4, stride 2, 16 channels, ReLU → [B, 16, 9, 9]
+    → fully connected 1296 → 20, ReLU
+
+With the policy's 8 logits (3 + 3 + 2) that is 1,040 + 4,112 + 25,940 + 168 = 31,260
+parameters (the thesis: about 33,500); the value function's scalar head makes it 31,113.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from optexp.errors import ConfigError
+from optexp.models.torsos import register_torso
+
+FC_UNITS = 20  # sec. 3.8.2
+CHANNELS = 16
+KERNEL = 4
+STRIDE = 2
+POOL = 2
+CHUNK = 2048  # rows per forward chunk without autograd (bounds the float32 copy of the frames)
+
+
+def _out(n: int, k: int, s: int) -> int:
+    return (n - k) // s + 1
+
+
+class ConvTorso(nn.Module):
+    """``[B, C, H, W]`` frames (uint8 0-255 or float) -> ``[B, F]`` features (see the module
+    docstring). Without autograd the batch is processed in chunks of :data:`CHUNK` rows, so a
+    100K-frame batch never becomes one float32 tensor."""
+
+    def __init__(self, obs_shape: tuple[int, ...], fc: Sequence[int]) -> None:
+        super().__init__()
+        if len(obs_shape) != 3:
+            raise ConfigError(
+                f"the cnn torso reads [channels, height, width] frames, got observations of "
+                f"shape {obs_shape}: use --policy-torso mlp"
+            )
+        c, h, w = obs_shape
+        h, w = h // POOL, w // POOL
+        for _ in range(2):
+            h, w = _out(h, KERNEL, STRIDE), _out(w, KERNEL, STRIDE)
+        if h < 1 or w < 1:
+            raise ConfigError(f"frames of shape {obs_shape} are too small for the cnn torso")
+        self.pool = nn.AvgPool2d(POOL)
+        self.conv1 = nn.Conv2d(c, CHANNELS, KERNEL, STRIDE)
+        self.conv2 = nn.Conv2d(CHANNELS, CHANNELS, KERNEL, STRIDE)
+        sizes = [CHANNELS * h * w, *fc]
+        self.fcs = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes, sizes[1:], strict=False))
+        self.width = sizes[-1]
+        for m in (self.conv1, self.conv2, *self.fcs):
+            nn.init.orthogonal_(m.weight, gain=2.0**0.5)
+            nn.init.zeros_(m.bias)
+
+    def _forward(self, x: Tensor) -> Tensor:
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        x = torch.relu(self.conv2(torch.relu(self.conv1(self.pool(x)))))
+        x = x.flatten(1)
+        for fc in self.fcs:
+            x = torch.relu(fc(x))
+        return x
+
+    def forward(self, x: Tensor) -> Tensor:
+        if torch.is_grad_enabled() or x.shape[0] <= CHUNK:
+            return self._forward(x)
+        return torch.cat([self._forward(c) for c in torch.split(x, CHUNK)])
+
+
+@register_torso("cnn")
+def cnn_torso(obs_shape: tuple[int, ...], hidden: Sequence[int]) -> tuple[list[nn.Module], int]:
+    """The Atari CNN; ``hidden`` are the fully-connected widths (empty: the thesis's 20)."""
+    torso = ConvTorso(obs_shape, tuple(hidden) or (FC_UNITS,))
+    return [torso], torso.width
