@@ -84,9 +84,12 @@ class PolicyGradientAlgorithm:
         vine = cfg.sampling == "vine"
         vf: ValueFunction | None = None
         fitter: ValueFitter | None = None
-        no_vf = cfg.baseline == "time"  # sec. 4.6.3's "No VF": no value function is fitted
-        if vine and no_vf:
-            raise ValueError("baseline 'time' is for single_path sampling; vine uses no baseline")
+        # sec. 4.6.3's "No VF" (time) and raw Q̂ (none, sec. 3.5.1): no value function is fitted
+        no_vf = cfg.baseline in ("time", "none")
+        if vine and cfg.baseline == "time":
+            raise ValueError(
+                f"baseline {cfg.baseline!r} is for single_path sampling; vine uses no baseline"
+            )
         if not vine and not no_vf:
             space = env.single_observation_space
             vf = ValueFunction(
@@ -113,6 +116,7 @@ class PolicyGradientAlgorithm:
                 lam=cfg.lam,
                 vf_target=cfg.vf_target,
                 baseline=cfg.baseline,
+                advantage=cfg.advantage,
             )
         rule = cls.make_rule(cfg, policy)
         if vf is not None:
