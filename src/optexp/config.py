@@ -838,11 +838,43 @@ GENERIC_PRESET: dict[str, Any] = {
 }
 
 
+# The Atari family (every ALE/<Game>-v5 id; sec. 3.8.2 and Table 3): the CNN of sec. 3.8.2 for
+# policy and value, frames unnormalized (the torso scales uint8 by 1/255), δ = 0.01, γ = 0.99,
+# 100K agent steps per iteration over 8 emulators for 500 iterations (single path); vine: K = 4
+# rollouts per state of length 100 and 3,800 Q-values, trunks of 8 × 2,000 steps, so about
+# 16K + 380K ≈ 400K steps per iteration (Table 3). λ = 0.95 and the Adam value fit are ours.
+ATARI_PRESET: dict[str, Any] = {
+    "policy_torso": "cnn",
+    "vf_torso": "cnn",
+    "policy_hidden": (20,),
+    "vf_hidden": (20,),
+    "normalize_obs": False,
+    "gamma": 0.99,
+    "lam": 0.95,
+    "max_kl": 0.01,
+    "steps_per_iter": 100_000,
+    "num_envs": 8,
+    "iters": 500,
+    "vf_fit": "adam",
+    "vf_iters": 3,
+    "vf_batch_size": 256,
+    "vf_lr": 1e-3,
+    "vine_actions_per_state": 4,
+    "vine_rollout_len": 100,
+    "vine_q_values": 3800,
+    "vine_trunk_len": 2000,
+}
+
+
 def preset_for(env: str) -> dict[str, Any]:
     """The preset of an environment id (``GENERIC_PRESET`` for ids without their own)."""
+    from optexp.envs.atari import is_atari_id
     from optexp.envs.make import canonical_env_id
 
-    return PRESETS.get(canonical_env_id(env), GENERIC_PRESET)
+    canonical = canonical_env_id(env)
+    if canonical not in PRESETS and is_atari_id(canonical):
+        return ATARI_PRESET
+    return PRESETS.get(canonical, GENERIC_PRESET)
 
 
 def named_presets() -> dict[str, tuple[Path, str]]:

@@ -517,21 +517,27 @@ class AtariCloneVecEnv:
         return np.asarray(obs), float(r), bool(term), bool(trunc)
 
     def step(self, actions: np.ndarray) -> StepResult:
+        return self.step_some(range(self.num_envs), actions)
+
+    def step_some(self, idx: Any, actions: np.ndarray) -> StepResult:
+        """Step only the copies ``idx`` (a sequence of m indices) with ``actions [m, k]``; the
+        result has m rows (vine's branches run in some trunk emulators at a time)."""
+        idx = list(idx)
         ids = self.actions.to_ale(actions)
-        n = self.num_envs
+        n = len(idx)
         score = np.zeros(n)
         term = np.zeros(n, bool)
         trunc = np.zeros(n, bool)
-        final_obs = np.empty_like(self.obs)
-        for i in range(n):
-            o, score[i], term[i], trunc[i] = self._step_one(i, int(ids[i]))
-            final_obs[i] = o
-            if term[i] or trunc[i]:
+        final_obs = np.empty((n, *self.obs.shape[1:]), self.obs.dtype)
+        for j, i in enumerate(idx):
+            o, score[j], term[j], trunc[j] = self._step_one(i, int(ids[j]))
+            final_obs[j] = o
+            if term[j] or trunc[j]:
                 self.log.episode[i] += 1
                 o = self._reset_one(i)
             self.obs[i] = o
         return StepResult(
-            self.obs.copy(),
+            self.obs[idx],
             _clip(score, self.opts.clip_rewards),
             term,
             trunc & ~term,
@@ -562,7 +568,7 @@ class AtariCloneVecEnv:
             "game_over": pre.game_over,
             "obs": self.obs[i].copy(),
             "episode": int(self.log.episode[i]),
-            "actions": list(self.log.actions[i]),
+            "actions": np.asarray(self.log.actions[i], np.uint8),
         }
 
     def set_env_state(self, i: int, s: dict[str, Any]) -> None:
@@ -589,7 +595,7 @@ class AtariCloneVecEnv:
         pre.game_over = s["game_over"]
         self.obs[i] = s["obs"]
         self.log.episode[i] = s["episode"]
-        self.log.actions[i] = list(s["actions"])
+        self.log.actions[i] = s["actions"].astype(int).tolist()
 
     # -- resume: replay from the seeded reset ---------------------------------------------------
     def get_state(self) -> dict[str, Any]:

@@ -14,6 +14,11 @@ One iteration:
    so Q̂ differences between actions are not drowned by noise.
 3. Q̂(s_n, a_{n,k}) = Σ_{t<H} γ^t r_t along the rollout (to its end if it ends sooner).
 
+Emulators whose states restore only into the instance they came from (Atari,
+:class:`~optexp.envs.atari.AtariCloneVecEnv`) branch inside the trunk: each trunk emulator runs
+the K branches of its own rollout-set states, all trunks in lockstep, and then returns to the
+trunk's state (``branch_env=None``).
+
 The batch is an :class:`~optexp.data.UpdateBatch` with the self-normalized importance
 estimator (continuous, or uniform q) or the exact sum over all actions (small discrete spaces).
 
@@ -66,7 +71,9 @@ class VineSampler:
 
     Args:
         env: the trunk vector environment (must restore states).
-        branch_env: a second copy with ``K · states_per_round`` sub-environments for branches.
+        branch_env: a second copy with ``K · states_per_round`` sub-environments for branches;
+            None: branch in the trunk's own emulators (states restored into the instance they
+            were saved from; the env must have ``step_some``).
         normalizer: observation normalizer (updated on trunk observations only).
         n_states: states in the rollout set per iteration (Table 2: Q-values per batch / K).
         actions_per_state: K (Table 2: rollouts per state, 4).
@@ -82,7 +89,7 @@ class VineSampler:
         self,
         *,
         env: RestorableVecEnv,
-        branch_env: RestorableVecEnv,
+        branch_env: RestorableVecEnv | None,
         normalizer: Normalizer,
         n_states: int,
         actions_per_state: int = 4,
@@ -102,7 +109,9 @@ class VineSampler:
         self.K = self.n_actions if self.exact else actions_per_state
         if self.K < 2:
             raise ValueError(f"vine sampling needs >= 2 actions per state, got {self.K}")
-        if branch_env.num_envs % self.K:
+        if branch_env is None and not callable(getattr(env, "step_some", None)):
+            raise ValueError("branching in the trunk needs an env with step_some(idx, actions)")
+        if branch_env is not None and branch_env.num_envs % self.K:
             raise ValueError(
                 f"the branch environment's {branch_env.num_envs} copies are not a multiple of "
                 f"K = {self.K}"
@@ -147,9 +156,20 @@ class VineSampler:
                 "use --fisher analytic or hessian"
             )
         per_round = max(1, cfg.vine_branch_envs // k)
-        branch = check_restorable(
-            make_env(cfg.env, k * per_round, seed=cfg.seed + 3, backend=cfg.vec_env), cfg.env
-        )
+        same_instance = getattr(trunk, "restores_same_instance_only", None)
+        branch: RestorableVecEnv | None = None
+        if not (callable(same_instance) and same_instance()):
+            branch = check_restorable(
+                make_env(
+                    cfg.env,
+                    k * per_round,
+                    seed=cfg.seed + 3,
+                    backend=cfg.vec_env,
+                    restorable=True,
+                    **cfg.env_kwargs,
+                ),
+                cfg.env,
+            )
         return cls(
             env=trunk,
             branch_env=branch,
@@ -167,13 +187,14 @@ class VineSampler:
     # -- 1. trunk ---------------------------------------------------------------------------
     def _trunk(
         self, policy: nn.Module
-    ) -> tuple[list[dict[str, Any]], np.ndarray, EpisodeStats, int]:
+    ) -> tuple[list[dict[str, Any]], np.ndarray, EpisodeStats, int, list[int]]:
         env, n, T = self.env, self.env.num_envs, self.trunk_len
         picks = self.rng.choice(n * T, size=self.n_states, replace=False)
         at_step: dict[int, list[int]] = {}
         for p in np.sort(picks):
             at_step.setdefault(int(p) // n, []).append(int(p) % n)
         states: list[dict[str, Any]] = []
+        owners: list[int] = []
         raw: list[np.ndarray] = []
         returns: list[float] = []
         lengths: list[int] = []
@@ -181,6 +202,7 @@ class VineSampler:
             for t in range(T):
                 for i in at_step.get(t, []):
                     states.append(env.get_env_state(i))
+                    owners.append(i)
                     raw.append(self.raw_obs[i].copy())
                 o = self.normalizer(self.raw_obs)
                 a = policy(torch.from_numpy(o)).sample(self.generator).numpy()
@@ -195,7 +217,7 @@ class VineSampler:
                 self.ep_return[done] = 0.0
                 self.ep_length[done] = 0
                 self.raw_obs = res.obs
-        return states, np.stack(raw), EpisodeStats.of(returns, lengths), n * T
+        return states, np.stack(raw), EpisodeStats.of(returns, lengths), n * T, owners
 
     # -- 2. branches -------------------------------------------------------------------------
     def _first_actions(self, dist: Any, m: int) -> tuple[np.ndarray, np.ndarray | None]:
@@ -238,6 +260,7 @@ class VineSampler:
         self, policy: nn.Module, states: list[dict[str, Any]], raw: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, int]:
         benv, K = self.branch_env, self.K
+        assert benv is not None
         per_round = benv.num_envs // K
         acts, qs, logqs = [], [], []
         steps = 0
@@ -282,11 +305,65 @@ class VineSampler:
             steps,
         )
 
+    def _branches_in_trunk(
+        self, policy: nn.Module, states: list[dict[str, Any]], raw: np.ndarray, owners: list[int]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, int]:
+        """The K branches of each state in the emulator it was saved from; trunk emulator i
+        runs its states one after another, all trunks in lockstep; then every emulator returns
+        to the trunk's state."""
+        env, K, N = self.env, self.K, self.env.num_envs
+        step_some = env.step_some  # type: ignore[attr-defined]
+        home = [env.get_env_state(i) for i in range(N)]
+        jobs = [[si for si, o in enumerate(owners) if o == i] for i in range(N)]
+        acts: list[np.ndarray | None] = [None] * len(states)
+        logqs: list[np.ndarray | None] = [None] * len(states)
+        q = np.zeros((len(states), K))
+        steps = 0
+        for r in range(max(len(j) for j in jobs)):
+            envs = [i for i in range(N) if len(jobs[i]) > r]
+            sids = [jobs[i][r] for i in envs]
+            m = len(envs)
+            with torch.inference_mode():
+                dist0 = policy(torch.from_numpy(self.normalizer(raw[sids])))
+                a0, logq = self._first_actions(dist0, m)  # [m·K, ...], state-major
+                noise = self._noise(m)  # [H−1, m, K, ...], equal over K with crn
+                for k in range(K):
+                    for j, i in enumerate(envs):
+                        env.set_env_state(i, states[sids[j]])  # the instance it came from
+                    a = a0[k::K]
+                    active = np.ones(m, dtype=bool)
+                    disc = 1.0
+                    for t in range(self.H):
+                        res = step_some(envs, a)
+                        q[sids, k] += disc * res.rewards * active
+                        steps += int(active.sum())
+                        active &= ~(res.terminated | res.truncated)
+                        disc *= self.gamma
+                        if t + 1 == self.H or not active.any():
+                            break
+                        dist = policy(torch.from_numpy(self.normalizer(res.obs)))
+                        a = act_with_noise(dist, noise[t][:, k])
+            for j, si in enumerate(sids):
+                acts[si] = a0[j * K : (j + 1) * K]
+                if logq is not None:
+                    logqs[si] = logq[j * K : (j + 1) * K]
+        for i in range(N):
+            env.set_env_state(i, home[i])
+        return (
+            np.concatenate([a for a in acts if a is not None]),
+            q.reshape(-1),
+            None if logqs[0] is None else np.concatenate([x for x in logqs if x is not None]),
+            steps,
+        )
+
     def collect(self, policy: nn.Module) -> Sample:
         """One vine batch: ``n_states · K`` (state, action, Q̂) samples."""
 
-        states, raw, episodes, trunk_steps = self._trunk(policy)
-        actions, q, logq, branch_steps = self._branches(policy, states, raw)
+        states, raw, episodes, trunk_steps, owners = self._trunk(policy)
+        if self.branch_env is None:
+            actions, q, logq, branch_steps = self._branches_in_trunk(policy, states, raw, owners)
+        else:
+            actions, q, logq, branch_steps = self._branches(policy, states, raw)
         obs = torch.from_numpy(np.repeat(self.normalizer(raw), self.K, axis=0))
         act_t = torch.from_numpy(actions if self.discrete else actions.astype(np.float32))
         batch = UpdateBatch(
@@ -302,7 +379,7 @@ class VineSampler:
     def get_state(self) -> dict[str, Any]:
         return {
             "env": self.env.get_state(),
-            "branch_env": self.branch_env.get_state(),
+            "branch_env": None if self.branch_env is None else self.branch_env.get_state(),
             "raw_obs": self.raw_obs.copy(),
             "ep_return": self.ep_return.copy(),
             "ep_length": self.ep_length.copy(),
@@ -313,7 +390,8 @@ class VineSampler:
 
     def set_state(self, state: dict[str, Any]) -> None:
         self.env.set_state(state["env"])
-        self.branch_env.set_state(state["branch_env"])
+        if self.branch_env is not None:
+            self.branch_env.set_state(state["branch_env"])
         self.raw_obs = np.array(state["raw_obs"])
         self.ep_return = np.array(state["ep_return"])
         self.ep_length = np.array(state["ep_length"])
