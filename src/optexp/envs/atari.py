@@ -232,7 +232,7 @@ class FactoredActions:
 
         full = list(Action)
         if not factored:
-            return cls(("action",), (tuple(range(len(full))),), np.arange(len(full), np.int32))
+            return cls(("action",), (tuple(range(len(full))),), np.arange(len(full), dtype=np.int32))
         minimal = _minimal_action_set(env_id)
         triple = {
             AtariEnv.map_action_idx(h, v, bool(f)): (h, v, f)

@@ -1,0 +1,353 @@
+"""Atari (sec. 3.8.2, 3.13): preprocessing, factored actions, CNN, uint8 storage, state cloning.
+
+The long replay checks (1000 steps on each Table 1 game) run with OPTEXP_SLOW=1; CI runs Pong.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+
+import numpy as np
+import pytest
+import torch
+
+ale_py = pytest.importorskip("ale_py")
+cv2 = pytest.importorskip("cv2")
+
+import gymnasium as gym  # noqa: E402
+
+from optexp.core.distributions import FactoredCategorical  # noqa: E402
+from optexp.envs.atari import (  # noqa: E402
+    TABLE1_GAMES,
+    FactoredActions,
+    episode_seed,
+    resolve_alias,
+)
+from optexp.envs.make import make_env  # noqa: E402
+from optexp.errors import EnvError  # noqa: E402
+from optexp.models.policies import make_policy  # noqa: E402
+from optexp.models.values import ValueFunction  # noqa: E402
+from optexp.sampling.single_path import SinglePathSampler  # noqa: E402
+
+SLOW = pytest.mark.skipif(not os.environ.get("OPTEXP_SLOW"), reason="slow: set OPTEXP_SLOW=1")
+SIZES = {
+    "BeamRider": (3, 2, 2),
+    "Breakout": (3, 2),
+    "Enduro": (3, 2, 2),
+    "Pong": (3, 2),
+    "Qbert": (3, 3, 2),
+    "Seaquest": (3, 3, 2),
+    "SpaceInvaders": (3, 2),
+}
+
+
+def _random_actions(space: gym.spaces.MultiDiscrete, n: int, rng: np.random.Generator):
+    return rng.integers(space.nvec, size=(n, len(space.nvec)))
+
+
+def _gym_pipeline(game: str, noop_max: int = 0) -> gym.Env:
+    """Gymnasium's own Mnih pipeline, built independently of optexp."""
+    gym.register_envs(ale_py)
+    env = gym.make(
+        f"ALE/{game}-v5", frameskip=1, repeat_action_probability=0.0, full_action_space=True
+    )
+    env = gym.wrappers.AtariPreprocessing(env, noop_max=noop_max, frame_skip=4, screen_size=84)
+    return gym.wrappers.FrameStackObservation(env, 4, padding_type="zero")
+
+
+# --- ids and the action mapping -------------------------------------------------------------
+
+
+def test_short_names_resolve_to_ale_ids():
+    assert resolve_alias("pong") == "ALE/Pong-v5"
+    assert resolve_alias("space_invaders") == "ALE/SpaceInvaders-v5"
+    assert resolve_alias("BeamRider") == "ALE/BeamRider-v5"
+    assert resolve_alias("ALE/Qbert-v5") == "ALE/Qbert-v5"
+    assert resolve_alias("Hopper-v5") is None and resolve_alias("nogame") is None
+
+
+@pytest.mark.parametrize("game", TABLE1_GAMES)
+def test_factored_actions_for_every_table1_game(game):
+    from ale_py import Action, AtariEnv
+
+    fa = FactoredActions.for_game(f"ALE/{game}-v5")
+    assert fa.sizes == SIZES[game]
+    full = list(Action)
+    env = gym.make(f"ALE/{game}-v5")
+    minimal = set(env.unwrapped.ale.getMinimalActionSet())
+    env.close()
+    # every factored action maps to the ALE action with exactly its (h, v, fire) components
+    for flat, combo in enumerate(itertools.product(*fa.values)):
+        hvf = dict(zip(fa.names, combo, strict=True))
+        want = AtariEnv.map_action_idx(
+            hvf.get("horizontal", 0), hvf.get("vertical", 0), bool(hvf.get("fire", 0))
+        )
+        assert full[fa.table[flat]] == want
+        idx = np.array([np.unravel_index(flat, fa.sizes)])
+        assert fa.to_ale(idx)[0] == fa.table[flat]
+    # the reduced product covers the game's minimal action set
+    assert minimal <= {full[i] for i in fa.table}
+    assert len(set(fa.table.tolist())) == len(fa.table)
+
+
+def test_unfactored_option_is_the_full_action_set():
+    env = make_env("pong", 2, seed=0, factored=False)
+    assert env.single_action_space.nvec.tolist() == [18]
+    env.step(np.array([[3], [17]]))
+    env.close()
+
+
+def test_bad_options_are_refused_in_one_line():
+    with pytest.raises(EnvError, match="unknown Atari option 'frame_skip'"):
+        make_env("pong", 1, frame_skip=2)
+    with pytest.raises(EnvError, match="sticky must be in"):
+        make_env("pong", 1, sticky=2.0)
+    with pytest.raises(EnvError, match="ale_clone"):
+        make_env("pong", 1, backend="ale_clone", fire_reset=True)
+
+
+# --- preprocessing on real frames -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("backend", ["ale", "ale_clone"])
+@pytest.mark.parametrize("game", ["Pong", "Breakout"])
+def test_preprocessing_matches_gymnasium(backend, game):
+    """Frames, stacking, max over frames and rewards equal Gymnasium's AtariPreprocessing +
+    FrameStackObservation on the same emulator seed (no-op starts off: they draw from
+    different RNGs)."""
+    env = make_env(game, 1, seed=5, backend=backend, noop_max=0)
+    ref = _gym_pipeline(game)
+    o_ref, _ = ref.reset(seed=episode_seed(5, 0, 0))
+    o = env.reset(seed=5)
+    assert o.shape == (1, 4, 84, 84) and o.dtype == np.uint8
+    assert np.array_equal(o[0], o_ref)
+    assert not o[0, :3].any()  # the first stack: three zero frames, then the reset frame
+    rng = np.random.default_rng(1)
+    table, sizes = env.actions.table, env.actions.sizes
+    prev = o
+    for _ in range(150):
+        a = _random_actions(env.single_action_space, 1, rng)
+        res = env.step(a)
+        o_ref, r_ref, term, trunc, _ = ref.step(int(table[np.ravel_multi_index(a[0], sizes)]))
+        assert np.array_equal(res.final_obs[0], o_ref)
+        assert res.score[0] == r_ref and res.rewards[0] == np.sign(r_ref)
+        assert res.terminated[0] == term and res.truncated[0] == trunc
+        assert np.array_equal(res.final_obs[0, :3], prev[0, 1:])  # the last 4 frames
+        prev = res.obs
+        if term or trunc:
+            break
+    env.close()
+
+
+def test_newest_frame_is_the_max_of_the_last_two_frames_resized():
+    """One agent step = 4 emulator frames; the frame is the pixel-wise max of the last two
+    grayscale frames, resized to 84×84 (INTER_AREA), computed here from the raw emulator."""
+    env = make_env("breakout", 1, seed=2, noop_max=0)
+    env.reset(seed=2)
+    gym.register_envs(ale_py)
+    raw = gym.make(
+        "ALE/Breakout-v5", frameskip=1, repeat_action_probability=0.0, full_action_space=True
+    )
+    raw.reset(seed=episode_seed(2, 0, 0))
+    ale = raw.unwrapped.ale
+    rng = np.random.default_rng(3)
+    for _ in range(60):
+        a = _random_actions(env.single_action_space, 1, rng)
+        res = env.step(a)
+        frames = []
+        for _ in range(4):
+            raw.step(int(env.actions.to_ale(a)[0]))
+            frames.append(ale.getScreenGrayscale())
+        pooled = np.maximum(frames[-2], frames[-1])
+        want = cv2.resize(pooled, (84, 84), interpolation=cv2.INTER_AREA)
+        assert np.array_equal(res.obs[0, -1], want)
+    env.close()
+
+
+@pytest.mark.parametrize("backend", ["ale", "ale_clone"])
+def test_noop_starts_are_states_reached_by_noops(backend):
+    """With noop_max = 30 each episode starts k ∈ [0, 30] no-op *frames* after the emulator's
+    reset (Gymnasium's convention); the reset stack is three zero frames and that frame; different
+    seeds give different k."""
+    gym.register_envs(ale_py)
+    # Seaquest: its screen changes every frame from the start (Pong's is still for ~60 frames)
+    raw = gym.make(
+        "ALE/Seaquest-v5", frameskip=1, repeat_action_probability=0.0, full_action_space=True
+    )
+    raw.reset(seed=0)
+    ale = raw.unwrapped.ale
+
+    def frame() -> np.ndarray:
+        return cv2.resize(ale.getScreenGrayscale(), (84, 84), interpolation=cv2.INTER_AREA)
+
+    cands = [frame()]
+    for _ in range(30):
+        raw.step(0)
+        cands.append(frame())
+    ks = set()
+    for seed in range(8):
+        env = make_env("seaquest", 1, seed=seed, noop_max=30, backend=backend)
+        o = env.reset(seed=seed)[0]
+        assert not o[:3].any()
+        k = [i for i, c in enumerate(cands) if np.array_equal(c, o[-1])]
+        assert k, f"seed {seed}: the reset frame is no state reached by <= 30 no-op frames"
+        ks.add(k[0])
+        env.close()
+    assert len(ks) >= 3
+
+
+# --- the network and the distribution ---------------------------------------------------------
+
+
+def test_cnn_parameter_count():
+    space = gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
+    pi = make_policy(space, gym.spaces.MultiDiscrete([3, 3, 2]), (20,), torso="cnn")
+    n = sum(p.numel() for p in pi.parameters())
+    # conv 4→16 4×4/2: 1,040; conv 16→16 4×4/2: 4,112; fc 16·9·9→20: 25,940; logits 20→8: 168
+    assert n == 1_040 + 4_112 + 25_940 + 168 == 31_260
+    assert abs(n - 33_500) / 33_500 < 0.07  # the thesis: about 33,500
+    vf = ValueFunction(1, hidden=(20,), torso="cnn", obs_shape=(4, 84, 84))
+    assert sum(p.numel() for p in vf.parameters()) == 31_113
+    x = torch.randint(0, 256, (3, 4, 84, 84), dtype=torch.uint8)
+    d = pi(x)
+    assert d.logits.shape == (3, 8)
+    # chunked inference equals one pass
+    from optexp.models import cnn
+
+    big = torch.randint(0, 256, (cnn.CHUNK + 7, 4, 84, 84), dtype=torch.uint8)
+    with torch.no_grad():
+        chunked = vf(big)
+    assert torch.allclose(chunked, torch.cat([vf(big[:5]).detach(), vf(big[5:]).detach()]))
+
+
+@pytest.mark.parametrize("sizes", [(3, 3, 2), (3, 2)])
+def test_factored_kl_and_fisher_against_explicit_joint_and_hessian(sizes):
+    """KL over factors = KL of the explicit product distribution (enumeration); the Fisher
+    product = the Hessian of kl(μ_old ‖ μ) at μ_old (double autograd) times v."""
+    g = torch.Generator().manual_seed(0)
+    z0 = torch.randn(4, sum(sizes), generator=g, dtype=torch.float64)
+    z1 = torch.randn(4, sum(sizes), generator=g, dtype=torch.float64)
+    p, q = FactoredCategorical(z0, sizes), FactoredCategorical(z1, sizes)
+    joint = torch.tensor(list(itertools.product(*[range(s) for s in sizes])))
+    lp = torch.stack([p.log_prob(joint.expand(4, -1, -1)[:, j]) for j in range(len(joint))], 1)
+    lq = torch.stack([q.log_prob(joint.expand(4, -1, -1)[:, j]) for j in range(len(joint))], 1)
+    assert torch.allclose(lp.exp().sum(1), torch.ones(4, dtype=torch.float64))
+    assert torch.allclose(p.kl(q), (lp.exp() * (lp - lq)).sum(1))
+    v = torch.randn(4, sum(sizes), generator=g, dtype=torch.float64)
+    (mv,) = p.fisher_product((v,))
+    for b in range(4):
+        hess = torch.autograd.functional.hessian(
+            lambda z, b=b: FactoredCategorical(z0[b : b + 1], sizes)
+            .kl(FactoredCategorical(z[None], sizes))
+            .sum(),
+            z0[b],
+        )
+        assert torch.allclose(mv[b], hess @ v[b], atol=1e-12)
+
+
+# --- uint8 storage ------------------------------------------------------------------------------
+
+
+def test_batch_keeps_frames_uint8():
+    env = make_env("pong", 4, seed=0)
+    pi = make_policy(env.single_observation_space, env.single_action_space, (20,), torso="cnn")
+    batch = SinglePathSampler(env=env, seed=0).collect(pi, 64)
+    assert batch.obs.dtype == torch.uint8 and batch.next_obs.dtype == torch.uint8
+    assert batch.obs.shape == (16, 4, 4, 84, 84)
+    frame_bytes = batch.obs.numel() * batch.obs.element_size()
+    assert frame_bytes == 64 * 4 * 84 * 84  # one byte a pixel (float32 would be 4)
+    assert batch.actions.shape == (16, 4, 2)
+    env.close()
+
+
+# --- state cloning --------------------------------------------------------------------------
+
+
+def _replay_same_instance(game: str, steps: int) -> None:
+    env = make_env(game, 1, seed=0, backend="ale_clone", sticky=0.25)
+    rng = np.random.default_rng(0)
+    for _ in range(37):
+        env.step(_random_actions(env.single_action_space, 1, rng))
+    s = env.get_env_state(0)
+    acts = _random_actions(env.single_action_space, steps, rng)
+    first = [env.step(acts[t : t + 1]) for t in range(steps)]
+    env.set_env_state(0, s)
+    for t in range(steps):
+        r = env.step(acts[t : t + 1])
+        assert np.array_equal(r.obs, first[t].obs), f"{game}: frames differ at step {t}"
+        assert r.score[0] == first[t].score[0] and r.terminated[0] == first[t].terminated[0]
+    env.close()
+
+
+def test_clone_restore_replays_pong():
+    _replay_same_instance("Pong", 300)
+
+
+@SLOW
+@pytest.mark.parametrize("game", TABLE1_GAMES)
+def test_clone_restore_replays_1000_steps(game):
+    _replay_same_instance(game, 1000)
+
+
+def test_cross_instance_restore_is_refused():
+    a = make_env("qbert", 1, seed=0, backend="ale_clone")
+    b = make_env("qbert", 1, seed=0, backend="ale_clone")
+    with pytest.raises(EnvError, match="restores only into the instance"):
+        b.set_env_state(0, a.get_env_state(0))
+    c = make_env("qbert", 1, seed=0, backend="ale_clone", allow_cross_instance=True)
+    c.set_env_state(0, a.get_env_state(0))  # allowed, with a warning on stderr
+    assert a.restores_same_instance_only() and not c.restores_same_instance_only()
+
+
+@pytest.mark.parametrize("backend", ["ale", "ale_clone"])
+def test_resume_replays_episodes_in_progress(backend):
+    """get_state in one process, set_state into fresh emulators: the same frames and future."""
+    a = make_env("breakout", 3, seed=4, backend=backend)
+    rng = np.random.default_rng(2)
+    for _ in range(80):
+        a.step(_random_actions(a.single_action_space, 3, rng))
+    state = a.get_state()
+    b = make_env("breakout", 3, seed=99, backend=backend)
+    b.set_state(state)
+    for _ in range(40):
+        act = _random_actions(a.single_action_space, 3, rng)
+        ra, rb = a.step(act), b.step(act)
+        assert np.array_equal(ra.obs, rb.obs) and np.array_equal(ra.score, rb.score)
+    a.close()
+    b.close()
+
+
+def test_vine_on_atari_branches_in_the_trunk(tmp_path):
+    """Vine on Pong: branches run in the trunk's own emulators (no second env), the trunk
+    continues where it was, and q is uniform over the factored actions."""
+    from optexp.config import make_config
+    from optexp.envs.atari import AtariCloneVecEnv
+    from optexp.run.trainer import build
+
+    cfg = make_config(
+        {
+            "env": "pong",
+            "sampling": "vine",
+            "num_envs": 2,
+            "vine_trunk_len": 16,
+            "vine_q_values": 16,
+            "vine_rollout_len": 5,
+            "out": str(tmp_path / "r"),
+        }
+    )
+    c = build(cfg)
+    src = c.algo.source
+    assert isinstance(c.env, AtariCloneVecEnv) and src.branch_env is None
+    before = c.env.get_state()
+    sample = src.collect(c.algo.policy)
+    b = sample.batch
+    assert b.estimator == "self_normalized" and b.group_size == 4 and b.size == 16
+    assert torch.allclose(b.behavior_log_prob, torch.full((16,), -float(np.log(6.0))))
+    assert b.obs.dtype == torch.uint8
+    after = c.env.get_state()
+    # the trunk advanced by its 16 steps only (the branches' steps were undone)
+    steps = [len(x) - len(y) for x, y in zip(after["log"]["actions"], before["log"]["actions"])]
+    assert all(s == 16 or after["log"]["episode"][i] > 0 for i, s in enumerate(steps))
+    assert sample.env_steps > 2 * 16
+    c.env.close()
