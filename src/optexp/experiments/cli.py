@@ -12,7 +12,7 @@ from torch import Tensor, nn
 
 from optexp.config import ConfigError
 
-FIGURES = ("figure4", "figure8", "figure9", "figure10")
+FIGURES = ("figure4", "figure8", "figure9", "figure10", "table1")
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -64,7 +64,7 @@ def add_reproduce_parser(sub: argparse._SubParsersAction) -> None:
         choices=FIGURES,
         help="figure4: the chapter-3 optimizers; figure8: GAE on the cart-pole (λ sweep and "
         "γ × λ heat map); figure9: GAE on 3D biped and quadruped locomotion; figure10: the "
-        "biped getting up",
+        "biped getting up; table1: TRPO on seven Atari games from pixels (Table 1)",
     )
     r.add_argument(
         "--scale",
@@ -92,7 +92,20 @@ def add_reproduce_parser(sub: argparse._SubParsersAction) -> None:
         type=_positive,
         default=None,
         help="environment steps per batch (figure8: default envs × 1000; figure9/10: default "
-        "the scale's)",
+        "the scale's); table1: agent steps per run (default: the scale's)",
+    )
+    r.add_argument(
+        "--games",
+        type=_csv,
+        default=None,
+        help="table1: comma-separated subset of beam_rider, breakout, enduro, pong, qbert, "
+        "seaquest, space_invaders (default: all)",
+    )
+    r.add_argument(
+        "--sampling",
+        choices=("single-path", "vine", "both"),
+        default="both",
+        help="table1: which of the table's TRPO rows to run (default: both)",
     )
     r.add_argument(
         "--gammas",
@@ -158,12 +171,15 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
     given = {
         "--gammas": args.gammas, "--lams": args.lams, "--envs": args.envs,
         "--steps": args.steps, "--tasks": args.tasks, "--algos": args.algos,
+        "--games": getattr(args, "games", None),
+        "--sampling": None if getattr(args, "sampling", "both") == "both" else args.sampling,
     }  # fmt: skip
     allowed = {
         "figure4": ("--tasks", "--algos"),
         "figure8": ("--gammas", "--lams", "--envs", "--steps"),
         "figure9": ("--steps", "--tasks", "--algos"),
         "figure10": ("--steps", "--tasks", "--algos"),
+        "table1": ("--steps", "--games", "--sampling"),
     }[fig]
     for flag, v in given.items():
         if v is not None and flag not in allowed:
@@ -179,6 +195,21 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             seeds=args.seeds or 5,
             tasks=_check_subset("task", args.tasks, figure4.TASKS, fig),
             settings=_check_subset("setting", args.algos, figure4.SETTINGS, fig),
+            workers=args.workers,
+            retry_failed=args.retry_failed,
+        )
+    elif fig == "table1":
+        from optexp.experiments import table1
+
+        if args.iters is not None:
+            raise ConfigError("--iters does not apply to table1 (use --steps or --scale)")
+        paths = table1.reproduce(
+            out=out,
+            scale=args.scale,
+            seeds=args.seeds or 1,
+            games=_check_subset("game", args.games, table1.GAMES, fig),
+            samplings=table1.SAMPLINGS if args.sampling == "both" else (args.sampling,),
+            steps=args.steps,
             workers=args.workers,
             retry_failed=args.retry_failed,
         )
