@@ -140,6 +140,22 @@ def test_preprocessing_matches_gymnasium(backend, game):
     env.close()
 
 
+def test_rewards_clipped_for_learning_scores_kept():
+    """Space Invaders pays 5-30 points an invader: learning sees sign(r), returns the score."""
+    for clip in (True, False):
+        env = make_env("space_invaders", 2, seed=0, noop_max=0, clip_rewards=clip)
+        rng = np.random.default_rng(0)
+        scores, rewards = [], []
+        for _ in range(300):
+            r = env.step(_random_actions(env.single_action_space, 2, rng))
+            scores.append(r.score)
+            rewards.append(r.rewards)
+        s, rw = np.concatenate(scores), np.concatenate(rewards)
+        assert s.max() > 1
+        assert np.array_equal(rw, np.sign(s) if clip else s)
+        env.close()
+
+
 def test_newest_frame_is_the_max_of_the_last_two_frames_resized():
     """One agent step = 4 emulator frames; the frame is the pixel-wise max of the last two
     grayscale frames, resized to 84×84 (INTER_AREA), computed here from the raw emulator."""
@@ -238,9 +254,11 @@ def test_factored_kl_and_fisher_against_explicit_joint_and_hessian(sizes):
     (mv,) = p.fisher_product((v,))
     for b in range(4):
         hess = torch.autograd.functional.hessian(
-            lambda z, b=b: FactoredCategorical(z0[b : b + 1], sizes)
-            .kl(FactoredCategorical(z[None], sizes))
-            .sum(),
+            lambda z, b=b: (
+                FactoredCategorical(z0[b : b + 1], sizes)
+                .kl(FactoredCategorical(z[None], sizes))
+                .sum()
+            ),
             z0[b],
         )
         assert torch.allclose(mv[b], hess @ v[b], atol=1e-12)
@@ -303,12 +321,14 @@ def test_cross_instance_restore_is_refused():
 @pytest.mark.parametrize("backend", ["ale", "ale_clone"])
 def test_resume_replays_episodes_in_progress(backend):
     """get_state in one process, set_state into fresh emulators: the same frames and future."""
-    a = make_env("breakout", 3, seed=4, backend=backend)
+    a = make_env("breakout", 3, seed=4, backend=backend, episodic_life=True)
     rng = np.random.default_rng(2)
-    for _ in range(80):
+    for _ in range(120):
         a.step(_random_actions(a.single_action_space, 3, rng))
     state = a.get_state()
-    b = make_env("breakout", 3, seed=99, backend=backend)
+    lens = {len(x) for x in state["log"]["actions"]}
+    assert len(lens) > 1  # the copies are at different points of their episodes
+    b = make_env("breakout", 3, seed=99, backend=backend, episodic_life=True)
     b.set_state(state)
     for _ in range(40):
         act = _random_actions(a.single_action_space, 3, rng)
@@ -347,7 +367,8 @@ def test_vine_on_atari_branches_in_the_trunk(tmp_path):
     assert b.obs.dtype == torch.uint8
     after = c.env.get_state()
     # the trunk advanced by its 16 steps only (the branches' steps were undone)
-    steps = [len(x) - len(y) for x, y in zip(after["log"]["actions"], before["log"]["actions"])]
+    pairs = zip(after["log"]["actions"], before["log"]["actions"], strict=True)
+    steps = [len(x) - len(y) for x, y in pairs]
     assert all(s == 16 or after["log"]["episode"][i] > 0 for i, s in enumerate(steps))
     assert sample.env_steps > 2 * 16
     c.env.close()

@@ -11,9 +11,9 @@ import torch
 pytest.importorskip("ale_py")
 pytest.importorskip("cv2")
 
-import optexp  # noqa: E402
-from optexp.experiments import table1  # noqa: E402
-from optexp.run.checkpoint import load_latest  # noqa: E402
+import optexp
+from optexp.experiments import table1
+from optexp.run.checkpoint import load_latest
 
 TIMING = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
 TINY = {

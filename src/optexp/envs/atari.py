@@ -70,9 +70,7 @@ def _register() -> None:
     try:
         import ale_py
     except ImportError:
-        raise EnvError(
-            "Atari environments need ale-py: pip install 'optexp[atari]'"
-        ) from None
+        raise EnvError("Atari environments need ale-py: pip install 'optexp[atari]'") from None
     gym.register_envs(ale_py)
     _registered.append(True)
 
@@ -162,9 +160,7 @@ class AtariOptions:
         names = {f.name: f for f in fields(cls)}
         bad = [k for k in opts if k not in names]
         if bad:
-            raise EnvError(
-                f"unknown Atari option {bad[0]!r} for {env_id}: use {', '.join(names)}"
-            )
+            raise EnvError(f"unknown Atari option {bad[0]!r} for {env_id}: use {', '.join(names)}")
         out: dict[str, Any] = {}
         for k, v in opts.items():
             kind = type(names[k].default)
@@ -232,7 +228,9 @@ class FactoredActions:
 
         full = list(Action)
         if not factored:
-            return cls(("action",), (tuple(range(len(full))),), np.arange(len(full), dtype=np.int32))
+            return cls(
+                ("action",), (tuple(range(len(full))),), np.arange(len(full), dtype=np.int32)
+            )
         minimal = _minimal_action_set(env_id)
         triple = {
             AtariEnv.map_action_idx(h, v, bool(f)): (h, v, f)

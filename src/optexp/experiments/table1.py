@@ -92,7 +92,7 @@ def _vine_steps_per_iter(cfg: dict[str, Any]) -> int:
     """The vine's agent steps per iteration at most: trunk + Q-values × H."""
     from optexp.config import ATARI_PRESET
 
-    get = lambda k: cfg.get(k, ATARI_PRESET[k])  # noqa: E731
+    get = lambda k: cfg.get(k, ATARI_PRESET[k])
     return int(
         cfg["num_envs"] * get("vine_trunk_len") + get("vine_q_values") * get("vine_rollout_len")
     )

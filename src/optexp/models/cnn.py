@@ -17,6 +17,7 @@ parameters (the thesis: about 33,500); the value function's scalar head makes it
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -59,7 +60,7 @@ class ConvTorso(nn.Module):
         self.conv1 = nn.Conv2d(c, CHANNELS, KERNEL, STRIDE)
         self.conv2 = nn.Conv2d(CHANNELS, CHANNELS, KERNEL, STRIDE)
         sizes = [CHANNELS * h * w, *fc]
-        self.fcs = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes, sizes[1:], strict=False))
+        self.fcs = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(sizes))
         self.width = sizes[-1]
         for m in (self.conv1, self.conv2, *self.fcs):
             nn.init.orthogonal_(m.weight, gain=2.0**0.5)
