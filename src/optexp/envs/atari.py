@@ -635,7 +635,7 @@ def _supports(env_id: str) -> str | None:
     return None if is_atari_id(env_id) else "it runs only ALE/<Game>-v5 ids"
 
 
-@register_backend("ale", supports=_supports, auto=is_atari_id, priority=60)
+@register_backend("ale", supports=_supports, auto=is_atari_id, priority=60, restorable=False)
 def make_ale(env_id: str, num_envs: int, opts: dict[str, Any]) -> AtariVecEnv:
     """ALE's threaded vector env with the thesis's preprocessing (single path)."""
     _register()

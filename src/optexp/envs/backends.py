@@ -27,7 +27,11 @@ from optexp.errors import EnvError
 MakeFn = Callable[[str, int, dict[str, Any]], VecEnv]
 
 # modules whose import registers the built-in backends (one line per backend file)
-BUILTIN_MODULES: tuple[str, ...] = ("optexp.envs.make", "optexp.envs.atari")
+BUILTIN_MODULES: tuple[str, ...] = (
+    "optexp.envs.make",
+    "optexp.envs.mujoco_batch",
+    "optexp.envs.atari",
+)
 
 
 def _always(env_id: str) -> str | None:
@@ -48,8 +52,9 @@ class Backend:
         supports: ``env_id -> None`` if it can run the id, else the reason it cannot (one line).
         auto: whether ``--vec-env auto`` should pick it for the id.
         priority: among backends whose ``auto`` accepts an id, the highest wins.
-        restorable: its copies save and restore states one at a time (vine sampling): when
-            a restorable env is asked for, ``auto`` ranks only the backends that say so.
+        restorable: whether its copies save and restore states one at a time (vine
+            sampling); when a restorable env is asked for, ``auto`` skips backends that declare
+            False (None: not declared, the env's ``supports_state_restore`` decides later).
     """
 
     name: str
@@ -57,7 +62,7 @@ class Backend:
     supports: Callable[[str], str | None] = _always
     auto: Callable[[str], bool] = _never
     priority: int = 0
-    restorable: bool = False
+    restorable: bool | None = None
 
 
 BACKENDS: dict[str, Backend] = {}
@@ -69,7 +74,7 @@ def register_backend(
     supports: Callable[[str], str | None] = _always,
     auto: Callable[[str], bool] = _never,
     priority: int = 0,
-    restorable: bool = False,
+    restorable: bool | None = None,
 ) -> Callable[[MakeFn], MakeFn]:
     """Decorator: register ``make`` as the backend ``name``."""
 
@@ -103,7 +108,7 @@ def backend_names() -> tuple[str, ...]:
 
 def resolve_backend(env_id: str, requested: str = "auto", *, restorable: bool = False) -> Backend:
     """The backend that builds ``env_id``: ``requested``, or under ``auto`` the best one (with
-    ``restorable``, the best one among those registered as restorable)."""
+    ``restorable``, the best one among those not registered as unable to restore)."""
     load_builtin_backends()
     if requested == "auto":
         ranked = sorted(
@@ -112,7 +117,7 @@ def resolve_backend(env_id: str, requested: str = "auto", *, restorable: bool = 
                 for b in BACKENDS.values()
                 if b.auto(env_id)
                 and b.supports(env_id) is None
-                and (b.restorable or not restorable)
+                and not (restorable and b.restorable is False)
             ),
             key=lambda b: -b.priority,
         )
