@@ -97,7 +97,7 @@ class PopulationEvaluator:
                     res = env.step(a)
                     seen.append(obs[active])
                     steps += int(active.sum())
-                    ret += res.rewards * active
+                    ret += res.score * active
                     length += active
                     active &= ~(res.terminated | res.truncated)
                     obs = res.obs

@@ -226,7 +226,7 @@ class FactoredActions:
         factor, ALE's 18 actions)."""
         from ale_py import Action, AtariEnv
 
-        full = list(Action)
+        full: list[Any] = list(Action)  # type: ignore[call-overload]  # the 18 actions, in id order
         if not factored:
             return cls(
                 ("action",), (tuple(range(len(full))),), np.arange(len(full), dtype=np.int32)
@@ -264,7 +264,7 @@ def _minimal_action_set(env_id: str) -> list[Any]:
 
         ALEInterface.setLoggerMode(LoggerMode.Error)
         ale = ALEInterface()
-        ale.loadROM(roms.get_rom_path(rom_of(env_id)))
+        ale.loadROM(str(roms.get_rom_path(rom_of(env_id))))
         _MINIMAL[env_id] = list(ale.getMinimalActionSet())
     return _MINIMAL[env_id]
 
@@ -358,10 +358,11 @@ class AtariVecEnv:
     def reset(self, seed: int | None = None) -> np.ndarray:
         self.log = _EpisodeLog(self.num_envs, 0 if seed is None else int(seed))
         seeds = np.array([self.log.seed(i) for i in range(self.num_envs)], np.int64)
-        self.obs, _ = self.env.reset(seed=seeds)
-        return self.obs
+        obs, _ = self.env.reset(seed=seeds)
+        self.obs = obs
+        return obs
 
-    def _raw_step(self, ids: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _raw_step(self, ids: np.ndarray) -> tuple[Any, ...]:
         obs, rew, term, trunc, info = self.env.step(ids.astype(np.int32))
         if not np.array_equal(info["env_id"], self._all):
             raise EnvError(f"AtariVectorEnv returned environments {info['env_id']} out of order")
@@ -472,12 +473,13 @@ class AtariCloneVecEnv:
         self.num_envs = num_envs
         self.allow_cross_instance = allow_cross_instance
         self.actions = FactoredActions.for_game(env_id, factored=opts.factored)
-        self.envs = [self._make() for _ in range(num_envs)]
+        self.envs: list[Any] = [self._make() for _ in range(num_envs)]  # wrapper attributes read
         self.tokens = [next(_instances) for _ in range(num_envs)]
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.actions.space()
         self.log = _EpisodeLog(num_envs, 0)
-        self.obs = np.zeros((num_envs, *self.single_observation_space.shape), np.uint8)
+        shape = tuple(self.single_observation_space.shape or ())
+        self.obs = np.zeros((num_envs, *shape), np.uint8)
 
     def _make(self) -> gym.Env:
         o = self.opts

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -62,7 +63,8 @@ class ConvTorso(nn.Module):
         sizes = [CHANNELS * h * w, *fc]
         self.fcs = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(sizes))
         self.width = sizes[-1]
-        for m in (self.conv1, self.conv2, *self.fcs):
+        layers: list[Any] = [self.conv1, self.conv2, *self.fcs]
+        for m in layers:
             nn.init.orthogonal_(m.weight, gain=2.0**0.5)
             nn.init.zeros_(m.bias)
 

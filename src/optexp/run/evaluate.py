@@ -64,7 +64,7 @@ def evaluate(
                     else:
                         a = net.bound(net.policy(net.normalized(x)).sample(gen))
                     res = env.step(a.numpy())
-                    ret += res.rewards * active
+                    ret += res.score * active
                     length += active
                     active &= ~(res.terminated | res.truncated)
                     obs = res.obs
@@ -146,7 +146,7 @@ def record_video(
             while not done and len(frames) < max_frames:
                 frames.append(_cartpole_frame(venv.state[0]))  # type: ignore[attr-defined]
                 res = venv.step(agent.predict(obs))
-                ret += float(res.rewards[0])
+                ret += float(res.score[0])
                 done = bool(res.terminated[0] or res.truncated[0])
                 obs = res.obs
             returns.append(ret)
