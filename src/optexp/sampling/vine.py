@@ -137,6 +137,7 @@ class VineSampler:
         n = env.num_envs
         self.ep_return = np.zeros(n)
         self.ep_length = np.zeros(n, dtype=np.int64)
+        self.owners: list[int] = []  # the trunk copy of each rollout-set state (last _trunk)
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, env: VecEnv, normalizer: Normalizer) -> VineSampler:
@@ -187,7 +188,9 @@ class VineSampler:
     # -- 1. trunk ---------------------------------------------------------------------------
     def _trunk(
         self, policy: nn.Module
-    ) -> tuple[list[dict[str, Any]], np.ndarray, EpisodeStats, int, list[int]]:
+    ) -> tuple[list[dict[str, Any]], np.ndarray, EpisodeStats, int]:
+        """The trunk's steps; the rollout set's states, their raw observations, the episodes
+        that ended and the steps taken (the copy each state came from: ``self.owners``)."""
         env, n, T = self.env, self.env.num_envs, self.trunk_len
         picks = self.rng.choice(n * T, size=self.n_states, replace=False)
         at_step: dict[int, list[int]] = {}
@@ -217,7 +220,8 @@ class VineSampler:
                 self.ep_return[done] = 0.0
                 self.ep_length[done] = 0
                 self.raw_obs = res.obs
-        return states, np.stack(raw), EpisodeStats.of(returns, lengths), n * T, owners
+        self.owners = owners
+        return states, np.stack(raw), EpisodeStats.of(returns, lengths), n * T
 
     # -- 2. branches -------------------------------------------------------------------------
     def _first_actions(self, dist: Any, m: int) -> tuple[np.ndarray, np.ndarray | None]:
@@ -359,9 +363,11 @@ class VineSampler:
     def collect(self, policy: nn.Module) -> Sample:
         """One vine batch: ``n_states · K`` (state, action, Q̂) samples."""
 
-        states, raw, episodes, trunk_steps, owners = self._trunk(policy)
+        states, raw, episodes, trunk_steps = self._trunk(policy)
         if self.branch_env is None:
-            actions, q, logq, branch_steps = self._branches_in_trunk(policy, states, raw, owners)
+            actions, q, logq, branch_steps = self._branches_in_trunk(
+                policy, states, raw, self.owners
+            )
         else:
             actions, q, logq, branch_steps = self._branches(policy, states, raw)
         obs = torch.from_numpy(np.repeat(self.normalizer(raw), self.K, axis=0))
