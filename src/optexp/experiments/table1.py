@@ -1,6 +1,6 @@
 """Table 1 of the thesis (sec. 3.8.2): TRPO single path and vine on seven Atari games from pixels.
 
-Each run uses the Atari preset (:data:`optexp.config.ATARI_PRESET`: the Mnih preprocessing,
+Each run uses the Atari family's preset (``config/defaults.toml``: the Mnih preprocessing,
 the factored actions of sec. 3.13, the CNN of sec. 3.8.2, δ = 0.01, γ = 0.99). Scales:
 
 ``thesis``  Table 3: 500 iterations of 100K agent steps (single path) or ≈ 400K (vine: trunks of
@@ -90,9 +90,10 @@ def run_config(game: str, sampling: str, scale: str, steps: int | None = None) -
 
 def _vine_steps_per_iter(cfg: dict[str, Any]) -> int:
     """The vine's agent steps per iteration at most: trunk + Q-values × H."""
-    from optexp.config import ATARI_PRESET
+    from optexp.config import preset_for
 
-    get = lambda k: cfg.get(k, ATARI_PRESET[k])
+    preset = preset_for(cfg["env"])
+    get = lambda k: cfg.get(k, preset[k])
     return int(
         cfg["num_envs"] * get("vine_trunk_len") + get("vine_q_values") * get("vine_rollout_len")
     )
