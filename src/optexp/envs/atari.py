@@ -189,7 +189,7 @@ FACTOR_NAMES: tuple[str, ...] = ("horizontal", "vertical", "fire")
 FULL_VALUES: tuple[tuple[int, ...], ...] = ((-1, 0, 1), (-1, 0, 1), (0, 1))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FactoredActions:
     """The reduced product of the (horizontal, vertical, fire) factors for one game.
 
@@ -229,7 +229,9 @@ class FactoredActions:
         full: list[Any] = list(Action)  # type: ignore[call-overload]  # the 18 actions, in id order
         if not factored:
             return cls(
-                ("action",), (tuple(range(len(full))),), np.arange(len(full), dtype=np.int32)
+                names=("action",),
+                values=(tuple(range(len(full))),),
+                table=np.arange(len(full), dtype=np.int32),
             )
         minimal = _minimal_action_set(env_id)
         triple = {
@@ -247,7 +249,7 @@ class FactoredActions:
             for j, x in zip(keep, combo, strict=True):
                 hvf[j] = x
             table[flat] = full.index(AtariEnv.map_action_idx(hvf[0], hvf[1], bool(hvf[2])))
-        return cls(tuple(FACTOR_NAMES[j] for j in keep), values, table)
+        return cls(names=tuple(FACTOR_NAMES[j] for j in keep), values=values, table=table)
 
     def space(self) -> gym.Space:
         if len(self.sizes) == 1:
@@ -281,7 +283,7 @@ def episode_seed(base: int, copy: int, episode: int) -> int:
 class _EpisodeLog:
     """Per copy: the episode number and the ALE actions taken since its reset."""
 
-    def __init__(self, n: int, base: int) -> None:
+    def __init__(self, *, n: int, base: int) -> None:
         self.base = base
         self.episode = np.zeros(n, np.int64)
         self.actions: list[list[int]] = [[] for _ in range(n)]
@@ -316,7 +318,7 @@ class AtariVecEnv:
     Observations ``[N, stack, size, size]`` uint8; actions ``[N, n_factors]`` (factored) int64.
     """
 
-    def __init__(self, env_id: str, num_envs: int, opts: AtariOptions) -> None:
+    def __init__(self, *, env_id: str, num_envs: int, opts: AtariOptions) -> None:
         from ale_py.vector_env import AtariVectorEnv
 
         self.env_id = env_id
@@ -343,7 +345,7 @@ class AtariVecEnv:
         )
         self.single_observation_space = self.env.single_observation_space
         self.single_action_space = self.actions.space()
-        self.log = _EpisodeLog(num_envs, 0)
+        self.log = _EpisodeLog(n=num_envs, base=0)
         self.obs: np.ndarray | None = None
         self._all = np.arange(num_envs)
 
@@ -356,7 +358,7 @@ class AtariVecEnv:
         return obs
 
     def reset(self, seed: int | None = None) -> np.ndarray:
-        self.log = _EpisodeLog(self.num_envs, 0 if seed is None else int(seed))
+        self.log = _EpisodeLog(n=self.num_envs, base=0 if seed is None else int(seed))
         seeds = np.array([self.log.seed(i) for i in range(self.num_envs)], np.int64)
         obs, _ = self.env.reset(seed=seeds)
         self.obs = obs
@@ -453,7 +455,7 @@ class AtariCloneVecEnv:
     """
 
     def __init__(
-        self, env_id: str, num_envs: int, opts: AtariOptions, *, allow_cross_instance: bool = False
+        self, *, env_id: str, num_envs: int, opts: AtariOptions, allow_cross_instance: bool = False
     ) -> None:
         _register()
         try:
@@ -477,7 +479,7 @@ class AtariCloneVecEnv:
         self.tokens = [next(_instances) for _ in range(num_envs)]
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.actions.space()
-        self.log = _EpisodeLog(num_envs, 0)
+        self.log = _EpisodeLog(n=num_envs, base=0)
         shape = tuple(self.single_observation_space.shape or ())
         self.obs = np.zeros((num_envs, *shape), np.uint8)
 
@@ -506,7 +508,7 @@ class AtariCloneVecEnv:
         return np.asarray(obs)
 
     def reset(self, seed: int | None = None) -> np.ndarray:
-        self.log = _EpisodeLog(self.num_envs, 0 if seed is None else int(seed))
+        self.log = _EpisodeLog(n=self.num_envs, base=0 if seed is None else int(seed))
         for i in range(self.num_envs):
             self.obs[i] = self._reset_one(i)
         return self.obs.copy()
@@ -641,7 +643,7 @@ def _supports(env_id: str) -> str | None:
 def make_ale(env_id: str, num_envs: int, opts: dict[str, Any]) -> AtariVecEnv:
     """ALE's threaded vector env with the thesis's preprocessing (single path)."""
     _register()
-    return AtariVecEnv(env_id, num_envs, AtariOptions.from_opts(env_id, opts))
+    return AtariVecEnv(env_id=env_id, num_envs=num_envs, opts=AtariOptions.from_opts(env_id, opts))
 
 
 @register_backend("ale_clone", supports=_supports, auto=is_atari_id, priority=50, restorable=True)
@@ -650,5 +652,8 @@ def make_ale_clone(env_id: str, num_envs: int, opts: dict[str, Any]) -> AtariClo
     opts = dict(opts)
     cross = bool(opts.pop("allow_cross_instance", False))
     return AtariCloneVecEnv(
-        env_id, num_envs, AtariOptions.from_opts(env_id, opts), allow_cross_instance=cross
+        env_id=env_id,
+        num_envs=num_envs,
+        opts=AtariOptions.from_opts(env_id, opts),
+        allow_cross_instance=cross,
     )

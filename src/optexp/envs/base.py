@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -32,7 +32,7 @@ class StepResult:
     terminated: np.ndarray
     truncated: np.ndarray
     final_obs: np.ndarray
-    scores: np.ndarray | None = None
+    scores: np.ndarray | None = field(default=None, kw_only=True)
 
     @property
     def score(self) -> np.ndarray:

@@ -44,7 +44,7 @@ class ConvTorso(nn.Module):
     docstring). Without autograd the batch is processed in chunks of :data:`CHUNK` rows, so a
     100K-frame batch never becomes one float32 tensor."""
 
-    def __init__(self, obs_shape: tuple[int, ...], fc: Sequence[int]) -> None:
+    def __init__(self, *, obs_shape: tuple[int, ...], fc: Sequence[int]) -> None:
         super().__init__()
         if len(obs_shape) != 3:
             raise ConfigError(
@@ -85,5 +85,5 @@ class ConvTorso(nn.Module):
 @register_torso("cnn")
 def cnn_torso(obs_shape: tuple[int, ...], hidden: Sequence[int]) -> tuple[list[nn.Module], int]:
     """The Atari CNN; ``hidden`` are the fully-connected widths (empty: the thesis's 20)."""
-    torso = ConvTorso(obs_shape, tuple(hidden) or (FC_UNITS,))
+    torso = ConvTorso(obs_shape=obs_shape, fc=tuple(hidden) or (FC_UNITS,))
     return [torso], torso.width
