@@ -18,6 +18,7 @@ from optexp.config import (
     FIELD_NAMES,
     GENERIC_PRESET,
     PRESETS,
+    RESUMABLE,
     ConfigError,
     TrainConfig,
     _default,
@@ -124,10 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume",
         default=None,
         metavar="DIR",
-        help="continue a run from its newest good checkpoint; only --iters, --total-steps, "
-        "--target-return, --progress, --checkpoint-every and --keep-checkpoints may change "
-        "(written to config.json and the run's changes.log; a change that would not make a "
-        "finished run continue is refused); --target-return none clears a target",
+        help="continue a run from its newest good checkpoint; only "
+        + ", ".join("--" + k.replace("_", "-") for k in RESUMABLE)
+        + " may change (the options declared resumable; written to config.json and the run's "
+        "changes.log; a change that would not make a finished run continue is refused); "
+        "--target-return none clears a target",
     )
     t.add_argument(
         "--print-config",

@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from optexp.config import ConfigError
+from optexp.errors import ConfigError
 
 FIGURES = ("figure4", "figure8", "figure9", "figure10", "table1")
 
@@ -164,6 +164,19 @@ def add_reproduce_parser(sub: argparse._SubParsersAction) -> None:
         help="parallel worker processes (default: min(2, CPU cores))",
     )
     r.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="run the cells as local processes (default) or as Ray tasks (--workers in flight; "
+        "pip install 'optexp[ray]')",
+    )
+    r.add_argument(
+        "--ray-address",
+        default="",
+        help="Ray cluster address for --backend ray (e.g. from `ray start --head`; default: "
+        "start a local Ray); --out must be on a file system every node sees",
+    )
+    r.add_argument(
         "--retry-failed",
         action="store_true",
         help="rerun cells that failed before (their error is in <cell>/failed.txt); by default "
@@ -203,6 +216,8 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
         "table1": ("--steps", "--games", "--sampling"),
     }[fig]
     vf_target = getattr(args, "vf_target", None) or "monte_carlo"
+    if args.ray_address and args.backend != "ray":
+        raise ConfigError("--ray-address has no effect with --backend local: add --backend ray")
     for flag, v in given.items():
         if v is not None and flag not in allowed:
             raise ConfigError(f"{flag} does not apply to {fig} (it takes {', '.join(allowed)})")
@@ -228,6 +243,8 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             ),
             workers=args.workers,
             retry_failed=args.retry_failed,
+            backend=args.backend,
+            ray_address=args.ray_address,
         )
     elif fig == "table1":
         from optexp.experiments import table1
@@ -243,6 +260,8 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             steps=args.steps,
             workers=args.workers,
             retry_failed=args.retry_failed,
+            backend=args.backend,
+            ray_address=args.ray_address,
         )
     elif fig == "figure8":
         from optexp.experiments import figure8
@@ -259,6 +278,8 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             vf_target=vf_target,
             workers=args.workers,
             retry_failed=args.retry_failed,
+            backend=args.backend,
+            ray_address=args.ray_address,
         )
     else:
         from optexp.experiments import figure9
@@ -275,6 +296,8 @@ def _reproduce(args: argparse.Namespace) -> dict[str, Path]:
             vf_target=vf_target,
             workers=args.workers,
             retry_failed=args.retry_failed,
+            backend=args.backend,
+            ray_address=args.ray_address,
         )
     return paths
 

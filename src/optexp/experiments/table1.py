@@ -126,10 +126,13 @@ def reproduce(
     steps: int | None = None,
     workers: int = 1,
     retry_failed: bool = False,
+    backend: str = "local",
+    ray_address: str = "",
     log: Any = print,
 ) -> dict[str, Path]:
     """Run (or continue) the grid, then write ``summary.md``, ``summary.json`` and
-    ``table1.png`` (learning curves against agent steps) to ``out``."""
+    ``table1.png`` (learning curves against agent steps) to ``out``. ``backend="ray"`` runs
+    the cells as Ray tasks (the games spread over a cluster; ``out`` on a shared file system)."""
     out = Path(out)
     grid = cells(scale=scale, seeds=seeds, games=games, samplings=samplings, steps=steps)
     log(f"table1 ({scale}): {len(grid)} runs in {out}")
@@ -140,7 +143,15 @@ def reproduce(
         msg = r.get("error") or f"final return {r['final_return']:.1f}"
         log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
 
-    run_grid(grid, out, workers=workers, retry_failed=retry_failed, on_done=done)
+    run_grid(
+        grid,
+        out,
+        workers=workers,
+        retry_failed=retry_failed,
+        on_done=done,
+        backend=backend,
+        ray_address=ray_address,
+    )
     return summarize(grid, out, games, samplings)
 
 
