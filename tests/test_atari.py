@@ -217,6 +217,7 @@ def test_noop_starts_are_states_reached_by_noops(backend):
 
 
 def test_cnn_parameter_count():
+    torch.manual_seed(0)
     space = gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
     pi = make_policy(space, gym.spaces.MultiDiscrete([3, 3, 2]), (20,), torso="cnn")
     n = sum(p.numel() for p in pi.parameters())
@@ -234,7 +235,10 @@ def test_cnn_parameter_count():
     big = torch.randint(0, 256, (cnn.CHUNK + 7, 4, 84, 84), dtype=torch.uint8)
     with torch.no_grad():
         chunked = vf(big)
-    assert torch.allclose(chunked, torch.cat([vf(big[:5]).detach(), vf(big[5:]).detach()]))
+    with torch.no_grad():
+        parts = torch.cat([vf(big[:5]), vf(big[5:])])
+    # float32 rounding differs with the batch size of the conv kernels, nothing more
+    assert torch.allclose(chunked, parts, rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.parametrize("sizes", [(3, 3, 2), (3, 2)])
