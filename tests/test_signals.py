@@ -132,3 +132,23 @@ def test_a_signal_inside_deferred_waits_for_the_block(monkeypatch):
         work()
     assert done == ["checkpoint", "checksum"] and e.value.signum == signal.SIGTERM
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+
+
+def test_an_ignored_signal_stays_ignored():
+    """Under ``nohup`` SIGHUP is ignored: a run must not start stopping on it."""
+    old = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+
+        @signals.stop_on_signals
+        def work() -> object:
+            try:
+                os.kill(os.getpid(), signal.SIGHUP)  # ignored: no Stopped
+                time.sleep(0.05)
+            except signals.Stopped:
+                return "stopped"
+            return signal.getsignal(signal.SIGHUP), signal.getsignal(signal.SIGTERM)
+
+        got = work()
+        assert got == (signal.SIG_IGN, signals._handler), got
+    finally:
+        signal.signal(signal.SIGHUP, old)
