@@ -148,6 +148,15 @@ class PolicyGradientProblem:
         """The parameters' in-place-modification counters: equal means θ has not moved."""
         return tuple(p._version for p in self.params)
 
+    def advantage_scale(self) -> float | None:
+        """The spread of the raw scores (Â before any standardization) in units of the
+        discounted return's running std: std(Â) / batch.score_scale; None when the sampler does
+        not know that scale (vine) or the batch has one sample."""
+        b = self.batch
+        if b.score_scale is None or not b.score_scale > 0 or b.size < 2:
+            return None
+        return float(b.scores.std()) / b.score_scale
+
     def surrogate(self, dist: Distribution) -> Tensor:
         """L_θold(θ) for the batch's estimator, a scalar to maximize."""
         b = self.batch
