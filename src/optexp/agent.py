@@ -30,6 +30,12 @@ class ActingNetwork(nn.Module):
     :meth:`Agent.predict`'s bit for bit.
     """
 
+    # buffers registered in __init__ (declared so that they type as tensors, not modules)
+    obs_mean: Tensor
+    obs_inv_std: Tensor
+    low: Tensor
+    high: Tensor
+
     def __init__(
         self,
         *,
@@ -89,6 +95,8 @@ class Agent:
         self.observation_space = observation_space
         self.action_space = action_space
         self.iterations = iterations
+        if observation_space.shape is None:
+            raise ValueError(f"observation space {observation_space} has no shape: use a Box")
         self.obs_shape = tuple(int(d) for d in observation_space.shape)
         self.obs_dim = int(np.prod(self.obs_shape))
         self.generator = torch.Generator().manual_seed(seed)

@@ -55,9 +55,21 @@ def set_flat_params(
         raise ValueError(f"flat vector has {flat.numel()} entries, the module has {i} parameters")
 
 
-def flat_grad(output: torch.Tensor, params: Sequence[torch.Tensor], **kwargs: bool) -> torch.Tensor:
+def flat_grad(
+    output: torch.Tensor,
+    params: Sequence[torch.Tensor],
+    *,
+    retain_graph: bool | None = None,
+    create_graph: bool = False,
+) -> torch.Tensor:
     """∂output/∂params flattened to ``[P]``; unused parameters get zeros."""
-    grads = torch.autograd.grad(output, list(params), allow_unused=True, **kwargs)
+    grads = torch.autograd.grad(
+        output,
+        list(params),
+        allow_unused=True,
+        retain_graph=retain_graph,
+        create_graph=create_graph,
+    )
     return torch.cat(
         [
             (g if g is not None else torch.zeros_like(p)).reshape(-1)

@@ -35,9 +35,15 @@ class StepResult:
 class VecEnv(Protocol):
     """``N`` environments stepped together; episodes reset within the step that ends them."""
 
-    num_envs: int
-    single_observation_space: gym.Space
-    single_action_space: gym.Space
+    # read-only members, so a backend may narrow them (e.g. a ``gym.spaces.Box`` attribute)
+    @property
+    def num_envs(self) -> int: ...
+
+    @property
+    def single_observation_space(self) -> gym.Space: ...
+
+    @property
+    def single_action_space(self) -> gym.Space: ...
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Reset all environments; returns ``[N, obs_dim]``."""

@@ -154,6 +154,9 @@ class _ThesisStep:
     def _terminated(self) -> bool:
         return False
 
+    # MujocoEnv annotates step's reward as np.float64 and its info as dict[str, np.float64],
+    # narrower than gym.Env's (SupportsFloat, dict[str, Any]) that its own v5 tasks return: hence
+    # the `type: ignore[misc]` on each Thesis* class that combines this step with a MujocoEnv.
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         x_before = self._forward_position()
         self.do_simulation(action, self.frame_skip)  # type: ignore[attr-defined]
@@ -172,7 +175,7 @@ class _ThesisStep:
         return obs, reward, terminated, False, info
 
 
-class ThesisSwimmer(_ThesisStep, SwimmerEnv):
+class ThesisSwimmer(_ThesisStep, SwimmerEnv):  # type: ignore[misc]
     """Swimmer, sec. 3.8.1: r = v_x − 1e-5‖u‖².
 
     Swimmer-v5's model, timestep (0.01 s × 4 = 0.04 s) and reset (uniform ±0.1 around the reference
@@ -197,7 +200,7 @@ class ThesisSwimmer(_ThesisStep, SwimmerEnv):
         return {"reward_forward": v_fwd, "reward_ctrl": ctrl}
 
 
-class ThesisHopper(_ThesisStep, HopperEnv):
+class ThesisHopper(_ThesisStep, HopperEnv):  # type: ignore[misc]
     """Hopper, sec. 3.8.1: r = v_x − 1e-5‖u‖² + 1 if the state reached is not terminal.
 
     Ends when the hopper falls: torso height ``qpos[1] ≤ 0.7`` or torso angle ``|qpos[2]| ≥ 0.2``
@@ -242,7 +245,7 @@ class ThesisHopper(_ThesisStep, HopperEnv):
         }
 
 
-class ThesisWalker2d(_ThesisStep, Walker2dEnv):
+class ThesisWalker2d(_ThesisStep, Walker2dEnv):  # type: ignore[misc]
     """Walker, sec. 3.8.1: the hopper's reward minus a penalty for strong foot impacts.
 
     r = v_x − 1e-5‖u‖² + 1[s' not terminal] − 1e-5 Σ_feet ‖F_foot‖², F_foot the ground's
@@ -308,7 +311,7 @@ class _Thesis3D(_ThesisStep):
         return float(center_of_mass(self.model, self.data)[0])
 
 
-class ThesisHumanoid(_Thesis3D, HumanoidEnv):
+class ThesisHumanoid(_Thesis3D, HumanoidEnv):  # type: ignore[misc]
     """3D biped locomotion, sec. 4.6.2: r = v_fwd − 1e-5‖u‖² − 1e-5‖f_impact‖² + 0.2.
 
     Ends when the centre of mass falls below 0.8 m (no upper bound). Humanoid-v5's model (17
@@ -361,7 +364,7 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):
         }
 
 
-class ThesisAnt(_Thesis3D, AntEnv):
+class ThesisAnt(_Thesis3D, AntEnv):  # type: ignore[misc]
     """Quadruped locomotion, sec. 4.6.2: r = v_fwd − 1e-6‖u‖² − 1e-3‖f_impact‖² + 0.05.
 
     Ends when the centre of mass falls below 0.2 m (no upper bound; v5 tests the torso's height
@@ -421,7 +424,7 @@ class ThesisAnt(_Thesis3D, AntEnv):
         }
 
 
-class ThesisHumanoidStandup(_Thesis3D, HumanoidStandupEnv):
+class ThesisHumanoidStandup(_Thesis3D, HumanoidStandupEnv):  # type: ignore[misc]
     """Biped getting up, sec. 4.6.2: r = −(h_head − 1.5)² − 1e-5‖u‖².
 
     h_head is the height (m) of the centre of the ``head`` geom. Starts on its back

@@ -91,7 +91,7 @@ def _time_limit(env: gym.Env) -> gym.wrappers.TimeLimit | None:
 
 
 def _env_state(env: gym.Env) -> dict[str, Any]:
-    u = env.unwrapped
+    u: Any = env.unwrapped  # its state attributes are probed below
     out: dict[str, Any] = {"rng": u.np_random.bit_generator.state}
     tl = _time_limit(env)
     if tl is not None:
@@ -113,7 +113,7 @@ def _env_state(env: gym.Env) -> dict[str, Any]:
 
 
 def _set_env_state(env: gym.Env, s: dict[str, Any]) -> None:
-    u = env.unwrapped
+    u: Any = env.unwrapped  # written back through the attributes _env_state found
     u.np_random.bit_generator.state = s["rng"]
     tl = _time_limit(env)
     if tl is not None and "elapsed" in s:

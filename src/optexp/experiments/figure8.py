@@ -174,8 +174,8 @@ def summarize(grid: list[Cell], out: Path, *, iters: int, lams: tuple[float, ...
         ]  # fmt: skip
         lines.append(f"| {g:g} | " + " | ".join(row) + " |")
     if np.isfinite(m).any():
-        i, j = np.unravel_index(np.nanargmax(m), m.shape)
-        lines += ["", f"Best cell: γ = {gammas[i]:g}, λ = {lams[j]:g} ({m[i, j]:.0f})."]
+        bi, bj = (int(k) for k in np.unravel_index(np.nanargmax(m), m.shape))
+        lines += ["", f"Best cell: γ = {gammas[bi]:g}, λ = {lams[bj]:g} ({m[bi, bj]:.0f})."]
         if CURVE_GAMMA in gammas:
             r = gammas.index(CURVE_GAMMA)
             if np.isfinite(m[r]).any():

@@ -218,13 +218,13 @@ def measure_pg_bias_variance(
     g_ref = ref_arr.mean(0)
     g_ref_se = ref_arr.std(0, ddof=1) / np.sqrt(reference_batches)
 
-    grid = [(g, lm) for g in gam for lm in lam]
+    cells = [(g, lm) for g in gam for lm in lam]
     est = []
     for _ in range(num_batches):
         traj, v, nv = sample()
         advs = [
             gae(traj.rewards, v, nv, traj.terminated, traj.truncated, float(g), float(lm))
-            for g, lm in grid
+            for g, lm in cells
         ]  # Eq. (26)
         est.append(_surrogate_gradients(policy, traj, advs))
     est_arr = np.stack(est).reshape(num_batches, gam.size, lam.size, -1)  # [R, G, L, P]

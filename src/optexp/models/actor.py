@@ -14,6 +14,8 @@ from optexp.models.policies import make_policy
 
 def obs_size(observation_space: gym.Space) -> int:
     """The number of entries of one observation (the MLPs flatten observations of any shape)."""
+    if observation_space.shape is None:
+        raise ValueError(f"observation space {observation_space} has no shape: use a Box")
     return int(np.prod(observation_space.shape))
 
 

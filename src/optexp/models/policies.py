@@ -104,17 +104,26 @@ def make_policy(
             "the MLP flattens it)"
         )
     obs_dim = int(np.prod(observation_space.shape))
-    net = {"torso": torso, "obs_shape": tuple(int(d) for d in observation_space.shape)}
+    obs_shape = tuple(int(d) for d in observation_space.shape)
     if isinstance(action_space, gym.spaces.Box):
         act_dim = int(np.prod(action_space.shape))
         return GaussianPolicy(
-            obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std=log_std, **net
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            hidden=hidden,
+            log_std=log_std,
+            torso=torso,
+            obs_shape=obs_shape,
         )
     if isinstance(action_space, gym.spaces.Discrete):
-        return CategoricalPolicy(obs_dim=obs_dim, n=int(action_space.n), hidden=hidden, **net)
+        return CategoricalPolicy(
+            obs_dim=obs_dim, n=int(action_space.n), hidden=hidden, torso=torso, obs_shape=obs_shape
+        )
     if isinstance(action_space, gym.spaces.MultiDiscrete):
         sizes = [int(n) for n in action_space.nvec]
-        return FactoredCategoricalPolicy(obs_dim=obs_dim, sizes=sizes, hidden=hidden, **net)
+        return FactoredCategoricalPolicy(
+            obs_dim=obs_dim, sizes=sizes, hidden=hidden, torso=torso, obs_shape=obs_shape
+        )
     raise ValueError(
         f"action space {action_space} is not supported: use Box, Discrete or MultiDiscrete"
     )

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from optexp.agent import Agent, load
 from optexp.config import ConfigError
@@ -136,7 +137,7 @@ def record_video(
 
     path = check_video_path(path)
     cfg = agent.config
-    frames: list[np.ndarray] = []
+    frames: list[ArrayLike] = []  # [H, W, 3] uint8 images
     returns: list[float] = []
     if cfg.env == "ContinuousCartPole-v0":
         venv = make_env(cfg.env, 1, seed=seed, **cfg.env_kwargs)

@@ -24,6 +24,7 @@ is also in Q̄). The direction is unbiased; the trust region's step length remov
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -59,6 +60,19 @@ def act_with_noise(dist: Any, noise: np.ndarray) -> np.ndarray:
     if isinstance(dist, FactoredCategorical):
         return np.stack(out, -1).astype(np.int64)
     return out[0].astype(np.int64)
+
+
+def _nvec(space: gym.Space) -> np.ndarray:
+    """The factor sizes of a MultiDiscrete space."""
+    if not isinstance(space, gym.spaces.MultiDiscrete):
+        raise TypeError(f"expected a MultiDiscrete action space, got {space}")
+    return np.asarray(space.nvec)
+
+
+def _shape(space: gym.Space) -> tuple[int, ...]:
+    if space.shape is None:
+        raise TypeError(f"action space {space} has no shape")
+    return space.shape
 
 
 class VineSampler:
@@ -139,7 +153,7 @@ class VineSampler:
         if isinstance(space, gym.spaces.Discrete) and space.n <= cfg.vine_enumerate_max:
             k = int(space.n)
         if cfg.fisher == "empirical" and not isinstance(space, gym.spaces.Box):
-            from optexp.config import ConfigError
+            from optexp.errors import ConfigError
 
             raise ConfigError(
                 f"fisher 'empirical' needs actions sampled from π, but vine sampling on "
@@ -189,9 +203,9 @@ class VineSampler:
                 self.ep_return += res.rewards
                 self.ep_length += 1
                 done = res.terminated | res.truncated
-                for i in np.flatnonzero(done):
-                    returns.append(float(self.ep_return[i]))
-                    lengths.append(int(self.ep_length[i]))
+                for j in np.flatnonzero(done):
+                    returns.append(float(self.ep_return[j]))
+                    lengths.append(int(self.ep_length[j]))
                 self.ep_return[done] = 0.0
                 self.ep_length[done] = 0
                 self.raw_obs = res.obs
@@ -210,7 +224,7 @@ class VineSampler:
                 a = self.rng.integers(int(space.n), size=m * K)
                 logq = np.full(m * K, -np.log(float(space.n)))
             else:
-                nvec = np.asarray(space.nvec)
+                nvec = _nvec(space)
                 a = self.rng.integers(nvec, size=(m * K, nvec.size))
                 logq = np.full(m * K, -float(np.log(nvec).sum()))
             return a.astype(np.int64), logq
@@ -224,11 +238,11 @@ class VineSampler:
         equal across the K branches of a state when ``crn``."""
         K, H = self.K, max(self.H - 1, 0)
         if self.discrete:
-            width = 1 if isinstance(self.space, gym.spaces.Discrete) else len(self.space.nvec)
+            width = 1 if isinstance(self.space, gym.spaces.Discrete) else len(_nvec(self.space))
             shape: tuple[int, ...] = (width,)
-            draw = lambda size: self.rng.random(size)
+            draw: Callable[[tuple[int, ...]], np.ndarray] = lambda size: self.rng.random(size)
         else:
-            shape = (int(np.prod(self.space.shape)),)
+            shape = (int(np.prod(_shape(self.space))),)
             draw = lambda size: self.rng.standard_normal(size)
         if self.crn:
             return np.repeat(draw((H, m, 1, *shape)), K, axis=2)

@@ -106,9 +106,10 @@ def algorithm4(sample: Sample, *, baselines: bool = False) -> Algorithm4Result:
                 seed = seed - sample.baseline_values[v]
             seed = seed * weights  # Q̂_v, per sample
         else:
-            seed = g[v]
-            if seed is None:
+            gv = g[v]
+            if gv is None:
                 continue
+            seed = gv
         leaves = [_leaf(vals[w]) if i in targets else vals[w] for i, w in enumerate(node.parents)]
         if node.kind is NodeKind.STOCHASTIC:
             dist = node.fn(*leaves)  # type: ignore[misc]

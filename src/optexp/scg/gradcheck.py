@@ -53,7 +53,7 @@ class DropRecorder(TorchFunctionMode):
         super().__init__()
         self.drops: list[tuple[str, list[Tensor]]] = []
 
-    def __torch_function__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+    def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         out = func(*args, **kwargs)
         if torch.is_grad_enabled():
@@ -132,7 +132,7 @@ def grad_leaves(roots: list[Tensor]) -> dict[int, Tensor]:
     """Leaf tensors requiring grad in the autograd history of ``roots`` (or roots themselves)."""
     found: dict[int, Tensor] = {}
     seen: set[int] = set()
-    stack = []
+    stack: list[Any] = []  # autograd graph nodes (torch.autograd.graph.Node) or None
     for r in roots:
         if r.grad_fn is None:
             if r.requires_grad:

@@ -51,6 +51,7 @@ import re
 import sys
 import warnings
 from contextvars import ContextVar
+from types import FrameType
 from typing import Any
 
 import torch
@@ -93,7 +94,7 @@ class _Tracked(Tensor):
     _scg_prov: frozenset[str]
 
     @classmethod
-    def __torch_function__(cls, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+    def __torch_function__(cls, func, types, args=(), kwargs=None):
         prov = _EMPTY
         for a in args:  # _collect, unrolled for the common flat case (speed)
             if isinstance(a, _Tracked):
@@ -226,7 +227,7 @@ def _called_from_torch(depth: int = 3) -> bool:
 
 
 def _in_functorch() -> bool:
-    f = sys._getframe(3)
+    f: FrameType | None = sys._getframe(3)
     for _ in range(4):
         if f is None:
             return False
@@ -540,7 +541,7 @@ class _TraceContext:
                 _filters_mutated()
         return self.tracer
 
-    def __exit__(self, tp: Any, exc: Any, tb: Any) -> bool:
+    def __exit__(self, tp: Any, exc: Any, tb: Any) -> None:
         global _WRITES, _DROPS
         _WRITES = self._saved
         _DROPS = self._saved_drops
@@ -558,7 +559,6 @@ class _TraceContext:
                 "torch.tensor(t) or r.new_tensor(t) inside scg.trace() copies t without its"
                 " provenance; use t.clone().detach() or torch.as_tensor(t), which keep it"
             ) from None
-        return False
 
 
 def trace(dependencies: str = "auto", *, replay: Sample | None = None) -> _TraceContext:

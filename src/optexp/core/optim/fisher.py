@@ -17,12 +17,23 @@ neither in ``v`` nor moved.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import torch
 from torch import Tensor, nn
 
 from optexp.core.networks import flat_grad, trainable
+
+
+def _tensor_sum(terms: Iterable[Tensor]) -> Tensor:
+    """Σ terms, added left to right (as the builtin ``sum``); at least one term is required."""
+    total: Tensor | None = None
+    for t in terms:
+        total = t if total is None else total + t
+    if total is None:
+        raise ValueError("a sum over no parameter tensors: the policy has no trainable parameters")
+    return total
+
 
 FVP = Callable[[Tensor], Tensor]
 
@@ -89,7 +100,7 @@ def _jacobian_products(
 
     def jv(v: Tensor) -> tuple[Tensor, ...]:
         vs = _split(v, params)
-        dot = sum((a * b).sum() for a, b in zip(Jt_u, vs, strict=True))
+        dot = _tensor_sum((a * b).sum() for a, b in zip(Jt_u, vs, strict=True))
         parts = torch.autograd.grad(dot, u, retain_graph=True)  # double-vjp identity
         out = [torch.zeros_like(m) for m in mu]
         for i, part in zip(live, parts, strict=True):
@@ -162,7 +173,7 @@ def empirical_fvp(policy: nn.Module, obs: Tensor, actions: Tensor, damping: floa
 
     def fvp(v: Tensor) -> Tensor:
         vs = _split(v, params)
-        dot = sum((a * b).sum() for a, b in zip(Gt_u, vs, strict=True))
+        dot = _tensor_sum((a * b).sum() for a, b in zip(Gt_u, vs, strict=True))
         (Gv,) = torch.autograd.grad(dot, u, retain_graph=True)  # G v, [B]
         GtGv = torch.autograd.grad(logp, params, grad_outputs=Gv / n, retain_graph=True)
         return _flatten(GtGv) + damping * v
@@ -186,6 +197,8 @@ def per_state_kl_curvature(policy: nn.Module, obs: Tensor) -> Callable[[Tensor],
     def quad(v: Tensor) -> Tensor:
         Jv = jv(v)  # per-state J_n v
         MJv = dist_old.fisher_product(Jv)
-        return sum((a * b).reshape(a.shape[0], -1).sum(-1) for a, b in zip(Jv, MJv, strict=True))
+        return _tensor_sum(
+            (a * b).reshape(a.shape[0], -1).sum(-1) for a, b in zip(Jv, MJv, strict=True)
+        )
 
     return quad
