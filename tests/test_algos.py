@@ -472,13 +472,15 @@ def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
     from optexp.algos import PolicyGradientCounters, PopulationStats, get_algorithm
     from optexp.config import make_config
     from optexp.envs.make import make_env
-    from optexp.run.logger import COLUMNS
+    from optexp.run.logger import columns_for
 
     small = {"steps_per_iter": 100, "num_envs": 2, "progress": False}
     if algo in ("cem", "cma"):
         small["population"] = 4
     cfg = make_config({"algo": algo, **small})
-    stats = get_algorithm(algo).from_config(cfg, make_env(cfg.env, 2, seed=0)).iteration()
+    built = get_algorithm(algo).from_config(cfg, make_env(cfg.env, 2, seed=0))
+    columns = [c.name for c in columns_for(built)]
+    stats = built.iteration()
     row = stats.row()
     assert stats.extra == {}
     part: PopulationStats | PolicyGradientCounters | None
@@ -493,7 +495,7 @@ def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
         assert row["rejected_steps_total"] == float(1 - stats.policy.step_accepted)
     assert isinstance(part, kind)
     for f in dataclasses.fields(kind):
-        assert f.name in COLUMNS, f.name  # a renamed field would be a new CSV column
+        assert f.name in columns, f.name  # the record's fields are the run's CSV columns
         want = float(getattr(part, f.name))
         assert type(row[f.name]) is float
         assert row[f.name] == want or (math.isnan(want) and math.isnan(row[f.name]))
@@ -505,7 +507,7 @@ def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
         for k in keep:
             assert (math.isnan(a[k]) and math.isnan(b[k])) or a[k] == b[k], k
     header = (tmp_path / "part" / "progress.csv").read_text().splitlines()[0]
-    assert header == ",".join(COLUMNS)
+    assert header == ",".join(columns)
 
 
 def test_extra_statistics_may_not_overwrite_a_typed_column():

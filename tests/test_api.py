@@ -27,20 +27,12 @@ NN_STYLE: dict[str, tuple[str, ...]] = {
     "optexp.scg.trace.Tracer": ("dependencies",),
 }
 RECORDS: dict[str, tuple[str, ...]] = {
-    "optexp.data.EpisodeStats": (
-        "return_mean", "return_std", "episode_length_mean", "episodes",
-    ),
     "optexp.algos.base.IterationStats": (
         "env_steps", "episodes", "time_sampling", "time_policy", "time_value", "policy", "value",
         "counters", "population", "extra",
     ),
     "optexp.data.Sample": (
         "batch", "env_steps", "episodes", "value_obs", "value_targets",
-    ),
-    "optexp.algos.steps.PolicyStepStats": (
-        "kl", "kl_max", "entropy", "surrogate_gain", "expected_gain", "line_search_steps",
-        "step_accepted", "step_fraction", "cg_residual", "cg_iterations",
-        "cg_nonpositive_curvature", "time_fvp_setup",
     ),
     "optexp.core.distributions.DiagGaussian": ("mean", "log_std"),
     "optexp.core.distributions.Categorical": ("logits",),
@@ -78,9 +70,6 @@ RECORDS: dict[str, tuple[str, ...]] = {
     "optexp.core.theory.FiniteMDP": ("P", "R", "rho0", "gamma"),
     "optexp.core.theory.Evaluation": ("V", "Q", "A", "eta", "rho"),
     "optexp.core.theory.PolicyIterationLog": ("eta", "bound", "kl"),
-    "optexp.models.values.ValueFitStats": (
-        "vf_explained_variance", "vf_loss_before", "vf_loss_after", "vf_divergence",
-    ),
 }  # fmt: skip
 
 _POSITIONAL = (

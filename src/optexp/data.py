@@ -7,18 +7,77 @@
 * :class:`EpisodeStats` — the episodes that ended in one iteration.
 * :class:`Sample` — one iteration's data from any sample source: the update batch, the steps it
   cost, its episodes and the value-function regression data.
+* :func:`stat`, :func:`columns_of` — statistics records (:class:`EpisodeStats`, the step rules'
+  and the value fit's) declare their progress.csv columns: each field, made with :func:`stat`,
+  is one column with a one-line description and, if the console shows it, a header and format.
 
 Observations keep the dtype the environment gives (uint8 frames stay uint8 until the network).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass, field
-from typing import Literal
+from dataclasses import MISSING, dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 from torch import Tensor
+
+_DOC = "optexp.column"
+_CONSOLE = "optexp.console"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Column:
+    """One progress.csv column, declared by a field of a statistics record (see :func:`stat`).
+
+    Attributes:
+        name: the column's name (the field's).
+        doc: one line: what the figure is.
+        console: ``(header, format)`` where the console table shows the column (the format is
+            for a float, e.g. ``"{:>7.4f}"``); None where it does not.
+    """
+
+    name: str
+    doc: str
+    console: tuple[str, str] | None = None
+
+
+def stat(doc: str, *, default: Any = MISSING, console: tuple[str, str] | None = None) -> Any:
+    """A field of a statistics record: one progress.csv column described by ``doc`` (and shown
+    in the console table as ``console = (header, format)``)."""
+    if not doc.strip():
+        raise ValueError("a statistics column needs a one-line description")
+    return field(default=default, metadata={_DOC: doc, _CONSOLE: console})
+
+
+def columns_of(*records: type) -> tuple[Column, ...]:
+    """The progress.csv columns that statistics record types declare, in their field order.
+
+    Raises:
+        TypeError: a type is not a dataclass, or one of its fields was not made with
+            :func:`stat` (every field of a statistics record is a column and says what it is).
+        ValueError: two records declare the same column.
+    """
+    out: list[Column] = []
+    owner: dict[str, str] = {}
+    for rec in records:
+        if not (isinstance(rec, type) and dataclasses.is_dataclass(rec)):
+            raise TypeError(f"{rec!r} is not a statistics record (a dataclass type)")
+        for f in dataclasses.fields(rec):
+            if _DOC not in f.metadata:
+                raise TypeError(
+                    f"{rec.__qualname__}.{f.name} is not a column: declare it with "
+                    "optexp.data.stat('what it is')"
+                )
+            if f.name in owner:
+                raise ValueError(
+                    f"column {f.name!r} is declared by both {owner[f.name]} and {rec.__qualname__}"
+                )
+            owner[f.name] = rec.__qualname__
+            out.append(Column(name=f.name, doc=f.metadata[_DOC], console=f.metadata[_CONSOLE]))
+    return tuple(out)
 
 
 @dataclass
@@ -112,24 +171,30 @@ class UpdateBatch:
         return int(self.obs.shape[0])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EpisodeStats:
     """Undiscounted, raw-reward statistics of the episodes that ended in one iteration."""
 
-    return_mean: float = math.nan
-    return_std: float = math.nan
-    episode_length_mean: float = math.nan
-    episodes: float = 0.0
+    return_mean: float = stat(
+        "mean undiscounted return of the episodes that ended in this iteration",
+        default=math.nan,
+        console=("return", "{:>8.1f}"),
+    )
+    return_std: float = stat("standard deviation of those returns", default=math.nan)
+    episode_length_mean: float = stat(
+        "mean length of those episodes", default=math.nan, console=("len", "{:>6.0f}")
+    )
+    episodes: float = stat("episodes that ended in this iteration", default=0.0)
 
     @classmethod
     def of(cls, returns: list[float], lengths: list[int]) -> EpisodeStats:
         if not returns:
             return cls()
         return cls(
-            float(np.mean(returns)),
-            float(np.std(returns)),
-            float(np.mean(lengths)),
-            float(len(returns)),
+            return_mean=float(np.mean(returns)),
+            return_std=float(np.std(returns)),
+            episode_length_mean=float(np.mean(lengths)),
+            episodes=float(len(returns)),
         )
 
 

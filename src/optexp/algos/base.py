@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 import numpy as np
 from torch import nn
 
-from optexp.data import EpisodeStats
+from optexp.data import EpisodeStats, stat
 
 if TYPE_CHECKING:
     from optexp.algos.steps import PolicyStepStats
@@ -31,18 +31,20 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True, kw_only=True)
 class PopulationStats:
-    """What every population method (CEM, CMA-ES; sec. 2.5) reports per iteration.
+    """What every population method (CEM, CMA-ES; sec. 2.5) reports per iteration (each field
+    a progress.csv column)."""
 
-    Attributes:
-        population_best: the best candidate's episode return this iteration.
-        search_std_mean: the mean standard deviation of the search distribution after the
-            update (CEM: the refit σ with [SL06]'s extra noise; CMA-ES: σ·sqrt(diag C)).
-        elite_return_mean: the mean return of CEM's elite set (NaN for methods without one).
-    """
-
-    population_best: float
-    search_std_mean: float
-    elite_return_mean: float = math.nan
+    population_best: float = stat(
+        "the best candidate's episode return this iteration", console=("best", "{:>8.1f}")
+    )
+    elite_return_mean: float = stat(
+        "mean return of CEM's elite set (NaN for methods without one)", default=math.nan
+    )
+    search_std_mean: float = stat(
+        "mean standard deviation of the search distribution after the update (CEM: the refit σ "
+        "with [SL06]'s extra noise; CMA-ES: σ·sqrt(diag C))",
+        console=("std", "{:>7.4f}"),
+    )
 
     @classmethod
     def of(
@@ -58,15 +60,14 @@ class PopulationStats:
 
 @dataclass(frozen=True, kw_only=True)
 class PolicyGradientCounters:
-    """Run totals every policy-gradient algorithm reports (they survive resumes).
+    """Run totals every policy-gradient algorithm reports (they survive resumes)."""
 
-    Attributes:
-        rejected_steps_total: policy steps that left θ unchanged (line search failed).
-        cg_nonpositive_total: iterations whose conjugate gradient met pᵀAp ≤ 0 and stopped.
-    """
-
-    rejected_steps_total: int
-    cg_nonpositive_total: int
+    rejected_steps_total: int = stat(
+        "policy steps so far that left θ unchanged (line search failed)"
+    )
+    cg_nonpositive_total: int = stat(
+        "iterations so far whose conjugate gradient met pᵀAp ≤ 0 and stopped"
+    )
 
 
 @dataclass(frozen=True)
@@ -82,8 +83,8 @@ class IterationStats:
         value: the value fit, where there is a value function.
         counters: the policy-gradient run totals.
         population: the population methods' shared statistics.
-        extra: figures of one algorithm only (e.g. a custom algorithm's); they become
-            progress.csv columns only if :data:`optexp.run.logger.COLUMNS` lists them.
+        extra: figures of one algorithm only (e.g. a custom algorithm's); each must be a
+            column of one of the algorithm's ``stats_types`` (the logger refuses others).
     """
 
     env_steps: int
@@ -117,10 +118,18 @@ class IterationStats:
 
 
 class Algorithm(Protocol):
-    """One policy optimizer: built by ``from_config``, advanced by ``iteration``."""
+    """One policy optimizer: built by ``from_config``, advanced by ``iteration``.
+
+    ``stats_types``: the statistics records (:func:`optexp.data.stat` fields) whose fields are
+    the algorithm's progress.csv columns, besides the trainer's own (iteration, steps, times);
+    an algorithm without it logs :class:`~optexp.data.EpisodeStats` only.
+    """
 
     name: ClassVar[str]
     policy: nn.Module
+
+    @property
+    def stats_types(self) -> tuple[type, ...]: ...
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, env: VecEnv) -> Algorithm: ...

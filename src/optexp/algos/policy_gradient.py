@@ -20,10 +20,11 @@ from torch import nn
 
 from optexp.algos.base import IterationStats, PolicyGradientCounters
 from optexp.algos.problem import PolicyGradientProblem
-from optexp.algos.steps import StepRule
+from optexp.algos.steps import PolicyStepStats, StepRule
 from optexp.core.normalization import Normalizer
+from optexp.data import EpisodeStats
 from optexp.models.actor import actor_from_config, obs_size
-from optexp.models.values import ValueFitter, ValueFunction
+from optexp.models.values import ValueFitStats, ValueFitter, ValueFunction
 from optexp.sampling.gae import SinglePathGAE
 from optexp.sampling.protocol import SampleSource, check_source
 from optexp.sampling.single_path import SinglePathSampler
@@ -73,6 +74,13 @@ class PolicyGradientAlgorithm:
         # run totals for progress.csv: rejected steps and CG stops at pᵀAp ≤ 0
         self.rejected_total = 0
         self.nonpositive_total = 0
+
+    @property
+    def stats_types(self) -> tuple[type, ...]:
+        """progress.csv's columns: the episodes, the step rule's record, the run totals and the
+        value fit (empty cells where no value function is fitted)."""
+        rule_stats = getattr(self.rule, "stats_type", PolicyStepStats)
+        return (EpisodeStats, rule_stats, PolicyGradientCounters, ValueFitStats)
 
     @classmethod
     def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:

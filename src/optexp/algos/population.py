@@ -117,6 +117,7 @@ class PopulationAlgorithm:
     """
 
     name: ClassVar[str] = "population"
+    stats_types: tuple[type, ...] = (EpisodeStats, PopulationStats)  # progress.csv's columns
 
     def __init__(
         self,

@@ -21,44 +21,48 @@ import torch
 from optexp.algos.problem import PolicyGradientProblem
 from optexp.core.networks import flat_params
 from optexp.core.optim.trust_region import TrustRegionResult, natural_step, trust_region_step
+from optexp.data import stat
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PolicyStepStats:
-    """One policy update.
+    """One policy update; each field is a progress.csv column (:func:`~optexp.data.stat`).
 
-    Attributes:
-        kl: mean KL(π_old ‖ π_new) over the batch's states after the step.
-        kl_max: the maximum over states of the same KL.
-        entropy: mean entropy of π_new.
-        surrogate_gain: L(θ_new) − L(θ_old).
-        expected_gain: the linear model's gᵀΔθ, g = ∇L(θ_old) and Δθ = θ_new − θ_old (every
-            rule logs the same quantity; 0 when the step is rejected).
-        line_search_steps: candidate steps evaluated (1 for fixed steps).
-        step_accepted: 1 if θ moved.
-        step_fraction: accepted fraction of the maximal step.
-        cg_residual: final ‖g − As‖² of conjugate gradient (NaN for first-order rules).
-        cg_iterations: CG iterations run.
-        cg_nonpositive_curvature: 1 if CG met pᵀAp ≤ 0 and stopped there.
-        time_fvp_setup: seconds building the Fisher-vector product.
+    A step rule with figures of its own reports a subclass with more fields and names it in its
+    ``stats_type``: the columns follow, with no edit to the logger.
     """
 
-    kl: float
-    kl_max: float
-    entropy: float
-    surrogate_gain: float
-    expected_gain: float
-    line_search_steps: float
-    step_accepted: float
-    step_fraction: float
-    cg_residual: float = math.nan
-    cg_iterations: float = math.nan
-    cg_nonpositive_curvature: float = 0.0
-    time_fvp_setup: float = 0.0
+    kl: float = stat(
+        "mean KL(π_old ‖ π_new) over the batch's states after the step",
+        console=("kl", "{:>7.4f}"),
+    )
+    kl_max: float = stat("the maximum over states of the same KL")
+    entropy: float = stat("mean entropy of π_new", console=("ent", "{:>6.2f}"))
+    surrogate_gain: float = stat("L(θ_new) − L(θ_old)")
+    expected_gain: float = stat(
+        "the linear model's gᵀΔθ, g = ∇L(θ_old), Δθ = θ_new − θ_old (0 if the step is rejected)"
+    )
+    line_search_steps: float = stat(
+        "candidate steps evaluated (1 for fixed steps)", console=("ls", "{:>2.0f}")
+    )
+    step_accepted: float = stat("1 if θ moved")
+    step_fraction: float = stat("accepted fraction of the maximal step")
+    cg_residual: float = stat(
+        "final ‖g − As‖² of conjugate gradient (NaN for first-order rules)", default=math.nan
+    )
+    cg_iterations: float = stat("conjugate-gradient iterations run", default=math.nan)
+    cg_nonpositive_curvature: float = stat(
+        "1 if conjugate gradient met pᵀAp ≤ 0 and stopped there", default=0.0
+    )
+    time_fvp_setup: float = stat("seconds building the Fisher-vector product", default=0.0)
 
 
 class StepRule(Protocol):
-    """Moves the problem's policy in place and reports what it did."""
+    """Moves the problem's policy in place and reports what it did (a ``stats_type``: its
+    fields are the rule's progress.csv columns)."""
+
+    @property
+    def stats_type(self) -> type[PolicyStepStats]: ...
 
     def step(self, problem: PolicyGradientProblem) -> PolicyStepStats: ...
 
@@ -103,6 +107,8 @@ def _gradient_and_fisher(problem: PolicyGradientProblem) -> tuple[torch.Tensor, 
 
 
 class _Stateless:
+    stats_type: type[PolicyStepStats] = PolicyStepStats
+
     def state_dict(self) -> dict[str, Any]:
         return {}
 
@@ -170,6 +176,8 @@ class NaturalGradientRule(_Stateless):
 class FirstOrderRule:
     """Algorithm 2's update: ``steps`` gradient steps of Adam or SGD on −L (the surrogate's
     gradient at θ_old is the policy gradient ĝ = Σ ∇log π(a_t|s_t) Â_t / N)."""
+
+    stats_type: type[PolicyStepStats] = PolicyStepStats
 
     def __init__(
         self,

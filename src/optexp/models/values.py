@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from optexp.core.networks import flat_grad, trainable
 from optexp.core.optim.trust_region import trust_region_step
+from optexp.data import stat
 from optexp.models.torsos import head
 
 
@@ -52,20 +53,19 @@ class ValueFunction(nn.Module):
         return self.net(x).squeeze(-1)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ValueFitStats:
-    """One value fit.
+    """One value fit (each field a progress.csv column)."""
 
-    Attributes:
-        vf_explained_variance: of the V *before* the fit (the V the policy step used).
-        vf_loss_before, vf_loss_after: mean squared error to the targets.
-        vf_divergence: the trust region's D(φ_old, φ_new) of Eq. (33) (NaN for Adam).
-    """
-
-    vf_explained_variance: float
-    vf_loss_before: float
-    vf_loss_after: float
-    vf_divergence: float = float("nan")
+    vf_explained_variance: float = stat(
+        "explained variance of the V before the fit (the V the policy step used)",
+        console=("vf_ev", "{:>5.2f}"),
+    )
+    vf_loss_before: float = stat("mean squared error to the targets before the fit")
+    vf_loss_after: float = stat("mean squared error to the targets after the fit")
+    vf_divergence: float = stat(
+        "the trust region's D(φ_old, φ_new) of Eq. (33) (NaN for Adam)", default=float("nan")
+    )
 
 
 def gauss_newton_fvp(

@@ -4,63 +4,47 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from optexp.config import ConfigError
+from optexp.data import Column, EpisodeStats, columns_of, stat
+from optexp.errors import ConfigError
 from optexp.run.checkpoint import atomic_write_bytes
 
-COLUMNS = (
-    "iteration",
-    "env_steps",
-    "wall_time",
-    "return_mean",
-    "return_std",
-    "episode_length_mean",
-    "episodes",
-    "kl",
-    "kl_max",
-    "entropy",
-    "surrogate_gain",
-    "expected_gain",
-    "line_search_steps",
-    "step_accepted",
-    "step_fraction",
-    "cg_residual",
-    "cg_iterations",
-    "cg_nonpositive_curvature",
-    "rejected_steps_total",
-    "cg_nonpositive_total",
-    "vf_explained_variance",
-    "vf_loss_before",
-    "vf_loss_after",
-    "vf_divergence",
-    "population_best",
-    "elite_return_mean",
-    "search_std_mean",
-    "time_sampling",
-    "time_policy",
-    "time_value",
-    "steps_per_second",
-)
-# what the console shows: (column, header, format)
-CONSOLE = (
-    ("iteration", "iter", "{:>4.0f}"),
-    ("env_steps", "steps", "{:>8.0f}"),
-    ("return_mean", "return", "{:>8.1f}"),
-    ("episode_length_mean", "len", "{:>6.0f}"),
-    ("kl", "kl", "{:>7.4f}"),
-    ("entropy", "ent", "{:>6.2f}"),
-    ("line_search_steps", "ls", "{:>2.0f}"),
-    ("vf_explained_variance", "vf_ev", "{:>5.2f}"),
-    ("steps_per_second", "st/s", "{:>6.0f}"),
-    ("time_sampling", "samp", "{:>5.2f}"),
-    ("time_policy", "pol", "{:>5.2f}"),
-    ("time_value", "vf", "{:>5.2f}"),
-)
+
+@dataclass(frozen=True, kw_only=True)
+class RunProgress:
+    """The trainer's columns before the algorithm's (each a :func:`~optexp.data.stat`)."""
+
+    iteration: int = stat("iteration index, from 0", console=("iter", "{:>4.0f}"))
+    env_steps: int = stat("environment steps so far (cumulative)", console=("steps", "{:>8.0f}"))
+    wall_time: float = stat("seconds of training so far (cumulative, resumes included)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class StageTimes:
+    """The trainer's columns after the algorithm's: seconds in each stage of this iteration."""
+
+    time_sampling: float = stat("seconds sampling", console=("samp", "{:>5.2f}"))
+    time_policy: float = stat("seconds in the policy step", console=("pol", "{:>5.2f}"))
+    time_value: float = stat("seconds fitting the value function", console=("vf", "{:>5.2f}"))
+    steps_per_second: float = stat(
+        "this iteration's environment steps / (time_sampling + time_policy + time_value)",
+        console=("st/s", "{:>6.0f}"),
+    )
+
+
+def columns_for(algo: object) -> tuple[Column, ...]:
+    """progress.csv's columns for a run of ``algo``: :class:`RunProgress`, then the columns of
+    ``algo.stats_types`` (:class:`~optexp.data.EpisodeStats` where it declares none), then
+    :class:`StageTimes`."""
+    types = getattr(algo, "stats_types", (EpisodeStats,))
+    return columns_of(RunProgress, *types, StageTimes)
 
 
 def read_progress(path: Path) -> list[dict[str, float]]:
@@ -89,6 +73,9 @@ class RunLogger:
     Args:
         run_dir: the run folder.
         total_iters: for the progress bar.
+        columns: progress.csv's columns, in order (:func:`columns_for` the run's algorithm);
+            the console table shows those that declare a console header. A resumed file's
+            columns that are not among them stay, after them.
         start_iter: on resume, rows at or past this iteration are dropped first (they belong
             to an iteration whose checkpoint was never written).
         show: print the progress bar and table.
@@ -101,13 +88,21 @@ class RunLogger:
         *,
         run_dir: Path,
         total_iters: int,
+        columns: Sequence[Column] = columns_of(RunProgress, EpisodeStats, StageTimes),
         start_iter: int = 0,
         show: bool = True,
         start_step: int = 0,
     ) -> None:
         self.path = run_dir / "progress.csv"
-        kept = [r for r in read_progress(self.path) if r["iteration"] < start_iter]
-        lines = [",".join(COLUMNS)] + [",".join(_fmt(r.get(c)) for c in COLUMNS) for r in kept]
+        self.declared = [c.name for c in columns]
+        self.console_columns = [(c.name, *c.console) for c in columns if c.console is not None]
+        old = read_progress(self.path)
+        kept = [r for r in old if r["iteration"] < start_iter]
+        # an older file's columns that this run does not declare are kept (no figure is lost)
+        older = [c for c in (old[0] if old else {}) if c not in self.declared]
+        self.columns = self.declared + older
+        lines = [",".join(self.columns)]
+        lines += [",".join(_fmt(r.get(c)) for c in self.columns) for r in kept]
         atomic_write_bytes(self.path, ("\n".join(lines) + "\n").encode())
         self.file = self.path.open("a", newline="")
         self.writer = csv.writer(self.file)
@@ -133,10 +128,19 @@ class RunLogger:
             )
             self.task = self.progress.add_task("train", total=total_iters, completed=start_iter)
             self.progress.start()
-            self.progress.console.print(" ".join(f"{h:>{len(f.format(0))}}" for _, h, f in CONSOLE))
+            self.progress.console.print(
+                " ".join(f"{h:>{len(f.format(0))}}" for _, h, f in self.console_columns)
+            )
 
     def log(self, row: dict[str, Any]) -> None:
-        self.writer.writerow([_fmt(row.get(c)) for c in COLUMNS])
+        """Append one row (its keys: declared columns; a missing one is an empty cell)."""
+        unknown = sorted(set(row) - set(self.declared))
+        if unknown:
+            raise ValueError(
+                f"statistics {unknown} are no progress.csv column of this run: declare them "
+                "with optexp.data.stat in a statistics record of the algorithm's stats_types"
+            )
+        self.writer.writerow([_fmt(row.get(c)) for c in self.columns])
         self.file.flush()
         if self.tb is not None:
             step = int(row["env_steps"])  # x axis: environment steps
@@ -146,7 +150,7 @@ class RunLogger:
             self.tb.flush()
         if self.progress is not None:
             cells = []
-            for c, _, f in CONSOLE:
+            for c, _, f in self.console_columns:
                 v = row.get(c, math.nan)
                 cells.append(
                     f.format(v)

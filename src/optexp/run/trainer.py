@@ -29,7 +29,7 @@ from optexp.core.guards import NonFiniteError, check_params_finite
 from optexp.envs.make import make_env
 from optexp.run import run_dir as rd
 from optexp.run.checkpoint import load_latest, save_checkpoint
-from optexp.run.logger import RunLogger, read_progress
+from optexp.run.logger import RunLogger, columns_for, read_progress
 from optexp.run.resume import apply_resume_overrides, check_consistent
 
 
@@ -225,6 +225,7 @@ def _loop(
     logger = RunLogger(
         run_dir=run_dir,
         total_iters=cfg.iters,
+        columns=columns_for(c.algo),
         start_iter=start_iter,
         show=cfg.progress,
         start_step=env_steps,
