@@ -5,8 +5,7 @@ import math
 import pytest
 
 import optexp
-
-TIMING = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
+from optexp.run.logger import is_timing
 
 CASES = {
     "trpo": {"algo": "trpo"},
@@ -42,5 +41,5 @@ def test_resume_is_bit_for_bit(tmp_path, name):
     full = optexp.train(out=str(tmp_path / "full"), iters=3, **kw)
     optexp.train(out=str(tmp_path / "part"), iters=1, **kw)
     resumed = optexp.train(resume=tmp_path / "part", iters=3, progress=False)
-    strip = lambda rows: [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+    strip = lambda rows: [{k: v for k, v in r.items() if not is_timing(k)} for r in rows]
     assert strip(resumed.rows) == strip(full.rows)

@@ -502,7 +502,12 @@ def test_shared_statistics_are_typed_and_keep_their_csv_columns(algo, tmp_path):
     full = optexp.train(algo=algo, out=str(tmp_path / "full"), iters=2, **small)
     optexp.train(algo=algo, out=str(tmp_path / "part"), iters=1, **small)
     resumed = optexp.train(resume=tmp_path / "part", iters=2, progress=False)
-    keep = ("population_best", "search_std_mean", "elite_return_mean", "rejected_steps_total")
+    keep = [
+        k
+        for k in ("population_best", "search_std_mean", "elite_return_mean", "rejected_steps_total")
+        if k in columns
+    ]
+    assert len(keep) == (3 if algo in ("cem", "cma") else 1)
     for a, b in zip(full.rows, resumed.rows, strict=True):
         for k in keep:
             assert (math.isnan(a[k]) and math.isnan(b[k])) or a[k] == b[k], k

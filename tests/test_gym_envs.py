@@ -39,6 +39,7 @@ def test_hopper_resume_bit_for_bit(tmp_path):
     full = optexp.train(out=str(tmp_path / "full"), iters=3, **kw)
     optexp.train(out=str(tmp_path / "part"), iters=1, **kw)
     resumed = optexp.train(resume=tmp_path / "part", iters=3, progress=False)
-    drop = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
-    strip = lambda rows: [{k: v for k, v in r.items() if k not in drop} for r in rows]
+    from optexp.run.logger import is_timing
+
+    strip = lambda rows: [{k: v for k, v in r.items() if not is_timing(k)} for r in rows]
     assert strip(resumed.rows) == strip(full.rows)

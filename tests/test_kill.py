@@ -15,14 +15,13 @@ import torch
 
 import optexp
 from optexp.run.checkpoint import load_latest
-from optexp.run.logger import read_progress
+from optexp.run.logger import is_timing, read_progress
 
-TIMING = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
 SRC = str(Path(__file__).parent.parent / "src")
 
 
 def _strip(rows):
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+    return [{k: v for k, v in r.items() if not is_timing(k)} for r in rows]
 
 
 def _flags(cfg: dict) -> list[str]:

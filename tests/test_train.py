@@ -5,13 +5,13 @@ import torch
 
 import optexp
 from optexp.run.checkpoint import load_latest
+from optexp.run.logger import is_timing
 
 SMALL = {"steps_per_iter": 2000, "num_envs": 4, "progress": False}
-TIMING = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
 
 
 def _strip(rows):
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+    return [{k: v for k, v in r.items() if not is_timing(k)} for r in rows]
 
 
 def test_cartpole_learns(tmp_path):

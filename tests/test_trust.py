@@ -21,17 +21,16 @@ import optexp
 from optexp.cli import main
 from optexp.errors import CheckpointError
 from optexp.run.checkpoint import list_checkpoints, load_latest
-from optexp.run.logger import read_progress
+from optexp.run.logger import is_timing, read_progress
 from optexp.run.run_dir import folder_name
 
 SMALL = {"steps_per_iter": 200, "num_envs": 2, "progress": False}
-TIMING = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
 TESTS = Path(__file__).parent
 ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS.parent / "src"), str(TESTS)])}
 
 
 def _strip(rows):
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+    return [{k: v for k, v in r.items() if not is_timing(k)} for r in rows]
 
 
 def _params(d: Path):

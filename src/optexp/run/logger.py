@@ -39,6 +39,12 @@ class StageTimes:
     )
 
 
+def is_timing(column: str) -> bool:
+    """Whether a column measures time, so that two runs with the same seed may differ in it:
+    ``wall_time``, ``steps_per_second`` and every ``time_*`` column."""
+    return column in ("wall_time", "steps_per_second") or column.startswith("time_")
+
+
 def columns_for(algo: object) -> tuple[Column, ...]:
     """progress.csv's columns for a run of ``algo``: :class:`RunProgress`, then the columns of
     ``algo.stats_types`` (:class:`~optexp.data.EpisodeStats` where it declares none), then

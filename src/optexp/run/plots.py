@@ -102,7 +102,7 @@ def _show(v: Any) -> str:
     return str(v)
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Curve:
     """One drawn curve: its label, its runs (with their seeds) and the x range it covers.
 
@@ -144,7 +144,7 @@ def _num(v: float) -> str:
     return str(int(v)) if math.isfinite(v) and v == int(v) else f"{v:g}"
 
 
-@dataclass
+@dataclass(kw_only=True)
 class PlotResult:
     """What :func:`plot_runs` drew: the image and its curves."""
 
@@ -244,7 +244,7 @@ def group_runs(
         differs = [f for f in setting if f not in s] if configs[idx[0]] is not None else []
         if key[0] == "folder":
             differs = []
-        curves.append(Curve(label, [dirs[i] for i in idx], seeds, differs=differs))
+        curves.append(Curve(label=label, runs=[dirs[i] for i in idx], seeds=seeds, differs=differs))
     return curves
 
 
@@ -326,4 +326,4 @@ def plot_runs(
         raise ConfigError(f"cannot write plot {str(out)!r}: {e.strerror}") from None
     finally:
         plt.close(fig)
-    return PlotResult(out, drawn)
+    return PlotResult(path=out, curves=drawn)
