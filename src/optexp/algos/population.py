@@ -27,10 +27,11 @@ from optexp.core.networks import flat_params, set_flat_params
 from optexp.core.normalization import Normalizer
 from optexp.data import EpisodeStats
 from optexp.models.actor import actor_from_config
+from optexp.sampling.rollout import run_episodes
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
-    from optexp.envs.base import VecEnv
+    from optexp.envs.base import StepResult, VecEnv
 
 
 def search_parameters(policy: nn.Module) -> list[tuple[str, nn.Parameter]]:
@@ -88,21 +89,18 @@ class PopulationEvaluator:
             obs = env.reset(seed=int(rng.integers(2**31 - 1)))
             active = np.zeros(n, dtype=bool)
             active[: len(idx)] = True
-            ret = np.zeros(n)
-            length = np.zeros(n, dtype=np.int64)
+
+            def act(t: int, o: np.ndarray, theta: torch.Tensor = theta) -> np.ndarray:
+                return self._act(theta, torch.from_numpy(self.normalizer(o))).numpy()
+
+            def record(t: int, o: np.ndarray, res: StepResult, alive: np.ndarray) -> None:
+                seen.append(o[alive])
+
             with torch.inference_mode():
-                while active.any():
-                    o = self.normalizer(obs)
-                    a = self._act(theta, torch.from_numpy(o)).numpy()
-                    res = env.step(a)
-                    seen.append(obs[active])
-                    steps += int(active.sum())
-                    ret += res.rewards * active
-                    length += active
-                    active &= ~(res.terminated | res.truncated)
-                    obs = res.obs
-            returns[idx] = ret[: len(idx)]
-            lengths[idx] = length[: len(idx)]
+                out = run_episodes(env, obs, act, active=active, on_step=record)
+            steps += out.steps
+            returns[idx] = out.returns[: len(idx)]
+            lengths[idx] = out.lengths[: len(idx)]
         for o in seen:  # the normalizer is frozen while a population is evaluated
             if len(o):
                 self.normalizer.update(o)

@@ -1,12 +1,17 @@
 """Finite-value guards: a NaN or infinity stops training with one line, before it is saved.
 
-The batch check runs in the trainer on the collected batch (``[T, N]``: the sub-environment is
-the ``N`` index); the parameter check after each update. Neither writes anything, so the run's
-newest checkpoint stays the last good one.
+The batch check runs at the single-path sampler's boundary on the collected batch (``[T, N]``:
+the sub-environment is the ``N`` index); the step check on each step of the other samplers'
+loops (vine, population evaluation: :func:`optexp.sampling.rollout.run_episodes`); the
+parameter check after each update. None writes anything, so the run's newest checkpoint stays
+the last good one.
 """
 
 from __future__ import annotations
 
+from typing import NoReturn
+
+import numpy as np
 import torch
 from torch import nn
 
@@ -36,11 +41,29 @@ def check_batch_finite(batch: Batch) -> None:
     if not found:
         return
     t, what, envs = min(found)
+    _raise(t, what, envs, n, normalized=True)
+
+
+def check_step_finite(t: int, rewards: np.ndarray, obs: np.ndarray) -> None:
+    """Raise :class:`NonFiniteError` naming step ``t`` and the sub-environments if the step's
+    rewards ``[N]`` or reached observations ``[N, ...]`` hold a NaN or infinity."""
+    n = rewards.shape[0]
+    if np.isfinite(rewards).all() and np.isfinite(obs).all():
+        return  # the common case: one pass over each array
+    for what, x in (("reward", rewards), ("observation", obs.reshape(n, -1))):
+        bad = ~np.isfinite(x.reshape(n, -1)).all(-1)
+        if bad.any():
+            _raise(t, what, np.flatnonzero(bad).tolist(), n, normalized=False)
+
+
+def _raise(t: int, what: str, envs: list[int], n: int, *, normalized: bool) -> NoReturn:
     if len(envs) == n and n > 1:
-        where = (
-            f"every sub-environment (0-{n - 1}; a running normalizer spreads one environment's "
-            "non-finite value to all of them)"
-        )
+        where = f"every sub-environment (0-{n - 1}"
+        if normalized:
+            where += (
+                "; a running normalizer spreads one environment's non-finite value to all of them"
+            )
+        where += ")"
     else:
         where = "sub-environment " + ", ".join(str(i) for i in envs)
     raise NonFiniteError(f"the environment returned a non-finite {what} at step {t} in {where}")

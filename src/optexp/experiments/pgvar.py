@@ -38,7 +38,8 @@ from torch import Tensor, nn
 from optexp.algos.trpo import surrogate_loss
 from optexp.core.advantages import discounted_returns, gae
 from optexp.core.networks import flat_grad
-from optexp.envs.base import VecEnv
+from optexp.envs.base import StepResult, VecEnv
+from optexp.sampling.rollout import run_episodes
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -93,26 +94,24 @@ def sample_episodes(
     padding (``alive`` False, reward 0). Raises ``ValueError`` if an episode runs past
     ``max_episode_steps``.
     """
-    o = env.reset()
-    m = env.num_envs
-    alive = np.ones(m, dtype=bool)
     obs, next_obs, actions, rewards, term, trunc, live = [], [], [], [], [], [], []
+
+    def act(t: int, o: np.ndarray) -> np.ndarray:
+        a = policy(torch.as_tensor(o, dtype=torch.float32)).sample(generator)
+        actions.append(a)
+        return a.numpy()
+
+    def record(t: int, o: np.ndarray, res: StepResult, alive: np.ndarray) -> None:
+        obs.append(np.asarray(o, dtype=np.float32))
+        next_obs.append(np.asarray(res.final_obs, dtype=np.float32))
+        rewards.append(np.where(alive, res.rewards, 0.0))
+        term.append(res.terminated & alive)
+        trunc.append(res.truncated & alive)
+        live.append(alive.copy())
+
     with torch.no_grad():
-        for _ in range(max_episode_steps):
-            a = policy(torch.as_tensor(o, dtype=torch.float32)).sample(generator)
-            res = env.step(a.numpy())
-            obs.append(np.asarray(o, dtype=np.float32))
-            next_obs.append(np.asarray(res.final_obs, dtype=np.float32))
-            actions.append(a)
-            rewards.append(np.where(alive, res.rewards, 0.0))
-            term.append(res.terminated & alive)
-            trunc.append(res.truncated & alive)
-            live.append(alive.copy())
-            alive = alive & ~(res.terminated | res.truncated)
-            o = res.obs
-            if not alive.any():
-                break
-    if alive.any():
+        out = run_episodes(env, env.reset(), act, max_steps=max_episode_steps, on_step=record)
+    if out.alive.any():
         raise ValueError(
             f"an episode ran past max_episode_steps={max_episode_steps}: the objective needs "
             "episodes that end (give the environment a time limit, or raise max_episode_steps)"

@@ -17,6 +17,7 @@ from optexp.config import ConfigError
 from optexp.envs.base import EnvError
 from optexp.envs.make import make_env
 from optexp.run.checkpoint import atomic_write_bytes
+from optexp.sampling.rollout import run_episodes
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 
@@ -55,23 +56,20 @@ def evaluate(
             env = make_env(cfg.env, n, backend=cfg.vec_env, **cfg.env_kwargs)
             obs = env.reset(seed=round_seed)
             round_seed += n
-            ret, length = np.zeros(n), np.zeros(n, dtype=np.int64)
-            active = np.ones(n, dtype=bool)
-            with torch.inference_mode():
-                while active.any():
-                    x = torch.from_numpy(obs)
-                    if mode == "deterministic":
-                        a = net(x)
-                    else:
-                        a = net.bound(net.policy(net.normalized(x)).sample(gen))
-                    res = env.step(a.numpy())
-                    ret += res.rewards * active
-                    length += active
-                    active &= ~(res.terminated | res.truncated)
-                    obs = res.obs
-            env.close()
-            returns += ret.tolist()
-            lengths += length.tolist()
+
+            def act(t: int, o: np.ndarray, mode: str = mode) -> np.ndarray:
+                x = torch.from_numpy(o)
+                if mode == "deterministic":
+                    return net(x).numpy()
+                return net.bound(net.policy(net.normalized(x)).sample(gen)).numpy()
+
+            try:
+                with torch.inference_mode():
+                    done = run_episodes(env, obs, act)
+            finally:
+                env.close()
+            returns += done.returns.tolist()
+            lengths += done.lengths.tolist()
             remaining -= n
         out[mode] = {
             "return_mean": float(np.mean(returns)),

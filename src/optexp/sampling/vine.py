@@ -32,9 +32,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from optexp.core.guards import check_step_finite
 from optexp.core.normalization import Normalizer
 from optexp.data import EpisodeStats, Sample, UpdateBatch
 from optexp.envs.base import RestorableVecEnv, check_restorable
+from optexp.sampling.rollout import run_episodes
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
@@ -199,6 +201,7 @@ class VineSampler:
                 o = self.normalizer(self.raw_obs)
                 a = policy(torch.from_numpy(o)).sample(self.generator).numpy()
                 res = env.step(a)
+                check_step_finite(t, res.rewards, res.final_obs)  # before the normalizer sees it
                 self.normalizer.update(res.obs)
                 self.ep_return += res.rewards
                 self.ep_length += 1
@@ -267,26 +270,35 @@ class VineSampler:
                 a0, logq = self._first_actions(policy(o0), m)
                 noise = self._noise(m)
                 pad = benv.num_envs - rows
-                a = a0 if pad == 0 else np.concatenate([a0, np.repeat(a0[-1:], pad, 0)])
-                q = np.zeros(benv.num_envs)
+                first = a0 if pad == 0 else np.concatenate([a0, np.repeat(a0[-1:], pad, 0)])
                 active = np.zeros(benv.num_envs, dtype=bool)
                 active[:rows] = True
-                disc = 1.0
-                for t in range(self.H):
-                    res = benv.step(a)
-                    q += disc * res.rewards * active
-                    steps += int(active.sum())
-                    active &= ~(res.terminated | res.truncated)
-                    disc *= self.gamma
-                    if t + 1 == self.H or not active.any():
-                        break
-                    dist = policy(torch.from_numpy(self.normalizer(res.obs)))
-                    z = noise[t].reshape(rows, *noise.shape[3:])
+
+                def act(
+                    t: int,
+                    obs: np.ndarray,
+                    first: np.ndarray = first,
+                    noise: np.ndarray = noise,
+                    rows: int = rows,
+                    pad: int = pad,
+                ) -> np.ndarray:
+                    if t == 0:
+                        return first  # a_{n,k}; then π for H − 1 steps with the shared noise
+                    dist = policy(torch.from_numpy(self.normalizer(obs)))
+                    z = noise[t - 1].reshape(rows, *noise.shape[3:])
                     if pad:
                         z = np.concatenate([z, np.repeat(z[-1:], pad, 0)])
-                    a = act_with_noise(dist, z)
+                    return act_with_noise(dist, z)
+
+                # Q̂(s_n, a_{n,k}) = Σ_{t<H} γ^t r_t along the branch (sec. 3.5.2); the first
+                # action is given, so no observation is read at t = 0
+                none = np.empty((benv.num_envs, 0))
+                out = run_episodes(
+                    benv, none, act, active=active, max_steps=self.H, gamma=self.gamma
+                )
+                steps += out.steps
             acts.append(a0)
-            qs.append(q[:rows])
+            qs.append(out.returns[:rows])
             if logq is not None:
                 logqs.append(logq)
         return (
