@@ -1,4 +1,10 @@
-"""Per-iteration logging: progress.csv (flushed each row), TensorBoard, a console table."""
+"""Per-iteration logging: progress.csv (flushed each row), TensorBoard, a console table.
+
+The columns are not listed here: they come from statistics records (fields made with
+:func:`optexp.data.stat`): the trainer's :class:`RunProgress`, the run's algorithm's
+``stats_types`` (episodes, its step rule's record, value fit, population...) and the trainer's
+:class:`StageTimes` (:func:`columns_for`). The console shows the columns that declare a header.
+"""
 
 from __future__ import annotations
 
