@@ -219,7 +219,7 @@ class _Ant(_Task):
 
 
 class _HumanoidBase(_Task):
-    fields = ("cinert", "cvel", "qfrc_actuator")
+    fields: tuple[str, ...] = ("cinert", "cvel", "qfrc_actuator")
     cfrc = True
 
     def __init__(self, u: Any) -> None:

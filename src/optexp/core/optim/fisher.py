@@ -102,7 +102,7 @@ def _mlp_layers(net: nn.Module) -> list[tuple[Tensor, Tensor]] | None:
     mods = list(net)
     if not mods or len(mods) % 2 == 0:
         return None
-    out = []
+    out: list[tuple[Tensor, Tensor]] = []
     for i, m in enumerate(mods):
         if i % 2 == 0:
             if not isinstance(m, nn.Linear) or m.bias is None:
