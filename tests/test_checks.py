@@ -2,7 +2,7 @@
 them and a developer's ``python -m pytest`` fails where CI would.
 
 - the import layers (``[tool.importlinter]`` in pyproject.toml): cli, experiments -> run ->
-  config -> algos -> sampling -> envs, models -> core -> options, data, errors; scg imports
+  config -> algos -> sampling -> envs, models -> core -> options, data -> errors; scg imports
   nothing of optexp but optexp.errors;
 - ``ruff check`` and ``ruff format --check`` on src, tests, benchmarks and examples;
 - mypy on src (``[tool.mypy]``).
