@@ -37,7 +37,9 @@ def test_time_fvp_setup_is_a_column(tmp_path):
 
 
 def test_population_methods_log_their_own_columns(tmp_path):
-    optexp.train(algo="cem", population=4, out=str(tmp_path / "c"), iters=1, **SMALL)
+    optexp.train(
+        algo="cem", population=4, out=str(tmp_path / "c"), iters=1, num_envs=2, progress=False
+    )
     header = _header(tmp_path / "c" / "progress.csv")
     assert "population_best" in header and "search_std_mean" in header
     assert "kl" not in header and "vf_explained_variance" not in header
