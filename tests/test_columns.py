@@ -123,9 +123,10 @@ def test_an_algorithm_without_stats_types_logs_episodes_and_times():
     assert names[-1] == "steps_per_second" and "kl" not in names
 
 
-def test_an_older_progress_csv_resumes(tmp_path):
+def test_an_older_progress_csv_resumes(tmp_path, capsys):
     """A file written before a column existed (here: without time_fvp_setup, and with a column
-    this version does not write) is read and resumed: its rows and its columns are kept."""
+    this version does not write) is read and resumed: its rows and its columns are kept, and
+    the column it lacks is named."""
     d = tmp_path / "r"
     optexp.train(out=str(d), iters=2, **SMALL)
     path = d / "progress.csv"
@@ -138,11 +139,12 @@ def test_an_older_progress_csv_resumes(tmp_path):
         for r in rows:
             w.writerow({**r, "old_figure": "7.5"})
     before = optexp.train(resume=d, iters=2, progress=False).rows
+    capsys.readouterr()
     resumed = optexp.train(resume=d, iters=3, progress=False).rows
+    assert "has no column time_fvp_setup (an earlier version wrote it)" in capsys.readouterr().err
     assert len(resumed) == 3
-    for old, new in zip(before, resumed[:2], strict=True):
-        for k, v in old.items():
-            assert (math.isnan(v) and math.isnan(new[k])) or v == new[k], k
+    assert resumed[:2] == before
+    assert _header(path) == old_cols
     assert [r["old_figure"] for r in resumed[:2]] == [7.5, 7.5]
-    assert math.isnan(resumed[2]["old_figure"])
-    assert resumed[2]["time_fvp_setup"] > 0
+    assert math.isnan(resumed[2]["old_figure"]) and "time_fvp_setup" not in resumed[2]
+    assert resumed[2]["kl"] > 0

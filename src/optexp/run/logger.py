@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,8 +87,9 @@ class RunLogger:
         run_dir: the run folder.
         total_iters: for the progress bar.
         columns: progress.csv's columns, in order (:func:`columns_for` the run's algorithm);
-            the console table shows those that declare a console header. A resumed file's
-            columns that are not among them stay, after them.
+            the console table shows those that declare a console header. A resume appends
+            with the file's own header: a declared column it lacks is not written (a one-line
+            note says so), one of its columns that is not declared gets empty cells.
         start_iter: on resume, rows at or past this iteration are dropped first (they belong
             to an iteration whose checkpoint was never written).
         show: print the progress bar and table.
@@ -110,9 +112,18 @@ class RunLogger:
         self.console_columns = [(c.name, *c.console) for c in columns if c.console is not None]
         old = read_progress(self.path)
         kept = [r for r in old if r["iteration"] < start_iter]
-        # an older file's columns that this run does not declare are kept (no figure is lost)
-        older = [c for c in (old[0] if old else {}) if c not in self.declared]
-        self.columns = self.declared + older
+        header = _header(self.path) if start_iter > 0 else []
+        # a resume appends with the file's own columns (an older version's file keeps its
+        # header; a column this version adds is not recorded in it, and says so)
+        self.columns = header or list(self.declared)
+        missing = [c for c in self.declared if c not in self.columns]
+        if missing:
+            sys.stderr.write(
+                f"optexp: note: {str(self.path)!r} has no column {', '.join(missing)} (an "
+                "earlier version wrote it): the resumed run keeps its columns, so "
+                f"{'that figure is' if len(missing) == 1 else 'those figures are'} not "
+                "recorded\n"
+            )
         lines = [",".join(self.columns)]
         lines += [",".join(_fmt(r.get(c)) for c in self.columns) for r in kept]
         atomic_write_bytes(self.path, ("\n".join(lines) + "\n").encode())
@@ -181,6 +192,14 @@ class RunLogger:
         if self.tb is not None:
             self.tb.close()
             self.tb = None
+
+
+def _header(path: Path) -> list[str]:
+    """The column names of an existing progress.csv ([] if there is none)."""
+    if not path.is_file():
+        return []
+    with path.open(newline="", encoding="utf-8") as f:
+        return next(csv.reader(f), [])
 
 
 def _isnan(v: Any) -> bool:
