@@ -36,12 +36,14 @@ class PopulationStats:
         "the best candidate's episode return this iteration", console=("best", "{:>8.1f}")
     )
     elite_return_mean: float = stat(
-        "mean return of CEM's elite set (NaN for methods without one)", default=math.nan
+        "mean return of CEM's elite set (NaN for methods without one)",
+        default=math.nan,
+        console=("elite", "{:>8.1f}"),
     )
     search_std_mean: float = stat(
         "mean standard deviation of the search distribution after the update (CEM: the refit σ "
         "with [SL06]'s extra noise; CMA-ES: σ·sqrt(diag C))",
-        console=("std", "{:>7.4f}"),
+        console=("sigma", "{:>7.3f}"),
     )
 
     @classmethod

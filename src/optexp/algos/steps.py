@@ -11,6 +11,7 @@ Each returns the same typed :class:`PolicyStepStats`, so every algorithm logs th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -43,10 +44,15 @@ class PolicyStepStats:
         "the linear model's gᵀΔθ, g = ∇L(θ_old), Δθ = θ_new − θ_old (0 if the step is rejected)"
     )
     line_search_steps: float = stat(
-        "candidate steps evaluated (1 for fixed steps)", console=("ls", "{:>2.0f}")
+        "candidate steps evaluated by trpo's line search (NaN for npg, which has none; vpg "
+        "logs its number of gradient steps)",
+        console=("ls", "{:>2.0f}"),
     )
     step_accepted: float = stat("1 if θ moved")
-    step_fraction: float = stat("accepted fraction of the maximal step")
+    step_fraction: float = stat(
+        "accepted fraction of the maximal step (npg: 1 when its fixed step is taken, 0 when "
+        "not; vpg: 1)"
+    )
     cg_residual: float = stat(
         "final ‖g − As‖² of conjugate gradient (NaN for first-order rules)", default=math.nan
     )
@@ -172,7 +178,9 @@ class NaturalGradientRule(_Stateless):
             params=problem.params,
             objective_old=problem.objective_old,
         )
-        return _from_result(problem, res, t_setup)
+        # no line search: NaN (an empty progress.csv cell), not "1 step" that reads as a line
+        # search that accepted its first try; step_fraction stays the fraction taken (1 or 0)
+        return dataclasses.replace(_from_result(problem, res, t_setup), line_search_steps=math.nan)
 
 
 class FirstOrderRule:

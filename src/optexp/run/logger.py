@@ -8,6 +8,7 @@ The columns are not listed here: they come from statistics records (fields made 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import sys
@@ -20,7 +21,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from optexp.data import Column, EpisodeStats, columns_of, stat
-from optexp.errors import ConfigError
+from optexp.errors import CheckpointError, ConfigError
 from optexp.run.checkpoint import atomic_write_bytes
 
 
@@ -80,6 +81,52 @@ def read_progress(path: Path) -> list[dict[str, float]]:
     return rows
 
 
+def progress_prefix(path: Path, start_iter: int) -> tuple[bytes, list[str]]:
+    """The bytes of ``path`` up to the rows of iterations ``0 .. start_iter-1``, and its header.
+
+    A resume from a checkpoint that has done ``start_iter`` iterations keeps these bytes as they
+    are and appends after them; later rows (iterations whose checkpoint was never written, or a
+    row cut short by a kill) are dropped.
+
+    Raises:
+        CheckpointError: the file is missing or does not hold exactly one row for each of the
+            iterations ``0 .. start_iter-1`` (resuming would lose or duplicate rows).
+    """
+    where = f"{str(path)!r}"
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(
+            f"{where} is missing but the newest checkpoint has done {start_iter} iterations: "
+            "restore progress.csv (resuming would lose its rows), or start a new run"
+        ) from None
+    except OSError as e:
+        raise CheckpointError(f"cannot read {where}: {e.strerror}") from None
+    lines = data.splitlines(keepends=True)
+    if not lines or not lines[0].endswith(b"\n"):
+        raise CheckpointError(f"{where} has no header line: restore it, or start a new run")
+    header = lines[0].decode("utf-8", errors="replace").strip().split(",")
+    end, iters = len(lines[0]), []
+    for line in lines[1:]:
+        if not line.endswith(b"\n"):
+            break  # cut short by a kill: never a finished row
+        try:
+            k = float(line.split(b",", 1)[0])
+        except ValueError:
+            raise CheckpointError(f"{where} is not a valid progress.csv (numbers only)") from None
+        if k >= start_iter:
+            break
+        iters.append(k)
+        end += len(line)
+    if iters != list(range(start_iter)):
+        raise CheckpointError(
+            f"{where} holds rows for {len(iters)} of the {start_iter} iterations the newest "
+            "checkpoint has done (it was edited or cut): restore it (resuming would lose rows), "
+            "or start a new run"
+        )
+    return data[:end], header
+
+
 class RunLogger:
     """Writes one row per iteration to ``progress.csv`` (and TensorBoard) and shows it.
 
@@ -90,8 +137,9 @@ class RunLogger:
             the console table shows those that declare a console header. A resume appends
             with the file's own header: a declared column it lacks is not written (a one-line
             note says so), one of its columns that is not declared gets empty cells.
-        start_iter: on resume, rows at or past this iteration are dropped first (they belong
-            to an iteration whose checkpoint was never written).
+        start_iter: on resume, the rows before this iteration are kept byte for byte and new
+            rows are appended; rows at or past it are dropped first (they belong to an
+            iteration whose checkpoint was never written); see :func:`progress_prefix`.
         show: print the progress bar and table.
         start_step: environment steps done before ``start_iter`` (TensorBoard's x axis is
             environment steps, so a resume purges the events written after this step).
@@ -109,26 +157,27 @@ class RunLogger:
     ) -> None:
         self.path = run_dir / "progress.csv"
         self.declared = [c.name for c in columns]
-        self.console_columns = [(c.name, *c.console) for c in columns if c.console is not None]
-        old = read_progress(self.path)
-        kept = [r for r in old if r["iteration"] < start_iter]
-        header = _header(self.path) if start_iter > 0 else []
-        # a resume appends with the file's own columns (an older version's file keeps its
-        # header; a column this version adds is not recorded in it, and says so)
-        self.columns = header or list(self.declared)
-        missing = [c for c in self.declared if c not in self.columns]
-        if missing:
+        self.table = tuple((c.name, *c.console) for c in columns if c.console is not None)
+        header = list(self.declared)
+        if start_iter > 0 and self.path.is_file():
+            # append after the rows as written (a resume never rewrites them), dropping only
+            # rows of iterations whose checkpoint was never written
+            kept, header = progress_prefix(self.path, start_iter)
+            if kept != self.path.read_bytes():
+                atomic_write_bytes(self.path, kept)
+        else:
+            atomic_write_bytes(self.path, (",".join(header) + "\n").encode())
+        self.columns = header  # an older file keeps its own columns
+        missing = [c for c in self.declared if c not in header]
+        if missing:  # a column this version adds is not recorded in an older file, and says so
             sys.stderr.write(
                 f"optexp: note: {str(self.path)!r} has no column {', '.join(missing)} (an "
                 "earlier version wrote it): the resumed run keeps its columns, so "
                 f"{'that figure is' if len(missing) == 1 else 'those figures are'} not "
                 "recorded\n"
             )
-        lines = [",".join(self.columns)]
-        lines += [",".join(_fmt(r.get(c)) for c in self.columns) for r in kept]
-        atomic_write_bytes(self.path, ("\n".join(lines) + "\n").encode())
         self.file = self.path.open("a", newline="")
-        self.writer = csv.writer(self.file)
+        self.writer = csv.writer(self.file, lineterminator="\n")
         self.tb = None
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -136,7 +185,7 @@ class RunLogger:
             self.tb = SummaryWriter(str(run_dir / "events"), purge_step=start_step)
         except ImportError:
             pass
-        self.console = Console(stderr=False, highlight=False)
+        self.console = _Console(stderr=False, highlight=False)
         self.show = show
         self.progress: Progress | None = None
         if show:
@@ -151,9 +200,8 @@ class RunLogger:
             )
             self.task = self.progress.add_task("train", total=total_iters, completed=start_iter)
             self.progress.start()
-            self.progress.console.print(
-                " ".join(f"{h:>{len(f.format(0))}}" for _, h, f in self.console_columns)
-            )
+            head = " ".join(f"{h:>{len(f.format(0))}}" for _, h, f in self.table)
+            self.progress.console.print(head)
 
     def log(self, row: dict[str, Any]) -> None:
         """Append one row (its keys: declared columns; a missing one is an empty cell)."""
@@ -173,7 +221,7 @@ class RunLogger:
             self.tb.flush()
         if self.progress is not None:
             cells = []
-            for c, _, f in self.console_columns:
+            for c, _, f in self.table:
                 v = row.get(c, math.nan)
                 cells.append(
                     f.format(v)
@@ -194,12 +242,14 @@ class RunLogger:
             self.tb = None
 
 
-def _header(path: Path) -> list[str]:
-    """The column names of an existing progress.csv ([] if there is none)."""
-    if not path.is_file():
-        return []
-    with path.open(newline="", encoding="utf-8") as f:
-        return next(csv.reader(f), [])
+class _Console(Console):
+    """rich's Console, but a closed output pipe raises ``BrokenPipeError`` (the trainer stops
+    the run like a signal: message, exit 141) instead of rich's silent ``SystemExit(1)``."""
+
+    def on_broken_pipe(self) -> None:
+        with contextlib.suppress(SystemExit):
+            super().on_broken_pipe()  # quiet, and stdout pointed at /dev/null
+        raise BrokenPipeError(32, "the output pipe was closed")
 
 
 def _isnan(v: Any) -> bool:

@@ -31,6 +31,7 @@ NOT_SETTING = (
     "out",
     "iters",
     "total_steps",
+    "max_env_steps",
     "target_return",
     "progress",
     "checkpoint_every",
