@@ -19,17 +19,16 @@ import pytest
 import optexp
 from optexp.run import signals
 from optexp.run.checkpoint import list_checkpoints, load_latest, read_checkpoint
-from optexp.run.logger import read_progress
+from optexp.run.logger import is_timing, read_progress
 
 TESTS = Path(__file__).parent
 ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS.parent / "src"), str(TESTS)])}
-TIMING = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
 ITERS = 6
 FLAGS = ["--steps-per-iter", "200", "--num-envs", "2", "--no-progress"]
 
 
 def _strip(rows):
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+    return [{k: v for k, v in r.items() if not is_timing(k)} for r in rows]
 
 
 def _start(d: Path, *extra: str, stdout=subprocess.DEVNULL) -> subprocess.Popen:
