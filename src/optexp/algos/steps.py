@@ -53,6 +53,11 @@ class PolicyStepStats:
         "accepted fraction of the maximal step (npg: 1 when its fixed step is taken, 0 when "
         "not; vpg: 1)"
     )
+    kl_limit: float = stat(
+        "the trust region δ this step used (TRPO: max_kl, shrunk when the batch's advantages "
+        "are small against the return's scale; NaN for the other rules)",
+        default=math.nan,
+    )
     cg_residual: float = stat(
         "final ‖g − As‖² of conjugate gradient (NaN for first-order rules)", default=math.nan
     )
@@ -85,7 +90,10 @@ def _after(problem: PolicyGradientProblem) -> tuple[float, float, float]:
 
 
 def _from_result(
-    problem: PolicyGradientProblem, res: TrustRegionResult, t_setup: float
+    problem: PolicyGradientProblem,
+    res: TrustRegionResult,
+    t_setup: float,
+    kl_limit: float = math.nan,
 ) -> PolicyStepStats:
     kl, kl_max, ent = _after(problem)
     return PolicyStepStats(
@@ -101,7 +109,24 @@ def _from_result(
         cg_iterations=float(res.cg_iterations),
         cg_nonpositive_curvature=float(res.nonpositive_curvature),
         time_fvp_setup=t_setup,
+        kl_limit=kl_limit,
     )
+
+
+def evidence_kl_limit(max_kl: float, adv_scale: float | None, floor: float) -> float:
+    """δ' = δ · min(1, (a / κ)²): the trust region for a batch whose advantages have spread
+    ``a`` (std(Â) over the discounted return's running std), ``κ`` = ``floor``.
+
+    TRPO's step is scale-free: β = sqrt(2δ / sᵀAs) spends the whole δ whatever the size of g,
+    so a batch that holds no information (every episode cut by the time limit at the maximum
+    return, Â only the value function's residual error, a ≈ 0.003) moves the policy as far as
+    one full of it (a ≈ 0.1-0.6), and the policy random-walks off the maximum. Below κ the step
+    is instead the natural-gradient step of sec. 3.7 with its length ∝ a (KL ∝ a²), continuous
+    with the trust-region step at a = κ. ``floor`` 0 or an unknown scale: δ unchanged.
+    """
+    if floor <= 0 or adv_scale is None or not math.isfinite(adv_scale):
+        return max_kl
+    return max_kl * min(1.0, (adv_scale / floor) ** 2)
 
 
 def _gradient_and_fisher(problem: PolicyGradientProblem) -> tuple[torch.Tensor, Any, float]:
@@ -132,13 +157,21 @@ class TrustRegionRule(_Stateless):
         cg_iters: int = 10,
         backtrack_ratio: float = 0.8,
         max_backtracks: int = 10,
+        adv_scale_floor: float = 0.0,
     ) -> None:
         self.max_kl = max_kl
         self.cg_iters = cg_iters
         self.backtrack_ratio = backtrack_ratio
         self.max_backtracks = max_backtracks
+        self.adv_scale_floor = adv_scale_floor
 
     def step(self, problem: PolicyGradientProblem) -> PolicyStepStats:
+        kl_limit = evidence_kl_limit(
+            self.max_kl, problem.advantage_scale(), self.adv_scale_floor
+        )  # δ' ≤ δ of Eq. (14)
+        if kl_limit <= 0.0:  # a = 0: every score equal, the batch says nothing about the actions
+            none = TrustRegionResult(False, 0.0, 0, 0.0, 0.0, 0.0, math.nan, math.nan)
+            return _from_result(problem, none, 0.0, kl_limit)
         g, fvp, t_setup = _gradient_and_fisher(problem)
         t0 = time.perf_counter()
         scale = problem.step_scale()
@@ -148,7 +181,7 @@ class TrustRegionRule(_Stateless):
             problem.evaluate,
             g,
             fvp,
-            self.max_kl,
+            kl_limit,
             max(self.cg_iters, problem.min_cg_iters),
             self.backtrack_ratio,
             self.max_backtracks,
@@ -156,7 +189,7 @@ class TrustRegionRule(_Stateless):
             step_scale=scale,
             objective_old=problem.objective_old,
         )
-        return _from_result(problem, res, t_setup)
+        return _from_result(problem, res, t_setup, kl_limit)
 
 
 class NaturalGradientRule(_Stateless):

@@ -44,6 +44,13 @@ class TrustRegionOptions:
         default=0.8,
     )
     max_backtracks: int = option("line-search tries", check=Int(lo=1, hi=100), default=10)
+    adv_scale_floor: float = option(
+        "below this spread of the advantages (std(Â) over the discounted return's running std) "
+        "δ shrinks as (spread / floor)², so a batch without information (every episode at the "
+        "maximum) barely moves the policy; 0 = off",
+        check=Real(lo=0.0, hi=10.0),
+        default=0.02,
+    )
 
 
 @register("trpo")
@@ -59,4 +66,5 @@ class TRPO(PolicyGradientAlgorithm):
             cg_iters=cfg.cg_iters,
             backtrack_ratio=cfg.backtrack_ratio,
             max_backtracks=cfg.max_backtracks,
+            adv_scale_floor=cfg.adv_scale_floor,
         )

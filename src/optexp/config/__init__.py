@@ -138,6 +138,11 @@ class TrainConfig(  # fields in reverse base order: the run's first, CEM's last
                 f"steps_per_iter {self.steps_per_iter} cannot be split evenly over num_envs "
                 f"{self.num_envs}: use a multiple of num_envs, e.g. {alts}"
             )
+        if self.backend == "ray" and "backend" in owned_keys(self) and self.workers > self.num_envs:
+            raise ConfigError(
+                f"--workers {self.workers} is more than num_envs {self.num_envs} (each Ray "
+                "worker steps at least one environment): lower --workers or raise --num-envs"
+            )
         if self.kl == "max" and self.fisher == "empirical":
             raise ConfigError(
                 "--kl max constrains every state's own KL, whose Hessian is the analytic Fisher: "
@@ -258,6 +263,8 @@ def unowned_message(cfg: Any, name: str, value: Any, default: Any) -> str:
         if any(name in _keys(c) for c in getattr(get_algorithm(n), "options", ()))
     ]
     hint = f"; it is read by --algo {' / '.join(readers)}" if readers else ""
+    if name in ("workers", "ray_address") and getattr(cfg, "backend", "local") == "local":
+        hint = "; it is read with --backend ray"
     return (
         f"{flag} {value!r} has no effect with {ctx}: no selected component reads it (it "
         f"belongs to {owner}){hint}; leave it at {default!r}"

@@ -146,6 +146,8 @@ def reproduce(
     vf_target: str = "monte_carlo",
     workers: int = 1,
     retry_failed: bool = False,
+    backend: str = "local",
+    ray_address: str = "",
     log: Any = print,
 ) -> dict[str, Path]:
     """Run (or continue) the grid, then write ``<figure>.png``, ``summary.md`` and
@@ -164,7 +166,15 @@ def reproduce(
         msg = r.get("error") or f"final return {r['final_return']:.1f}"
         log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
 
-    run_grid(grid, out, workers=workers, retry_failed=retry_failed, on_done=done)
+    run_grid(
+        grid,
+        out,
+        workers=workers,
+        retry_failed=retry_failed,
+        on_done=done,
+        backend=backend,
+        ray_address=ray_address,
+    )
     shown = tuple(dict.fromkeys(c.task for c in grid))
     groups = collect(grid, out)
     head = f"{figure}, γ = {GAMMA:g}, {label} (no-vf fits no V).\n\n"
@@ -179,6 +189,7 @@ def reproduce(
     if groups:
         paths["plot"] = plot_panels(
             groups, shown, settings, out / f"{figure}.png",
-            title=f"{figure.capitalize()} (optexp): γ = {GAMMA:g}, {label}, mean ± s.e.",
+            title=f"{figure.capitalize()}: γ = {GAMMA:g}, "
+            + ("MC V targets" if vf_target == "monte_carlo" else "TD(λ) V targets"),
         )  # fmt: skip
     return paths
