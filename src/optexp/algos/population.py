@@ -98,7 +98,7 @@ class PopulationEvaluator:
                 seen.append(o[alive])
 
             with torch.inference_mode():
-                out = run_episodes(env, obs, act, active=active, on_step=record)
+                out = run_episodes(env, obs, act, active=active, on_step=record, score=True)
             steps += out.steps
             returns[idx] = out.returns[: len(idx)]
             lengths[idx] = out.lengths[: len(idx)]

@@ -122,7 +122,14 @@ def build_algorithm(cfg: Any, env: VecEnv) -> tuple[Any, int | None]:
 def build(cfg: Any) -> Components:
     """Construct the environment and the ``--algo`` algorithm; all seeded from ``cfg.seed``."""
     torch.manual_seed(cfg.seed)
-    env = make_env(cfg.env, cfg.num_envs, seed=cfg.seed, backend=cfg.vec_env, **cfg.env_kwargs)
+    env = make_env(
+        cfg.env,
+        cfg.num_envs,
+        seed=cfg.seed,
+        backend=cfg.vec_env,
+        restorable=cfg.sampling == "vine",  # under auto: a backend that restores states
+        **cfg.env_kwargs,
+    )
     try:
         check_network_memory(cfg, env)  # before any allocation
         algo, max_steps = build_algorithm(cfg, env)

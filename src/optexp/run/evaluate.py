@@ -69,7 +69,7 @@ def evaluate(
 
             try:
                 with torch.inference_mode():
-                    done = run_episodes(env, obs, act)
+                    done = run_episodes(env, obs, act, score=True)
             finally:
                 env.close()
             returns += done.returns.tolist()
@@ -159,7 +159,7 @@ def record_video(
             while not done and len(frames) < max_frames:
                 frames.append(_cartpole_frame(venv.state[0]))  # type: ignore[attr-defined]
                 res = venv.step(agent.predict(obs))
-                ret += float(res.rewards[0])
+                ret += float(res.score[0])
                 done = bool(res.terminated[0] or res.truncated[0])
                 obs = res.obs
             returns.append(ret)

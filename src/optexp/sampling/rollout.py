@@ -50,6 +50,7 @@ def run_episodes(
     active: np.ndarray | None = None,
     max_steps: int | None = None,
     gamma: float = 1.0,
+    score: bool = False,
     on_step: Callable[[int, np.ndarray, StepResult, np.ndarray], None] | None = None,
 ) -> Rollout:
     """Run ``env`` from ``obs [N, ...]`` until every active sub-environment's episode has ended.
@@ -64,12 +65,15 @@ def run_episodes(
         max_steps: stop after this many steps even if episodes are alive (see
             :attr:`Rollout.alive`).
         gamma: discount of :attr:`Rollout.returns` (Q̂ of vine's branches, sec. 3.5.2).
+        score: sum the game's score (:attr:`~optexp.envs.base.StepResult.score`: Atari's
+            unclipped reward) instead of the training reward, for returns that are reported
+            or ranked (evaluation, population fitness) rather than learned from.
         on_step: called after each step as ``on_step(t, obs_acted_on, result, alive)`` with
             ``alive [N]`` the episodes alive *during* the step (do not keep it: copy it).
 
     Raises:
-        NonFiniteError: a reward or a reached state is NaN or infinite (naming the step and
-            the sub-environment).
+        NonFiniteError: a summed reward (or score) or a reached state is NaN or infinite
+            (naming the step and the sub-environment).
     """
     n = env.num_envs
     alive = np.ones(n, dtype=bool) if active is None else np.array(active, dtype=bool)
@@ -82,10 +86,11 @@ def run_episodes(
     t = 0
     while alive.any() and (max_steps is None or t < max_steps):
         res = env.step(act(t, obs))
-        check_step_finite(t, res.rewards, res.final_obs)
+        r = res.score if score else res.rewards
+        check_step_finite(t, r, res.final_obs)
         if on_step is not None:
             on_step(t, obs, res, alive)
-        ret += disc * res.rewards * alive
+        ret += disc * r * alive
         steps += int(alive.sum())
         length += alive
         alive &= ~(res.terminated | res.truncated)
