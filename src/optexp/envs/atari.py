@@ -163,7 +163,7 @@ class AtariOptions:
             raise EnvError(f"unknown Atari option {bad[0]!r} for {env_id}: use {', '.join(names)}")
         out: dict[str, Any] = {}
         for k, v in opts.items():
-            kind = type(names[k].default)
+            kind: type[Any] = type(names[k].default)  # bool, int or float (every field has one)
             if kind is bool and not isinstance(v, bool):
                 raise EnvError(f"Atari option {k} must be true or false, got {v!r}")
             if kind is int and (isinstance(v, bool) or not isinstance(v, int)):
