@@ -54,3 +54,24 @@ def test_presets_command_prints_each_file_path(capsys, tmp_path):
     main(["train", "--config", str(copy), "--print-config"])
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["env"] == "ThesisHopper-v0" and cfg["iters"] == 3
+
+
+@pytest.mark.parametrize(
+    "env,source",
+    [
+        ("Pusher-v5", "the mujoco family's shared preset"),  # issue #24: was the generic one
+        ("Walker2d-v5", "the mujoco family's shared preset"),
+        ("Hopper-v5", "its own preset over the mujoco family's"),
+        ("CartPole-v1", "its own preset"),
+        ("Acrobot-v1", "the generic preset"),
+    ],
+)
+def test_which_preset_a_task_gets(env, source):
+    """Issue #24: a development-set task without a preset of its own (Pusher-v5) gets the
+    shared MuJoCo default, and ``optexp presets`` can say so."""
+    from optexp.config.presets import preset_for, preset_source
+
+    assert preset_source(env) == source
+    if env == "Pusher-v5":
+        assert preset_for(env) == preset_for("Walker2d-v5")
+        assert make_config({"env": env}).steps_per_iter == 2048

@@ -22,46 +22,58 @@ import torch
 from optexp.algos.problem import PolicyGradientProblem
 from optexp.core.networks import flat_params
 from optexp.core.optim.trust_region import TrustRegionResult, natural_step, trust_region_step
+from optexp.data import stat
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PolicyStepStats:
-    """One policy update.
+    """One policy update; each field is a progress.csv column (:func:`~optexp.data.stat`).
 
-    Attributes:
-        kl: mean KL(π_old ‖ π_new) over the batch's states after the step.
-        kl_max: the maximum over states of the same KL.
-        entropy: mean entropy of π_new.
-        surrogate_gain: L(θ_new) − L(θ_old).
-        expected_gain: the linear model's gᵀΔθ, g = ∇L(θ_old) and Δθ = θ_new − θ_old (every
-            rule logs the same quantity; 0 when the step is rejected).
-        line_search_steps: candidate steps evaluated by trpo's line search (NaN for npg, which
-            has none; vpg logs its number of gradient steps).
-        step_accepted: 1 if θ moved.
-        step_fraction: accepted fraction of the maximal step (npg: 1 when its fixed step is
-            taken, 0 when not; vpg: 1).
-        cg_residual: final ‖g − As‖² of conjugate gradient (NaN for first-order rules).
-        cg_iterations: CG iterations run.
-        cg_nonpositive_curvature: 1 if CG met pᵀAp ≤ 0 and stopped there.
-        time_fvp_setup: seconds building the Fisher-vector product.
+    A step rule with figures of its own reports a subclass with more fields and names it in its
+    ``stats_type``: the columns follow, with no edit to the logger.
     """
 
-    kl: float
-    kl_max: float
-    entropy: float
-    surrogate_gain: float
-    expected_gain: float
-    line_search_steps: float
-    step_accepted: float
-    step_fraction: float
-    cg_residual: float = math.nan
-    cg_iterations: float = math.nan
-    cg_nonpositive_curvature: float = 0.0
-    time_fvp_setup: float = 0.0
+    kl: float = stat(
+        "mean KL(π_old ‖ π_new) over the batch's states after the step",
+        console=("kl", "{:>7.4f}"),
+    )
+    kl_max: float = stat("the maximum over states of the same KL")
+    entropy: float = stat("mean entropy of π_new", console=("ent", "{:>6.2f}"))
+    surrogate_gain: float = stat("L(θ_new) − L(θ_old)")
+    expected_gain: float = stat(
+        "the linear model's gᵀΔθ, g = ∇L(θ_old), Δθ = θ_new − θ_old (0 if the step is rejected)"
+    )
+    line_search_steps: float = stat(
+        "candidate steps evaluated by trpo's line search (NaN for npg, which has none; vpg "
+        "logs its number of gradient steps)",
+        console=("ls", "{:>2.0f}"),
+    )
+    step_accepted: float = stat("1 if θ moved")
+    step_fraction: float = stat(
+        "accepted fraction of the maximal step (npg: 1 when its fixed step is taken, 0 when "
+        "not; vpg: 1)"
+    )
+    kl_limit: float = stat(
+        "the trust region δ this step used (TRPO: max_kl, shrunk when the batch's advantages "
+        "are small against the return's scale; NaN for the other rules)",
+        default=math.nan,
+    )
+    cg_residual: float = stat(
+        "final ‖g − As‖² of conjugate gradient (NaN for first-order rules)", default=math.nan
+    )
+    cg_iterations: float = stat("conjugate-gradient iterations run", default=math.nan)
+    cg_nonpositive_curvature: float = stat(
+        "1 if conjugate gradient met pᵀAp ≤ 0 and stopped there", default=0.0
+    )
+    time_fvp_setup: float = stat("seconds building the Fisher-vector product", default=0.0)
 
 
 class StepRule(Protocol):
-    """Moves the problem's policy in place and reports what it did."""
+    """Moves the problem's policy in place and reports what it did (a ``stats_type``: its
+    fields are the rule's progress.csv columns)."""
+
+    @property
+    def stats_type(self) -> type[PolicyStepStats]: ...
 
     def step(self, problem: PolicyGradientProblem) -> PolicyStepStats: ...
 
@@ -78,7 +90,10 @@ def _after(problem: PolicyGradientProblem) -> tuple[float, float, float]:
 
 
 def _from_result(
-    problem: PolicyGradientProblem, res: TrustRegionResult, t_setup: float
+    problem: PolicyGradientProblem,
+    res: TrustRegionResult,
+    t_setup: float,
+    kl_limit: float = math.nan,
 ) -> PolicyStepStats:
     kl, kl_max, ent = _after(problem)
     return PolicyStepStats(
@@ -94,7 +109,24 @@ def _from_result(
         cg_iterations=float(res.cg_iterations),
         cg_nonpositive_curvature=float(res.nonpositive_curvature),
         time_fvp_setup=t_setup,
+        kl_limit=kl_limit,
     )
+
+
+def evidence_kl_limit(max_kl: float, adv_scale: float | None, floor: float) -> float:
+    """δ' = δ · min(1, (a / κ)²): the trust region for a batch whose advantages have spread
+    ``a`` (std(Â) over the discounted return's running std), ``κ`` = ``floor``.
+
+    TRPO's step is scale-free: β = sqrt(2δ / sᵀAs) spends the whole δ whatever the size of g,
+    so a batch that holds no information (every episode cut by the time limit at the maximum
+    return, Â only the value function's residual error, a ≈ 0.003) moves the policy as far as
+    one full of it (a ≈ 0.1-0.6), and the policy random-walks off the maximum. Below κ the step
+    is instead the natural-gradient step of sec. 3.7 with its length ∝ a (KL ∝ a²), continuous
+    with the trust-region step at a = κ. ``floor`` 0 or an unknown scale: δ unchanged.
+    """
+    if floor <= 0 or adv_scale is None or not math.isfinite(adv_scale):
+        return max_kl
+    return max_kl * min(1.0, (adv_scale / floor) ** 2)
 
 
 def _gradient_and_fisher(problem: PolicyGradientProblem) -> tuple[torch.Tensor, Any, float]:
@@ -106,6 +138,8 @@ def _gradient_and_fisher(problem: PolicyGradientProblem) -> tuple[torch.Tensor, 
 
 
 class _Stateless:
+    stats_type: type[PolicyStepStats] = PolicyStepStats
+
     def state_dict(self) -> dict[str, Any]:
         return {}
 
@@ -123,13 +157,21 @@ class TrustRegionRule(_Stateless):
         cg_iters: int = 10,
         backtrack_ratio: float = 0.8,
         max_backtracks: int = 10,
+        adv_scale_floor: float = 0.0,
     ) -> None:
         self.max_kl = max_kl
         self.cg_iters = cg_iters
         self.backtrack_ratio = backtrack_ratio
         self.max_backtracks = max_backtracks
+        self.adv_scale_floor = adv_scale_floor
 
     def step(self, problem: PolicyGradientProblem) -> PolicyStepStats:
+        kl_limit = evidence_kl_limit(
+            self.max_kl, problem.advantage_scale(), self.adv_scale_floor
+        )  # δ' ≤ δ of Eq. (14)
+        if kl_limit <= 0.0:  # a = 0: every score equal, the batch says nothing about the actions
+            none = TrustRegionResult(False, 0.0, 0, 0.0, 0.0, 0.0, math.nan, math.nan)
+            return _from_result(problem, none, 0.0, kl_limit)
         g, fvp, t_setup = _gradient_and_fisher(problem)
         t0 = time.perf_counter()
         scale = problem.step_scale()
@@ -139,7 +181,7 @@ class TrustRegionRule(_Stateless):
             problem.evaluate,
             g,
             fvp,
-            self.max_kl,
+            kl_limit,
             max(self.cg_iters, problem.min_cg_iters),
             self.backtrack_ratio,
             self.max_backtracks,
@@ -147,7 +189,7 @@ class TrustRegionRule(_Stateless):
             step_scale=scale,
             objective_old=problem.objective_old,
         )
-        return _from_result(problem, res, t_setup)
+        return _from_result(problem, res, t_setup, kl_limit)
 
 
 class NaturalGradientRule(_Stateless):
@@ -177,6 +219,8 @@ class NaturalGradientRule(_Stateless):
 class FirstOrderRule:
     """Algorithm 2's update: ``steps`` gradient steps of Adam or SGD on −L (the surrogate's
     gradient at θ_old is the policy gradient ĝ = Σ ∇log π(a_t|s_t) Â_t / N)."""
+
+    stats_type: type[PolicyStepStats] = PolicyStepStats
 
     def __init__(
         self,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -23,6 +23,8 @@ class StepResult:
         truncated: ``[N]`` bool, a time limit cut the episode (bootstrap from ``final_obs``).
         final_obs: ``[N, obs_dim]`` the state each step reached, before any reset: equal to
             ``obs`` where no episode ended.
+        scores: ``[N]`` float64 the game's own reward where ``rewards`` are transformed for
+            learning (Atari's clipped rewards); episode returns sum these. None: ``rewards``.
     """
 
     obs: np.ndarray
@@ -30,14 +32,26 @@ class StepResult:
     terminated: np.ndarray
     truncated: np.ndarray
     final_obs: np.ndarray
+    scores: np.ndarray | None = field(default=None, kw_only=True)
+
+    @property
+    def score(self) -> np.ndarray:
+        """``[N]`` what episode returns add up: ``scores``, else ``rewards``."""
+        return self.rewards if self.scores is None else self.scores
 
 
 class VecEnv(Protocol):
     """``N`` environments stepped together; episodes reset within the step that ends them."""
 
-    num_envs: int
-    single_observation_space: gym.Space
-    single_action_space: gym.Space
+    # read-only members, so a backend may narrow them (e.g. a ``gym.spaces.Box`` attribute)
+    @property
+    def num_envs(self) -> int: ...
+
+    @property
+    def single_observation_space(self) -> gym.Space: ...
+
+    @property
+    def single_action_space(self) -> gym.Space: ...
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Reset all environments; returns ``[N, obs_dim]``."""

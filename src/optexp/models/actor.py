@@ -15,8 +15,17 @@ from optexp.models.torsos import torso_names
 from optexp.options import Choice, Flag, Real, Sizes, option
 
 
+def obs_shape(observation_space: gym.Space) -> tuple[int, ...]:
+    """The shape of one observation (a space without one is refused)."""
+    if observation_space.shape is None:
+        raise ValueError(f"observation space {observation_space} has no shape: use a Box")
+    return tuple(int(d) for d in observation_space.shape)
+
+
 def obs_size(observation_space: gym.Space) -> int:
     """The number of entries of one observation (the MLPs flatten observations of any shape)."""
+    if observation_space.shape is None:
+        raise ValueError(f"observation space {observation_space} has no shape: use a Box")
     return int(np.prod(observation_space.shape))
 
 

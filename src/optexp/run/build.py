@@ -18,7 +18,7 @@ from torch import nn
 from optexp.algos.base import get_algorithm
 from optexp.envs.base import VecEnv
 from optexp.envs.make import make_env
-from optexp.models.actor import actor_from_config, obs_size
+from optexp.models.actor import actor_from_config, obs_shape, obs_size
 from optexp.models.values import ValueFitter, ValueFunction
 from optexp.run.resources import check_network_memory
 from optexp.sampling.registry import get_sampler
@@ -57,7 +57,7 @@ class Components:
 def build_algorithm(cfg: Any, env: VecEnv) -> tuple[Any, int | None]:
     """The ``--algo`` algorithm on ``env`` and the most environment steps one of its
     iterations takes (None when episodes have no time limit)."""
-    cls = get_algorithm(cfg.algo)
+    cls: Any = get_algorithm(cfg.algo)  # a registered class; its wiring hooks are read below
     if hasattr(cls, "from_config"):  # an algorithm that wires itself (a user's own class)
         algo = cls.from_config(cfg, env)
         limit = getattr(algo, "max_steps_per_iteration", None)
@@ -87,7 +87,7 @@ def build_algorithm(cfg: Any, env: VecEnv) -> tuple[Any, int | None]:
             obs_size(space),
             hidden=cfg.vf_hidden,
             torso=cfg.vf_torso,
-            obs_shape=tuple(int(d) for d in space.shape),
+            obs_shape=obs_shape(space),
         )
     source = spec.build(cfg, env, normalizer, vf)
     rule = cls.make_rule(cfg, policy)
@@ -122,7 +122,14 @@ def build_algorithm(cfg: Any, env: VecEnv) -> tuple[Any, int | None]:
 def build(cfg: Any) -> Components:
     """Construct the environment and the ``--algo`` algorithm; all seeded from ``cfg.seed``."""
     torch.manual_seed(cfg.seed)
-    env = make_env(cfg.env, cfg.num_envs, seed=cfg.seed, backend=cfg.vec_env, **cfg.env_kwargs)
+    env = make_env(
+        cfg.env,
+        cfg.num_envs,
+        seed=cfg.seed,
+        backend=cfg.vec_env,
+        restorable=cfg.sampling == "vine",  # under auto: a backend that restores states
+        **cfg.env_kwargs,
+    )
     try:
         check_network_memory(cfg, env)  # before any allocation
         algo, max_steps = build_algorithm(cfg, env)

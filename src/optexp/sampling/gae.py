@@ -134,7 +134,12 @@ class SinglePathGAE:
             targets = returns.reshape(-1)  # Monte Carlo targets, Eq. (32)
         obs = batch.flat(batch.obs)
         return Sample(
-            batch=UpdateBatch(obs=obs, actions=batch.flat(batch.actions), scores=adv.reshape(-1)),
+            batch=UpdateBatch(
+                obs=obs,
+                actions=batch.flat(batch.actions),
+                scores=adv.reshape(-1),
+                score_scale=getattr(self.sampler, "return_scale", None),  # None: Ray
+            ),
             env_steps=batch.num_steps,
             episodes=EpisodeStats.of(batch.episode_returns, batch.episode_lengths),
             value_obs=obs,
@@ -158,7 +163,12 @@ class SinglePathGAE:
         k = batch.timesteps[keep].view(-1, 1)
         adv = return_advantages(self.baseline, r, timesteps=k).view(-1)  # Q̂ − b(k) or Q̂
         return Sample(
-            batch=UpdateBatch(obs=batch.obs[keep], actions=batch.actions[keep], scores=adv),
+            batch=UpdateBatch(
+                obs=batch.obs[keep],
+                actions=batch.actions[keep],
+                scores=adv,
+                score_scale=getattr(self.sampler, "return_scale", None),  # None: Ray
+            ),
             env_steps=batch.num_steps,
             episodes=EpisodeStats.of(batch.episode_returns, batch.episode_lengths),
         )
@@ -245,6 +255,7 @@ def build_single_path(
             normalizer=normalizer,
             seed=cfg.seed,
             reward_scale_gamma=cfg.gamma if cfg.normalize_rewards else None,
+            return_gamma=cfg.gamma,  # the scale TRPO's step compares the advantages with
         )
     return SinglePathGAE(
         sampler=sampler,

@@ -14,6 +14,11 @@ One iteration:
    so Q̂ differences between actions are not drowned by noise.
 3. Q̂(s_n, a_{n,k}) = Σ_{t<H} γ^t r_t along the rollout (to its end if it ends sooner).
 
+Emulators whose states restore only into the instance they came from (Atari,
+:class:`~optexp.envs.atari.AtariCloneVecEnv`) branch inside the trunk: each trunk emulator runs
+the K branches of its own rollout-set states, all trunks in lockstep, and then returns to the
+trunk's state (``branch_env=None``).
+
 The batch is an :class:`~optexp.data.UpdateBatch` with the self-normalized importance
 estimator (continuous, or uniform q) or the exact sum over all actions (small discrete spaces).
 
@@ -24,6 +29,7 @@ is also in Q̄). The direction is unbiased; the trust region's step length remov
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -32,6 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from optexp.core.guards import check_step_finite
 from optexp.core.normalization import Normalizer
 from optexp.data import EpisodeStats, Sample, UpdateBatch
 from optexp.envs.base import RestorableVecEnv, check_restorable
@@ -39,6 +46,7 @@ from optexp.errors import ConfigError
 from optexp.options import Flag, Int, option
 from optexp.sampling.protocol import DiscountOptions
 from optexp.sampling.registry import SamplerSpec, register_sampler
+from optexp.sampling.rollout import run_episodes
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
@@ -66,12 +74,27 @@ def act_with_noise(dist: Any, noise: np.ndarray) -> np.ndarray:
     return out[0].astype(np.int64)
 
 
+def _nvec(space: gym.Space) -> np.ndarray:
+    """The factor sizes of a MultiDiscrete space."""
+    if not isinstance(space, gym.spaces.MultiDiscrete):
+        raise TypeError(f"expected a MultiDiscrete action space, got {space}")
+    return np.asarray(space.nvec)
+
+
+def _shape(space: gym.Space) -> tuple[int, ...]:
+    if space.shape is None:
+        raise TypeError(f"action space {space} has no shape")
+    return space.shape
+
+
 class VineSampler:
     """Collects a vine batch; see the module docstring.
 
     Args:
         env: the trunk vector environment (must restore states).
-        branch_env: a second copy with ``K · states_per_round`` sub-environments for branches.
+        branch_env: a second copy with ``K · states_per_round`` sub-environments for branches;
+            None: branch in the trunk's own emulators (states restored into the instance they
+            were saved from; the env must have ``step_some``).
         normalizer: observation normalizer (updated on trunk observations only).
         n_states: states in the rollout set per iteration (Table 2: Q-values per batch / K).
         actions_per_state: K (Table 2: rollouts per state, 4).
@@ -87,7 +110,7 @@ class VineSampler:
         self,
         *,
         env: RestorableVecEnv,
-        branch_env: RestorableVecEnv,
+        branch_env: RestorableVecEnv | None,
         normalizer: Normalizer,
         n_states: int,
         actions_per_state: int = 4,
@@ -107,7 +130,9 @@ class VineSampler:
         self.K = self.n_actions if self.exact else actions_per_state
         if self.K < 2:
             raise ValueError(f"vine sampling needs >= 2 actions per state, got {self.K}")
-        if branch_env.num_envs % self.K:
+        if branch_env is None and not callable(getattr(env, "step_some", None)):
+            raise ValueError("branching in the trunk needs an env with step_some(idx, actions)")
+        if branch_env is not None and branch_env.num_envs % self.K:
             raise ValueError(
                 f"the branch environment's {branch_env.num_envs} copies are not a multiple of "
                 f"K = {self.K}"
@@ -133,6 +158,7 @@ class VineSampler:
         n = env.num_envs
         self.ep_return = np.zeros(n)
         self.ep_length = np.zeros(n, dtype=np.int64)
+        self.owners: list[int] = []  # the trunk copy of each rollout-set state (last _trunk)
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, env: VecEnv, normalizer: Normalizer) -> VineSampler:
@@ -156,9 +182,20 @@ class VineSampler:
                 f"--vine-q-values {k} or more (a multiple of {k})"
             )
         per_round = max(1, cfg.vine_branch_envs // k)
-        branch = check_restorable(
-            make_env(cfg.env, k * per_round, seed=cfg.seed + 3, backend=cfg.vec_env), cfg.env
-        )
+        same_instance = getattr(trunk, "restores_same_instance_only", None)
+        branch: RestorableVecEnv | None = None
+        if not (callable(same_instance) and same_instance()):
+            branch = check_restorable(
+                make_env(
+                    cfg.env,
+                    k * per_round,
+                    seed=cfg.seed + 3,
+                    backend=cfg.vec_env,
+                    restorable=True,
+                    **cfg.env_kwargs,
+                ),
+                cfg.env,
+            )
         return cls(
             env=trunk,
             branch_env=branch,
@@ -177,12 +214,15 @@ class VineSampler:
     def _trunk(
         self, policy: nn.Module
     ) -> tuple[list[dict[str, Any]], np.ndarray, EpisodeStats, int]:
+        """The trunk's steps; the rollout set's states, their raw observations, the episodes
+        that ended and the steps taken (the copy each state came from: ``self.owners``)."""
         env, n, T = self.env, self.env.num_envs, self.trunk_len
         picks = self.rng.choice(n * T, size=self.n_states, replace=False)
         at_step: dict[int, list[int]] = {}
         for p in np.sort(picks):
             at_step.setdefault(int(p) // n, []).append(int(p) % n)
         states: list[dict[str, Any]] = []
+        owners: list[int] = []
         raw: list[np.ndarray] = []
         returns: list[float] = []
         lengths: list[int] = []
@@ -190,20 +230,23 @@ class VineSampler:
             for t in range(T):
                 for i in at_step.get(t, []):
                     states.append(env.get_env_state(i))
+                    owners.append(i)
                     raw.append(self.raw_obs[i].copy())
                 o = self.normalizer(self.raw_obs)
                 a = policy(torch.from_numpy(o)).sample(self.generator).numpy()
                 res = env.step(a)
+                check_step_finite(t, res.rewards, res.final_obs)  # before the normalizer sees it
                 self.normalizer.update(res.obs)
-                self.ep_return += res.rewards
+                self.ep_return += res.score  # the game's score (Atari: unclipped)
                 self.ep_length += 1
                 done = res.terminated | res.truncated
-                for i in np.flatnonzero(done):
-                    returns.append(float(self.ep_return[i]))
-                    lengths.append(int(self.ep_length[i]))
+                for j in np.flatnonzero(done):
+                    returns.append(float(self.ep_return[j]))
+                    lengths.append(int(self.ep_length[j]))
                 self.ep_return[done] = 0.0
                 self.ep_length[done] = 0
                 self.raw_obs = res.obs
+        self.owners = owners
         return states, np.stack(raw), EpisodeStats.of(returns, lengths), n * T
 
     # -- 2. branches -------------------------------------------------------------------------
@@ -219,7 +262,7 @@ class VineSampler:
                 a = self.rng.integers(int(space.n), size=m * K)
                 logq = np.full(m * K, -np.log(float(space.n)))
             else:
-                nvec = np.asarray(space.nvec)
+                nvec = _nvec(space)
                 a = self.rng.integers(nvec, size=(m * K, nvec.size))
                 logq = np.full(m * K, -float(np.log(nvec).sum()))
             return a.astype(np.int64), logq
@@ -233,11 +276,11 @@ class VineSampler:
         equal across the K branches of a state when ``crn``."""
         K, H = self.K, max(self.H - 1, 0)
         if self.discrete:
-            width = 1 if isinstance(self.space, gym.spaces.Discrete) else len(self.space.nvec)
+            width = 1 if isinstance(self.space, gym.spaces.Discrete) else len(_nvec(self.space))
             shape: tuple[int, ...] = (width,)
-            draw = lambda size: self.rng.random(size)
+            draw: Callable[[tuple[int, ...]], np.ndarray] = lambda size: self.rng.random(size)
         else:
-            shape = (int(np.prod(self.space.shape)),)
+            shape = (int(np.prod(_shape(self.space))),)
             draw = lambda size: self.rng.standard_normal(size)
         if self.crn:
             return np.repeat(draw((H, m, 1, *shape)), K, axis=2)
@@ -247,6 +290,7 @@ class VineSampler:
         self, policy: nn.Module, states: list[dict[str, Any]], raw: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, int]:
         benv, K = self.branch_env, self.K
+        assert benv is not None
         per_round = benv.num_envs // K
         acts, qs, logqs = [], [], []
         steps = 0
@@ -262,26 +306,35 @@ class VineSampler:
                 a0, logq = self._first_actions(policy(o0), m)
                 noise = self._noise(m)
                 pad = benv.num_envs - rows
-                a = a0 if pad == 0 else np.concatenate([a0, np.repeat(a0[-1:], pad, 0)])
-                q = np.zeros(benv.num_envs)
+                first = a0 if pad == 0 else np.concatenate([a0, np.repeat(a0[-1:], pad, 0)])
                 active = np.zeros(benv.num_envs, dtype=bool)
                 active[:rows] = True
-                disc = 1.0
-                for t in range(self.H):
-                    res = benv.step(a)
-                    q += disc * res.rewards * active
-                    steps += int(active.sum())
-                    active &= ~(res.terminated | res.truncated)
-                    disc *= self.gamma
-                    if t + 1 == self.H or not active.any():
-                        break
-                    dist = policy(torch.from_numpy(self.normalizer(res.obs)))
-                    z = noise[t].reshape(rows, *noise.shape[3:])
+
+                def act(
+                    t: int,
+                    obs: np.ndarray,
+                    first: np.ndarray = first,
+                    noise: np.ndarray = noise,
+                    rows: int = rows,
+                    pad: int = pad,
+                ) -> np.ndarray:
+                    if t == 0:
+                        return first  # a_{n,k}; then π for H − 1 steps with the shared noise
+                    dist = policy(torch.from_numpy(self.normalizer(obs)))
+                    z = noise[t - 1].reshape(rows, *noise.shape[3:])
                     if pad:
                         z = np.concatenate([z, np.repeat(z[-1:], pad, 0)])
-                    a = act_with_noise(dist, z)
+                    return act_with_noise(dist, z)
+
+                # Q̂(s_n, a_{n,k}) = Σ_{t<H} γ^t r_t along the branch (sec. 3.5.2); the first
+                # action is given, so no observation is read at t = 0
+                none = np.empty((benv.num_envs, 0))
+                out = run_episodes(
+                    benv, none, act, active=active, max_steps=self.H, gamma=self.gamma
+                )
+                steps += out.steps
             acts.append(a0)
-            qs.append(q[:rows])
+            qs.append(out.returns[:rows])
             if logq is not None:
                 logqs.append(logq)
         return (
@@ -291,11 +344,68 @@ class VineSampler:
             steps,
         )
 
+    def _branches_in_trunk(
+        self, policy: nn.Module, states: list[dict[str, Any]], raw: np.ndarray, owners: list[int]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, int]:
+        """The K branches of each state in the emulator it was saved from; trunk emulator i
+        runs its states one after another, all trunks in lockstep; then every emulator returns
+        to the trunk's state."""
+        env, K, N = self.env, self.K, self.env.num_envs
+        step_some = env.step_some  # type: ignore[attr-defined]
+        home = [env.get_env_state(i) for i in range(N)]
+        jobs = [[si for si, o in enumerate(owners) if o == i] for i in range(N)]
+        acts: list[np.ndarray | None] = [None] * len(states)
+        logqs: list[np.ndarray | None] = [None] * len(states)
+        q = np.zeros((len(states), K))
+        steps = 0
+        for r in range(max(len(j) for j in jobs)):
+            envs = [i for i in range(N) if len(jobs[i]) > r]
+            sids = [jobs[i][r] for i in envs]
+            m = len(envs)
+            with torch.inference_mode():
+                dist0 = policy(torch.from_numpy(self.normalizer(raw[sids])))
+                a0, logq = self._first_actions(dist0, m)  # [m·K, ...], state-major
+                noise = self._noise(m)  # [H−1, m, K, ...], equal over K with crn
+                for k in range(K):
+                    for j, i in enumerate(envs):
+                        env.set_env_state(i, states[sids[j]])  # the instance it came from
+                    a = a0[k::K]
+                    active = np.ones(m, dtype=bool)
+                    disc = 1.0
+                    for t in range(self.H):
+                        res = step_some(envs, a)
+                        check_step_finite(t, res.rewards, res.final_obs)
+                        q[sids, k] += disc * res.rewards * active
+                        steps += int(active.sum())
+                        active &= ~(res.terminated | res.truncated)
+                        disc *= self.gamma
+                        if t + 1 == self.H or not active.any():
+                            break
+                        dist = policy(torch.from_numpy(self.normalizer(res.obs)))
+                        a = act_with_noise(dist, noise[t][:, k])
+            for j, si in enumerate(sids):
+                acts[si] = a0[j * K : (j + 1) * K]
+                if logq is not None:
+                    logqs[si] = logq[j * K : (j + 1) * K]
+        for i in range(N):
+            env.set_env_state(i, home[i])
+        return (
+            np.concatenate([a for a in acts if a is not None]),
+            q.reshape(-1),
+            None if logqs[0] is None else np.concatenate([x for x in logqs if x is not None]),
+            steps,
+        )
+
     def collect(self, policy: nn.Module) -> Sample:
         """One vine batch: ``n_states · K`` (state, action, Q̂) samples."""
 
         states, raw, episodes, trunk_steps = self._trunk(policy)
-        actions, q, logq, branch_steps = self._branches(policy, states, raw)
+        if self.branch_env is None:
+            actions, q, logq, branch_steps = self._branches_in_trunk(
+                policy, states, raw, self.owners
+            )
+        else:
+            actions, q, logq, branch_steps = self._branches(policy, states, raw)
         obs = torch.from_numpy(np.repeat(self.normalizer(raw), self.K, axis=0))
         act_t = torch.from_numpy(actions if self.discrete else actions.astype(np.float32))
         batch = UpdateBatch(
@@ -311,7 +421,7 @@ class VineSampler:
     def get_state(self) -> dict[str, Any]:
         return {
             "env": self.env.get_state(),
-            "branch_env": self.branch_env.get_state(),
+            "branch_env": None if self.branch_env is None else self.branch_env.get_state(),
             "raw_obs": self.raw_obs.copy(),
             "ep_return": self.ep_return.copy(),
             "ep_length": self.ep_length.copy(),
@@ -322,7 +432,8 @@ class VineSampler:
 
     def set_state(self, state: dict[str, Any]) -> None:
         self.env.set_state(state["env"])
-        self.branch_env.set_state(state["branch_env"])
+        if self.branch_env is not None:
+            self.branch_env.set_state(state["branch_env"])
         self.raw_obs = np.array(state["raw_obs"])
         self.ep_return = np.array(state["ep_return"])
         self.ep_length = np.array(state["ep_length"])

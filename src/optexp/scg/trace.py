@@ -434,7 +434,7 @@ class _TraceContext:
                 _filters_mutated()
         return self.tracer
 
-    def __exit__(self, tp: Any, exc: Any, tb: Any) -> bool:
+    def __exit__(self, tp: Any, exc: Any, tb: Any) -> None:
         CURRENT.reset(self._token)
         release(self.tracer.state)
         if self._filtered:
@@ -450,7 +450,6 @@ class _TraceContext:
                 "torch.tensor(t) or r.new_tensor(t) inside scg.trace() copies t without its"
                 " provenance; use t.clone().detach() or torch.as_tensor(t), which keep it"
             ) from None
-        return False
 
 
 def trace(dependencies: str = "auto", *, replay: Sample | None = None) -> _TraceContext:
