@@ -5,7 +5,15 @@ from __future__ import annotations
 import math
 
 import optexp
-from optexp.run.logger import CONSOLE, CONSOLE_POPULATION, console_columns
+from optexp.algos.base import PolicyGradientCounters, PopulationStats
+from optexp.algos.steps import PolicyStepStats
+from optexp.data import EpisodeStats, columns_of
+from optexp.models.values import ValueFitStats
+from optexp.run.logger import RunProgress, StageTimes
+
+
+def _console(*records: type) -> list[str]:
+    return [c.console[0] for c in columns_of(RunProgress, *records, StageTimes) if c.console]
 
 
 def test_console_shows_the_population_methods_own_columns(tmp_path, capsys):
@@ -13,12 +21,14 @@ def test_console_shows_the_population_methods_own_columns(tmp_path, capsys):
         out=str(tmp_path / "cem"), algo="cem", population=4, iters=2, num_envs=2, progress=True,
     )  # fmt: skip
     head = next(ln for ln in capsys.readouterr().out.splitlines() if ln.lstrip().startswith("iter"))
-    assert head.split() == [h for _, h, _ in CONSOLE_POPULATION]
+    assert head.split() == _console(EpisodeStats, PopulationStats)
     assert {"best", "elite", "sigma"} <= set(head.split()) and "kl" not in head.split()
     optexp.train(out=str(tmp_path / "trpo"), iters=1, steps_per_iter=200, num_envs=2)
     head = next(ln for ln in capsys.readouterr().out.splitlines() if ln.lstrip().startswith("iter"))
-    assert head.split() == [h for _, h, _ in CONSOLE]
-    assert console_columns({"population_best": math.nan}) is CONSOLE
+    assert head.split() == _console(
+        EpisodeStats, PolicyStepStats, PolicyGradientCounters, ValueFitStats
+    )
+    assert "best" not in head.split() and "kl" in head.split()
 
 
 def test_npg_logs_no_line_search(tmp_path):

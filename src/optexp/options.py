@@ -19,7 +19,7 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 from optexp.errors import ConfigError
 
@@ -190,7 +190,8 @@ class Sizes:
             raise ConfigError(f"{name} must be {self.describe()}, got {v!r}")
         one = Int(lo=1, hi=self.hi)
         try:
-            return tuple(one.coerce(name, s) for s in items)
+            # Int(optional=False) never returns None
+            return tuple(cast(int, one.coerce(name, s)) for s in items)
         except ConfigError:
             raise ConfigError(f"{name} must be {self.describe()}, got {v!r}") from None
 

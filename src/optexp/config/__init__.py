@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from optexp.algos.base import algorithm_names, get_algorithm
 from optexp.algos.cem import CEMOptions
@@ -282,7 +282,7 @@ def iters_for_budget(cfg: Any) -> int:
                 f"total_steps {cfg.total_steps} is less than one iteration (steps_per_iter "
                 f"{cfg.steps_per_iter}): raise --total-steps or lower --steps-per-iter"
             )
-        return int(Int(lo=1, hi=10**8).coerce("iters (from total_steps)", n))
+        return cast(int, Int(lo=1, hi=10**8).coerce("iters (from total_steps)", n))
     return 10**8
 
 

@@ -76,8 +76,8 @@ class GymVecEnv:
         final_obs = obs
         if done.any():
             final_obs = obs.copy()
-            for i in np.flatnonzero(done):
-                final_obs[i] = info["final_obs"][i]
+            for j in np.flatnonzero(done):
+                final_obs[j] = info["final_obs"][j]
         return StepResult(obs, rew, term, trunc & ~term, final_obs)
 
     def get_state(self) -> dict[str, Any]:
@@ -124,7 +124,7 @@ def _time_limit(env: gym.Env) -> gym.wrappers.TimeLimit | None:
 
 
 def _env_state(env: gym.Env) -> dict[str, Any]:
-    u = env.unwrapped
+    u: Any = env.unwrapped  # its state attributes are probed below
     out: dict[str, Any] = {"rng": u.np_random.bit_generator.state}
     tl = _time_limit(env)
     if tl is not None:
@@ -146,7 +146,7 @@ def _env_state(env: gym.Env) -> dict[str, Any]:
 
 
 def _set_env_state(env: gym.Env, s: dict[str, Any]) -> None:
-    u = env.unwrapped
+    u: Any = env.unwrapped  # written back through the attributes _env_state found
     u.np_random.bit_generator.state = s["rng"]
     tl = _time_limit(env)
     if tl is not None and "elapsed" in s:

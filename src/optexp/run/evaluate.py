@@ -14,12 +14,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from optexp.agent import Agent, load
 from optexp.envs.base import EnvError
 from optexp.envs.make import make_env
 from optexp.errors import ConfigError
 from optexp.run.checkpoint import atomic_write_bytes
+from optexp.sampling.rollout import run_episodes
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 
@@ -58,23 +60,20 @@ def evaluate(
             env = make_env(cfg.env, n, backend=cfg.vec_env, **cfg.env_kwargs)
             obs = env.reset(seed=round_seed)
             round_seed += n
-            ret, length = np.zeros(n), np.zeros(n, dtype=np.int64)
-            active = np.ones(n, dtype=bool)
-            with torch.inference_mode():
-                while active.any():
-                    x = torch.from_numpy(obs)
-                    if mode == "deterministic":
-                        a = net(x)
-                    else:
-                        a = net.bound(net.policy(net.normalized(x)).sample(gen))
-                    res = env.step(a.numpy())
-                    ret += res.score * active
-                    length += active
-                    active &= ~(res.terminated | res.truncated)
-                    obs = res.obs
-            env.close()
-            returns += ret.tolist()
-            lengths += length.tolist()
+
+            def act(t: int, o: np.ndarray, mode: str = mode) -> np.ndarray:
+                x = torch.from_numpy(o)
+                if mode == "deterministic":
+                    return net(x).numpy()
+                return net.bound(net.policy(net.normalized(x)).sample(gen)).numpy()
+
+            try:
+                with torch.inference_mode():
+                    done = run_episodes(env, obs, act, score=True)
+            finally:
+                env.close()
+            returns += done.returns.tolist()
+            lengths += done.lengths.tolist()
             remaining -= n
         out[mode] = {
             "return_mean": float(np.mean(returns)),
@@ -150,7 +149,7 @@ def record_video(
 
     path = check_video_path(path)
     cfg = agent.config
-    frames: list[np.ndarray] = []
+    frames: list[ArrayLike] = []  # [H, W, 3] uint8 images
     returns: list[float] = []
     if cfg.env == "ContinuousCartPole-v0":
         venv = make_env(cfg.env, 1, seed=seed, **cfg.env_kwargs)
@@ -209,7 +208,7 @@ def _render_episodes(
     episodes: int,
     seed: int,
     max_frames: int,
-    frames: list[np.ndarray],
+    frames: list[ArrayLike],
 ) -> list[float]:
     """Deterministic episodes of a Gymnasium env with ``render_mode="rgb_array"``, frames
     appended to ``frames``; ``agent`` None: one frame after reset only (a probe)."""

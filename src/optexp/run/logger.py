@@ -1,87 +1,64 @@
-"""Per-iteration logging: progress.csv (flushed each row), TensorBoard, a console table."""
+"""Per-iteration logging: progress.csv (flushed each row), TensorBoard, a console table.
+
+The columns are not listed here: they come from statistics records (fields made with
+:func:`optexp.data.stat`): the trainer's :class:`RunProgress`, the run's algorithm's
+``stats_types`` (episodes, its step rule's record, value fit, population...) and the trainer's
+:class:`StageTimes` (:func:`columns_for`). The console shows the columns that declare a header.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import csv
 import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from optexp.data import Column, EpisodeStats, columns_of, stat
 from optexp.errors import CheckpointError, ConfigError
 from optexp.run.checkpoint import atomic_write_bytes
 
-COLUMNS = (
-    "iteration",
-    "env_steps",
-    "wall_time",
-    "return_mean",
-    "return_std",
-    "episode_length_mean",
-    "episodes",
-    "kl",
-    "kl_max",
-    "entropy",
-    "surrogate_gain",
-    "expected_gain",
-    "line_search_steps",
-    "step_accepted",
-    "step_fraction",
-    "kl_limit",
-    "cg_residual",
-    "cg_iterations",
-    "cg_nonpositive_curvature",
-    "rejected_steps_total",
-    "cg_nonpositive_total",
-    "vf_explained_variance",
-    "vf_loss_before",
-    "vf_loss_after",
-    "vf_divergence",
-    "population_best",
-    "elite_return_mean",
-    "search_std_mean",
-    "time_sampling",
-    "time_policy",
-    "time_value",
-    "steps_per_second",
-)
-# what the console shows: (column, header, format)
-CONSOLE = (
-    ("iteration", "iter", "{:>4.0f}"),
-    ("env_steps", "steps", "{:>8.0f}"),
-    ("return_mean", "return", "{:>8.1f}"),
-    ("episode_length_mean", "len", "{:>6.0f}"),
-    ("kl", "kl", "{:>7.4f}"),
-    ("entropy", "ent", "{:>6.2f}"),
-    ("line_search_steps", "ls", "{:>2.0f}"),
-    ("vf_explained_variance", "vf_ev", "{:>5.2f}"),
-    ("steps_per_second", "st/s", "{:>6.0f}"),
-    ("time_sampling", "samp", "{:>5.2f}"),
-    ("time_policy", "pol", "{:>5.2f}"),
-    ("time_value", "vf", "{:>5.2f}"),
-)
-# the population methods' (CEM, CMA-ES) own columns in place of the policy-gradient ones
-CONSOLE_POPULATION = (
-    ("iteration", "iter", "{:>4.0f}"),
-    ("env_steps", "steps", "{:>8.0f}"),
-    ("return_mean", "return", "{:>8.1f}"),
-    ("episode_length_mean", "len", "{:>6.0f}"),
-    ("population_best", "best", "{:>8.1f}"),
-    ("elite_return_mean", "elite", "{:>8.1f}"),
-    ("search_std_mean", "sigma", "{:>7.3f}"),
-    ("steps_per_second", "st/s", "{:>6.0f}"),
-    ("time_sampling", "samp", "{:>5.2f}"),
-    ("time_policy", "pol", "{:>5.2f}"),
-)
+
+@dataclass(frozen=True, kw_only=True)
+class RunProgress:
+    """The trainer's columns before the algorithm's (each a :func:`~optexp.data.stat`)."""
+
+    iteration: int = stat("iteration index, from 0", console=("iter", "{:>4.0f}"))
+    env_steps: int = stat("environment steps so far (cumulative)", console=("steps", "{:>8.0f}"))
+    wall_time: float = stat("seconds of training so far (cumulative, resumes included)")
 
 
-def console_columns(row: dict[str, Any]) -> tuple[tuple[str, str, str], ...]:
-    """The console table's columns for a run whose first row is ``row``."""
-    v = row.get("population_best")
-    return CONSOLE_POPULATION if isinstance(v, int | float) and not _isnan(v) else CONSOLE
+@dataclass(frozen=True, kw_only=True)
+class StageTimes:
+    """The trainer's columns after the algorithm's: seconds in each stage of this iteration."""
+
+    time_sampling: float = stat("seconds sampling", console=("samp", "{:>5.2f}"))
+    time_policy: float = stat("seconds in the policy step", console=("pol", "{:>5.2f}"))
+    time_value: float = stat("seconds fitting the value function", console=("vf", "{:>5.2f}"))
+    steps_per_second: float = stat(
+        "this iteration's environment steps / (time_sampling + time_policy + time_value)",
+        console=("st/s", "{:>6.0f}"),
+    )
+
+
+def is_timing(column: str) -> bool:
+    """Whether a column measures time, so that two runs with the same seed may differ in it:
+    ``wall_time``, ``steps_per_second`` and every ``time_*`` column."""
+    return column in ("wall_time", "steps_per_second") or column.startswith("time_")
+
+
+def columns_for(algo: object) -> tuple[Column, ...]:
+    """progress.csv's columns for a run of ``algo``: :class:`RunProgress`, then the columns of
+    ``algo.stats_types`` (:class:`~optexp.data.EpisodeStats` where it declares none), then
+    :class:`StageTimes`."""
+    types = getattr(algo, "stats_types", (EpisodeStats,))
+    return columns_of(RunProgress, *types, StageTimes)
 
 
 def read_progress(path: Path) -> list[dict[str, float]]:
@@ -156,6 +133,10 @@ class RunLogger:
     Args:
         run_dir: the run folder.
         total_iters: for the progress bar.
+        columns: progress.csv's columns, in order (:func:`columns_for` the run's algorithm);
+            the console table shows those that declare a console header. A resume appends
+            with the file's own header: a declared column it lacks is not written (a one-line
+            note says so), one of its columns that is not declared gets empty cells.
         start_iter: on resume, the rows before this iteration are kept byte for byte and new
             rows are appended; rows at or past it are dropped first (they belong to an
             iteration whose checkpoint was never written); see :func:`progress_prefix`.
@@ -169,12 +150,15 @@ class RunLogger:
         *,
         run_dir: Path,
         total_iters: int,
+        columns: Sequence[Column] = columns_of(RunProgress, EpisodeStats, StageTimes),
         start_iter: int = 0,
         show: bool = True,
         start_step: int = 0,
     ) -> None:
         self.path = run_dir / "progress.csv"
-        header = list(COLUMNS)
+        self.declared = [c.name for c in columns]
+        self.table = tuple((c.name, *c.console) for c in columns if c.console is not None)
+        header = list(self.declared)
         if start_iter > 0 and self.path.is_file():
             # append after the rows as written (a resume never rewrites them), dropping only
             # rows of iterations whose checkpoint was never written
@@ -182,8 +166,16 @@ class RunLogger:
             if kept != self.path.read_bytes():
                 atomic_write_bytes(self.path, kept)
         else:
-            atomic_write_bytes(self.path, (",".join(COLUMNS) + "\n").encode())
+            atomic_write_bytes(self.path, (",".join(header) + "\n").encode())
         self.columns = header  # an older file keeps its own columns
+        missing = [c for c in self.declared if c not in header]
+        if missing:  # a column this version adds is not recorded in an older file, and says so
+            sys.stderr.write(
+                f"optexp: note: {str(self.path)!r} has no column {', '.join(missing)} (an "
+                "earlier version wrote it): the resumed run keeps its columns, so "
+                f"{'that figure is' if len(missing) == 1 else 'those figures are'} not "
+                "recorded\n"
+            )
         self.file = self.path.open("a", newline="")
         self.writer = csv.writer(self.file, lineterminator="\n")
         self.tb = None
@@ -208,9 +200,17 @@ class RunLogger:
             )
             self.task = self.progress.add_task("train", total=total_iters, completed=start_iter)
             self.progress.start()
-        self.table: tuple[tuple[str, str, str], ...] | None = None  # chosen by the first row
+            head = " ".join(f"{h:>{len(f.format(0))}}" for _, h, f in self.table)
+            self.progress.console.print(head)
 
     def log(self, row: dict[str, Any]) -> None:
+        """Append one row (its keys: declared columns; a missing one is an empty cell)."""
+        unknown = sorted(set(row) - set(self.declared))
+        if unknown:
+            raise ValueError(
+                f"statistics {unknown} are no progress.csv column of this run: declare them "
+                "with optexp.data.stat in a statistics record of the algorithm's stats_types"
+            )
         self.writer.writerow([_fmt(row.get(c)) for c in self.columns])
         self.file.flush()
         if self.tb is not None:
@@ -220,10 +220,6 @@ class RunLogger:
                     self.tb.add_scalar(k, v, step)
             self.tb.flush()
         if self.progress is not None:
-            if self.table is None:
-                self.table = console_columns(row)
-                head = " ".join(f"{h:>{len(f.format(0))}}" for _, h, f in self.table)
-                self.progress.console.print(head)
             cells = []
             for c, _, f in self.table:
                 v = row.get(c, math.nan)

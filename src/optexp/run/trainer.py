@@ -28,7 +28,7 @@ from optexp.core.guards import NonFiniteError, check_params_finite
 from optexp.run import run_dir as rd
 from optexp.run.build import Components, build
 from optexp.run.checkpoint import load_latest, save_checkpoint, set_aside_newer
-from optexp.run.logger import RunLogger, progress_prefix, read_progress
+from optexp.run.logger import RunLogger, columns_for, progress_prefix, read_progress
 from optexp.run.resume import (
     apply_resume_overrides,
     check_consistent,
@@ -214,6 +214,7 @@ def _loop(
         total_iters=cfg.iters
         if not budget_step
         else min(cfg.iters, -(-cfg.total_steps // budget_step)),
+        columns=columns_for(c.algo),
         start_iter=start_iter,
         show=cfg.progress,
         start_step=env_steps,

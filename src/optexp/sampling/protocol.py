@@ -21,6 +21,7 @@ if TYPE_CHECKING:
 
     from optexp.core.normalization import Normalizer
     from optexp.data import Batch, Sample
+    from optexp.envs.base import VecEnv
 
 
 @runtime_checkable
@@ -51,6 +52,12 @@ class StepSampler(Protocol):
     """The raw single-path simulator under :class:`~optexp.sampling.gae.SinglePathGAE`:
     :class:`~optexp.sampling.single_path.SinglePathSampler` (this process) or
     :class:`~optexp.sampling.ray_sampler.RaySampler` (Ray actors)."""
+
+    @property
+    def env(self) -> VecEnv:
+        """The vector environment (for a Ray sampler the driver's copy: its spaces and
+        ``num_envs``)."""
+        ...
 
     @property
     def normalizer(self) -> Normalizer: ...

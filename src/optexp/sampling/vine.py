@@ -29,6 +29,7 @@ is also in Q̄). The direction is unbiased; the trust region's step length remov
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -37,6 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from optexp.core.guards import check_step_finite
 from optexp.core.normalization import Normalizer
 from optexp.data import EpisodeStats, Sample, UpdateBatch
 from optexp.envs.base import RestorableVecEnv, check_restorable
@@ -44,6 +46,7 @@ from optexp.errors import ConfigError
 from optexp.options import Flag, Int, option
 from optexp.sampling.protocol import DiscountOptions
 from optexp.sampling.registry import SamplerSpec, register_sampler
+from optexp.sampling.rollout import run_episodes
 
 if TYPE_CHECKING:
     from optexp.config import TrainConfig
@@ -69,6 +72,19 @@ def act_with_noise(dist: Any, noise: np.ndarray) -> np.ndarray:
     if isinstance(dist, FactoredCategorical):
         return np.stack(out, -1).astype(np.int64)
     return out[0].astype(np.int64)
+
+
+def _nvec(space: gym.Space) -> np.ndarray:
+    """The factor sizes of a MultiDiscrete space."""
+    if not isinstance(space, gym.spaces.MultiDiscrete):
+        raise TypeError(f"expected a MultiDiscrete action space, got {space}")
+    return np.asarray(space.nvec)
+
+
+def _shape(space: gym.Space) -> tuple[int, ...]:
+    if space.shape is None:
+        raise TypeError(f"action space {space} has no shape")
+    return space.shape
 
 
 class VineSampler:
@@ -219,13 +235,14 @@ class VineSampler:
                 o = self.normalizer(self.raw_obs)
                 a = policy(torch.from_numpy(o)).sample(self.generator).numpy()
                 res = env.step(a)
+                check_step_finite(t, res.rewards, res.final_obs)  # before the normalizer sees it
                 self.normalizer.update(res.obs)
                 self.ep_return += res.score  # the game's score (Atari: unclipped)
                 self.ep_length += 1
                 done = res.terminated | res.truncated
-                for i in np.flatnonzero(done):
-                    returns.append(float(self.ep_return[i]))
-                    lengths.append(int(self.ep_length[i]))
+                for j in np.flatnonzero(done):
+                    returns.append(float(self.ep_return[j]))
+                    lengths.append(int(self.ep_length[j]))
                 self.ep_return[done] = 0.0
                 self.ep_length[done] = 0
                 self.raw_obs = res.obs
@@ -245,7 +262,7 @@ class VineSampler:
                 a = self.rng.integers(int(space.n), size=m * K)
                 logq = np.full(m * K, -np.log(float(space.n)))
             else:
-                nvec = np.asarray(space.nvec)
+                nvec = _nvec(space)
                 a = self.rng.integers(nvec, size=(m * K, nvec.size))
                 logq = np.full(m * K, -float(np.log(nvec).sum()))
             return a.astype(np.int64), logq
@@ -259,11 +276,11 @@ class VineSampler:
         equal across the K branches of a state when ``crn``."""
         K, H = self.K, max(self.H - 1, 0)
         if self.discrete:
-            width = 1 if isinstance(self.space, gym.spaces.Discrete) else len(self.space.nvec)
+            width = 1 if isinstance(self.space, gym.spaces.Discrete) else len(_nvec(self.space))
             shape: tuple[int, ...] = (width,)
-            draw = lambda size: self.rng.random(size)
+            draw: Callable[[tuple[int, ...]], np.ndarray] = lambda size: self.rng.random(size)
         else:
-            shape = (int(np.prod(self.space.shape)),)
+            shape = (int(np.prod(_shape(self.space))),)
             draw = lambda size: self.rng.standard_normal(size)
         if self.crn:
             return np.repeat(draw((H, m, 1, *shape)), K, axis=2)
@@ -289,26 +306,35 @@ class VineSampler:
                 a0, logq = self._first_actions(policy(o0), m)
                 noise = self._noise(m)
                 pad = benv.num_envs - rows
-                a = a0 if pad == 0 else np.concatenate([a0, np.repeat(a0[-1:], pad, 0)])
-                q = np.zeros(benv.num_envs)
+                first = a0 if pad == 0 else np.concatenate([a0, np.repeat(a0[-1:], pad, 0)])
                 active = np.zeros(benv.num_envs, dtype=bool)
                 active[:rows] = True
-                disc = 1.0
-                for t in range(self.H):
-                    res = benv.step(a)
-                    q += disc * res.rewards * active
-                    steps += int(active.sum())
-                    active &= ~(res.terminated | res.truncated)
-                    disc *= self.gamma
-                    if t + 1 == self.H or not active.any():
-                        break
-                    dist = policy(torch.from_numpy(self.normalizer(res.obs)))
-                    z = noise[t].reshape(rows, *noise.shape[3:])
+
+                def act(
+                    t: int,
+                    obs: np.ndarray,
+                    first: np.ndarray = first,
+                    noise: np.ndarray = noise,
+                    rows: int = rows,
+                    pad: int = pad,
+                ) -> np.ndarray:
+                    if t == 0:
+                        return first  # a_{n,k}; then π for H − 1 steps with the shared noise
+                    dist = policy(torch.from_numpy(self.normalizer(obs)))
+                    z = noise[t - 1].reshape(rows, *noise.shape[3:])
                     if pad:
                         z = np.concatenate([z, np.repeat(z[-1:], pad, 0)])
-                    a = act_with_noise(dist, z)
+                    return act_with_noise(dist, z)
+
+                # Q̂(s_n, a_{n,k}) = Σ_{t<H} γ^t r_t along the branch (sec. 3.5.2); the first
+                # action is given, so no observation is read at t = 0
+                none = np.empty((benv.num_envs, 0))
+                out = run_episodes(
+                    benv, none, act, active=active, max_steps=self.H, gamma=self.gamma
+                )
+                steps += out.steps
             acts.append(a0)
-            qs.append(q[:rows])
+            qs.append(out.returns[:rows])
             if logq is not None:
                 logqs.append(logq)
         return (
@@ -348,6 +374,7 @@ class VineSampler:
                     disc = 1.0
                     for t in range(self.H):
                         res = step_some(envs, a)
+                        check_step_finite(t, res.rewards, res.final_obs)
                         q[sids, k] += disc * res.rewards * active
                         steps += int(active.sum())
                         active &= ~(res.terminated | res.truncated)

@@ -136,7 +136,7 @@ class DropRecorder(TorchFunctionMode):
     def _is_random(self, t: Any) -> bool:
         return id(t) in self._random
 
-    def __torch_function__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+    def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         name = getattr(func, "__name__", repr(func))
         if self.protected and args and name[-1:] == "_" and name[-2:] != "__":
@@ -274,7 +274,7 @@ def grad_leaves(roots: list[Tensor]) -> dict[int, Tensor]:
     """Leaf tensors requiring grad in the autograd history of ``roots`` (or roots themselves)."""
     found: dict[int, Tensor] = {}
     seen: set[int] = set()
-    stack = []
+    stack: list[Any] = []  # autograd graph nodes (torch.autograd.graph.Node) or None
     for r in roots:
         if r.grad_fn is None:
             if r.requires_grad:

@@ -44,6 +44,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass, field
+from types import FrameType
 from typing import Any
 
 import torch
@@ -153,7 +154,7 @@ class Tracked(Tensor):
     _scg_pool: frozenset[tuple[str, str]]
 
     @classmethod
-    def __torch_function__(cls, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+    def __torch_function__(cls, func, types, args=(), kwargs=None):
         prov: frozenset[str] = _EMPTY
         haz: tuple = ()
         pool: frozenset = _EMPTY
@@ -320,7 +321,7 @@ def _wrap_new(t: Tensor, prov: frozenset, haz: tuple, pool: frozenset) -> Tracke
         out._scg_haz = haz
     if pool:
         out._scg_pool = pool
-    return out  # type: ignore[return-value]
+    return out
 
 
 def wrap(
@@ -412,7 +413,7 @@ def called_from_torch(depth: int = 3) -> bool:
 
 
 def _in_functorch() -> bool:
-    f = sys._getframe(3)
+    f: FrameType | None = sys._getframe(3)
     for _ in range(4):
         if f is None:
             return False
@@ -638,7 +639,7 @@ def install() -> None:
     with _PATCH_LOCK:
         if _INSTALLED:
             return
-        Tensor.detach = _patched_detach  # type: ignore[method-assign]
+        Tensor.detach = _patched_detach  # type: ignore[assignment]
         for name in _TENSOR_ESCAPES:
             setattr(Tensor, name, _escape(name))
         Distribution.__init__ = _patched_dist_init  # type: ignore[method-assign]
