@@ -13,16 +13,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from optexp.algos.base import PopulationStats, register
 from optexp.algos.population import PopulationAlgorithm, PopulationOptions
 from optexp.options import Int, Real, option
-
-if TYPE_CHECKING:
-    from optexp.config import TrainConfig
 
 
 @dataclass(kw_only=True)
@@ -78,7 +75,7 @@ class CrossEntropyMethod(PopulationAlgorithm):
         self.std = np.full(self.evaluator.dim, float(init_std))
 
     @classmethod
-    def options_from(cls, cfg: TrainConfig) -> dict[str, Any]:
+    def options_from(cls, cfg: Any) -> dict[str, Any]:
         return {
             "elite_frac": cfg.elite_frac,
             "init_std": cfg.dfo_init_std,

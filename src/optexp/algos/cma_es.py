@@ -9,16 +9,12 @@ random state): no pickled objects are stored. The replay is checked against the 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from optexp.algos.base import PopulationStats, register
 from optexp.algos.population import PopulationAlgorithm, PopulationOptions
-
-if TYPE_CHECKING:
-    from optexp.config import TrainConfig
-
 
 FULL_COVARIANCE_MAX = 1500  # above this many parameters, a diagonal covariance (sep-CMA-ES)
 
@@ -55,7 +51,7 @@ class CMAES(PopulationAlgorithm):
         np.random.set_state(saved)
 
     @classmethod
-    def options_from(cls, cfg: TrainConfig) -> dict[str, Any]:
+    def options_from(cls, cfg: Any) -> dict[str, Any]:
         return {"sigma0": cfg.dfo_init_std, "cma_seed": cfg.seed + 1}  # cma: seed 0 = "random"
 
     def _ask(self) -> np.ndarray:

@@ -8,7 +8,7 @@ of three (``optexp reproduce figure4`` does the same).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Any
 
 from torch import nn
 
@@ -17,9 +17,6 @@ from optexp.algos.policy_gradient import PolicyGradientAlgorithm, PolicyGradient
 from optexp.algos.problem import FisherOptions
 from optexp.algos.steps import NaturalGradientRule, StepRule
 from optexp.options import Real, option
-
-if TYPE_CHECKING:
-    from optexp.config import TrainConfig
 
 
 @dataclass(kw_only=True)
@@ -41,5 +38,5 @@ class NaturalPolicyGradient(PolicyGradientAlgorithm):
     options = (PolicyGradientOptions, FisherOptions, NPGOptions)
 
     @classmethod
-    def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:
+    def make_rule(cls, cfg: Any, policy: nn.Module) -> StepRule:
         return NaturalGradientRule(step_size=cfg.npg_step_size, cg_iters=cfg.cg_iters)

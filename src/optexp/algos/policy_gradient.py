@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
@@ -27,9 +27,6 @@ from optexp.data import EpisodeStats
 from optexp.models.values import ValueFitStats, ValueFitter, ValueFunction
 from optexp.options import Flag, option
 from optexp.sampling.protocol import SampleSource, check_source
-
-if TYPE_CHECKING:
-    from optexp.config import TrainConfig
 
 
 class PolicyGradientAlgorithm:
@@ -84,7 +81,7 @@ class PolicyGradientAlgorithm:
         return (EpisodeStats, rule_stats, PolicyGradientCounters, ValueFitStats)
 
     @classmethod
-    def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:
+    def make_rule(cls, cfg: Any, policy: nn.Module) -> StepRule:
         raise NotImplementedError
 
     def iteration(self) -> IterationStats:

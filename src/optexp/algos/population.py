@@ -31,7 +31,6 @@ from optexp.options import Int, Real, option
 from optexp.sampling.rollout import run_episodes
 
 if TYPE_CHECKING:
-    from optexp.config import TrainConfig
     from optexp.envs.base import StepResult, VecEnv
 
 
@@ -144,7 +143,7 @@ class PopulationAlgorithm:
         self.env_steps = 0  # environment steps of the iterations before this one
 
     @classmethod
-    def options_from(cls, cfg: TrainConfig) -> dict[str, Any]:
+    def options_from(cls, cfg: Any) -> dict[str, Any]:
         """The subclass's own constructor arguments from the config."""
         return {}
 

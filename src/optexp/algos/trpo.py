@@ -8,7 +8,7 @@ constraint (Eq. 13); nothing else differs.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Any
 
 from torch import nn
 
@@ -17,9 +17,6 @@ from optexp.algos.policy_gradient import PolicyGradientAlgorithm, PolicyGradient
 from optexp.algos.problem import FisherOptions, surrogate_loss
 from optexp.algos.steps import StepRule, TrustRegionRule
 from optexp.options import Choice, Int, Real, option
-
-if TYPE_CHECKING:
-    from optexp.config import TrainConfig
 
 __all__ = ["TRPO", "surrogate_loss"]
 
@@ -60,7 +57,7 @@ class TRPO(PolicyGradientAlgorithm):
     options = (PolicyGradientOptions, FisherOptions, TrustRegionOptions)
 
     @classmethod
-    def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:
+    def make_rule(cls, cfg: Any, policy: nn.Module) -> StepRule:
         return TrustRegionRule(
             max_kl=cfg.max_kl,
             cg_iters=cfg.cg_iters,

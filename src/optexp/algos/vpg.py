@@ -9,7 +9,7 @@ SGD) on −L, whose gradient at θ_old is ĝ = (1/N) Σ ∇log π(a_t|s_t) Â_t.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Any
 
 from torch import nn
 
@@ -18,9 +18,6 @@ from optexp.algos.policy_gradient import PolicyGradientAlgorithm, PolicyGradient
 from optexp.algos.steps import FirstOrderRule, StepRule
 from optexp.core.networks import trainable
 from optexp.options import Choice, Int, Real, option
-
-if TYPE_CHECKING:
-    from optexp.config import TrainConfig
 
 
 @dataclass(kw_only=True)
@@ -44,10 +41,10 @@ class VanillaPolicyGradient(PolicyGradientAlgorithm):
     options = (PolicyGradientOptions, VPGOptions)
 
     @classmethod
-    def make_rule(cls, cfg: TrainConfig, policy: nn.Module) -> StepRule:
+    def make_rule(cls, cfg: Any, policy: nn.Module) -> StepRule:
         return FirstOrderRule(
             params=trainable(policy),  # type: ignore[arg-type]
-            optimizer=cfg.pg_optimizer,  # type: ignore[arg-type]
+            optimizer=cfg.pg_optimizer,
             lr=cfg.pg_lr,
             steps=cfg.pg_steps,
         )

@@ -49,7 +49,6 @@ from optexp.sampling.registry import SamplerSpec, register_sampler
 from optexp.sampling.rollout import run_episodes
 
 if TYPE_CHECKING:
-    from optexp.config import TrainConfig
     from optexp.envs.base import VecEnv
 
 
@@ -161,7 +160,7 @@ class VineSampler:
         self.owners: list[int] = []  # the trunk copy of each rollout-set state (last _trunk)
 
     @classmethod
-    def from_config(cls, cfg: TrainConfig, env: VecEnv, normalizer: Normalizer) -> VineSampler:
+    def from_config(cls, cfg: Any, env: VecEnv, normalizer: Normalizer) -> VineSampler:
         from optexp.envs.make import make_env
 
         trunk = check_restorable(env, cfg.env)
