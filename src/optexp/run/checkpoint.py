@@ -121,8 +121,10 @@ def save_checkpoint(run_dir: Path, next_iter: int, state: dict[str, Any], keep: 
     torch.save(encode(state), buf)
     data = buf.getvalue()
     path = checkpoint_path(run_dir, next_iter)
-    atomic_write_bytes(path, data)
+    # the checksum first: a kill between the two writes leaves an orphan .sha256 (ignored: only
+    # iter-*.pt files are listed), never a checkpoint without its checksum
     atomic_write_bytes(path.with_name(path.name + ".sha256"), (_sha256(data) + "\n").encode())
+    atomic_write_bytes(path, data)
     for old in list_checkpoints(run_dir)[keep:]:
         old.unlink(missing_ok=True)
         old.with_name(old.name + ".sha256").unlink(missing_ok=True)
