@@ -23,7 +23,9 @@ TINY = {
 
 
 def _strip(rows):
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+    from optexp.run.logger import is_timing
+
+    return [{k: v for k, v in r.items() if k not in TIMING and not is_timing(k)} for r in rows]
 
 
 @pytest.mark.parametrize("sampling", ["single_path", "vine"])
