@@ -35,6 +35,7 @@ CONTEXT = {"backtrack_ratio": {"max_kl": 5.0}, "max_backtracks": {"max_kl": 5.0}
 # a value per key that changes one small iteration (the defaults' neighbours may not)
 EFFECTIVE = {
     "max_kl": 0.3,
+    "adv_scale_floor": 10.0,
     "backtrack_ratio": 0.3,
     "max_backtracks": 1,
     "obs_clip": 0.1,

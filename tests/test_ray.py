@@ -160,7 +160,9 @@ def test_a_ray_run_matches_the_local_run_and_resumes(tmp_path):
     optexp.train(iters=2, out=str(run), backend="ray", workers=2, **opts)
     resumed = optexp.train(resume=run, iters=3, workers=1, progress=False)
     timing = {"wall_time", "time_sampling", "time_policy", "time_value", "steps_per_second"}
-    keep = [k for k in local.rows[0] if k not in timing]
+    from optexp.run.logger import is_timing
+
+    keep = [k for k in local.rows[0] if k not in timing and not is_timing(k)]
     assert len(resumed.rows) == 3
     for x, y in zip(local.rows, resumed.rows, strict=True):
         assert {k: repr(x[k]) for k in keep} == {k: repr(y[k]) for k in keep}  # NaN == NaN

@@ -118,6 +118,7 @@ def test_a_signal_inside_deferred_waits_for_the_block(monkeypatch):
     """The checkpoint and its checksum are written inside ``deferred()``: a signal that
     arrives there is raised only once both are written."""
     done = []
+    before = signal.getsignal(signal.SIGTERM)  # SIG_DFL, or a handler an earlier test left
 
     @signals.stop_on_signals
     def work() -> None:
@@ -130,7 +131,7 @@ def test_a_signal_inside_deferred_waits_for_the_block(monkeypatch):
     with pytest.raises(signals.Stopped) as e:
         work()
     assert done == ["checkpoint", "checksum"] and e.value.signum == signal.SIGTERM
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+    assert signal.getsignal(signal.SIGTERM) is before  # restored
 
 
 def test_an_ignored_signal_stays_ignored():

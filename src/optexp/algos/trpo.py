@@ -25,6 +25,15 @@ __all__ = ["TRPO", "surrogate_loss"]
 class TrustRegionOptions:
     """TRPO's constraint and line search (Eq. 13/14, sec. 3.12)."""
 
+    @staticmethod
+    def unread_keys(cfg: object) -> tuple[str, ...]:
+        """The floor needs the sampler's running return scale: single path, local backend."""
+        if getattr(cfg, "sampling", "single_path") != "single_path":
+            return ("adv_scale_floor",)  # the vine's scores are Q-values: no return scale
+        if getattr(cfg, "backend", "local") == "ray":
+            return ("adv_scale_floor",)  # the Ray sampler tracks no return scale
+        return ()
+
     max_kl: float = option(
         "trust region δ on the KL that --kl names (the mean, Eq. 14, or the max, Eq. 13)",
         check=Real(lo=0.0, hi=10.0, lo_open=True),
