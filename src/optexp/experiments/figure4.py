@@ -45,7 +45,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from optexp.experiments.grid import Cell, collect, plot_panels, run_grid
+from optexp.experiments.grid import Cell, collect, log_finished_cells, plot_panels, run_grid
 
 TASKS = ("cartpole", "swimmer", "hopper", "walker")
 SETTINGS = ("trpo", "vine", "npg", "empirical", "max-kl", "cem", "cma", "trpo-gae")
@@ -301,12 +301,7 @@ def reproduce(
     out = Path(out)
     grid = cells(scale=scale, seeds=seeds, tasks=tasks, settings=settings)
     log(f"figure4 ({scale}): {len(grid)} runs in {out}")
-    n_done = [0]
-
-    def done(r: dict[str, Any]) -> None:
-        n_done[0] += 1
-        msg = r.get("error") or f"final return {r['final_return']:.1f}"
-        log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
+    done = log_finished_cells(log)
 
     run_grid(
         grid,

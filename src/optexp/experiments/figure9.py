@@ -28,7 +28,14 @@ from pathlib import Path
 from typing import Any
 
 from optexp.config import THESIS_3D_NETWORK
-from optexp.experiments.grid import Cell, collect, plot_panels, run_grid, summary_table
+from optexp.experiments.grid import (
+    Cell,
+    collect,
+    log_finished_cells,
+    plot_panels,
+    run_grid,
+    summary_table,
+)
 
 FIGURE_TASKS: dict[str, tuple[str, ...]] = {
     "figure9": ("biped", "quadruped"),
@@ -159,12 +166,7 @@ def reproduce(
     )  # fmt: skip
     label = "Monte Carlo V targets (Eq. 32)" if vf_target == "monte_carlo" else "TD(λ) V targets"
     log(f"{figure} ({scale}, {label}): {len(grid)} runs in {out}")
-    n_done = [0]
-
-    def done(r: dict[str, Any]) -> None:
-        n_done[0] += 1
-        msg = r.get("error") or f"final return {r['final_return']:.1f}"
-        log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
+    done = log_finished_cells(log)
 
     run_grid(
         grid,

@@ -454,3 +454,15 @@ def plot_heatmap(
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def log_finished_cells(log: Callable[[str], None]) -> Callable[[dict[str, Any]], None]:
+    """An ``on_done`` callback for :func:`run_grid`: one numbered line per finished cell."""
+    n_done = [0]
+
+    def done(r: dict[str, Any]) -> None:
+        n_done[0] += 1
+        msg = r.get("error") or f"final return {r['final_return']:.1f}"
+        log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
+
+    return done

@@ -26,7 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from optexp.experiments.grid import Cell, collect, mean_se, plot_panels, run_grid
+from optexp.experiments.grid import (
+    Cell,
+    collect,
+    log_finished_cells,
+    mean_se,
+    plot_panels,
+    run_grid,
+)
 
 GAMES = ("beam_rider", "breakout", "enduro", "pong", "qbert", "seaquest", "space_invaders")
 ENV_IDS = {
@@ -136,12 +143,7 @@ def reproduce(
     out = Path(out)
     grid = cells(scale=scale, seeds=seeds, games=games, samplings=samplings, steps=steps)
     log(f"table1 ({scale}): {len(grid)} runs in {out}")
-    n_done = [0]
-
-    def done(r: dict[str, Any]) -> None:
-        n_done[0] += 1
-        msg = r.get("error") or f"final return {r['final_return']:.1f}"
-        log(f"  [{n_done[0]}] {r['task']}/{r['setting']}/s{r['seed']}: {msg}")
+    done = log_finished_cells(log)
 
     run_grid(
         grid,
