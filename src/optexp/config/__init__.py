@@ -283,7 +283,14 @@ def iters_for_budget(cfg: Any) -> int:
                 f"{cfg.steps_per_iter}): raise --total-steps or lower --steps-per-iter"
             )
         return cast(int, Int(lo=1, hi=10**8).coerce("iters (from total_steps)", n))
-    return 10**8
+    # an upper bound from the fewest steps an iteration can take: the vine's trunk (T·N), or
+    # one step per candidate; the trainer's budget check stops the run before it
+    least = cfg.vine_trunk_len * cfg.num_envs if cfg.sampling == "vine" else cfg.population
+    if not getattr(algo, "uses_sampler", False):
+        least = cfg.population
+    elif cfg.sampling != "vine":
+        least = 1  # another sampler: no lower bound known
+    return max(1, min(10**8, cfg.total_steps // max(1, least)))
 
 
 def preset_for(env: str, algo: str | None = None) -> dict[str, Any]:
