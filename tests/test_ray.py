@@ -178,3 +178,18 @@ def test_grid_cells_run_as_ray_tasks_and_a_rerun_skips_them(tmp_path):
     assert all("error" not in r for r in res), res
     assert all((c.folder(tmp_path) / DONE).is_file() for c in cells)
     assert run_grid(cells, tmp_path, workers=2, backend="ray") == []  # finished: nothing runs
+
+
+def test_the_ray_sampler_reports_the_local_samplers_return_scale():
+    """adv_scale_floor reads the sampler's running return scale: under --backend ray it must be
+    the local one (it was None there, which turned the floor off)."""
+    env = make_env("cartpole", 4, seed=1)
+    local = SinglePathSampler(env=env, seed=1, return_gamma=0.99)
+    s = RaySampler(env=make_env("cartpole", 4, seed=1), env_id="cartpole", workers=2, seed=1,
+                   return_gamma=0.99)  # fmt: skip
+    policy = _policy(env)
+    a, b = local.collect(policy, 400), s.collect(policy, 400)
+    _assert_same([a], [b])  # raw rewards: no scaling asked
+    assert s.return_scale is not None
+    assert s.return_scale == local.return_scale
+    s.close()

@@ -27,11 +27,9 @@ class TrustRegionOptions:
 
     @staticmethod
     def unread_keys(cfg: object) -> tuple[str, ...]:
-        """The floor needs the sampler's running return scale: single path, local backend."""
+        """The floor needs the sampler's running return scale: single path only."""
         if getattr(cfg, "sampling", "single_path") != "single_path":
             return ("adv_scale_floor",)  # the vine's scores are Q-values: no return scale
-        if getattr(cfg, "backend", "local") == "ray":
-            return ("adv_scale_floor",)  # the Ray sampler tracks no return scale
         return ()
 
     max_kl: float = option(

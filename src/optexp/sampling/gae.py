@@ -138,7 +138,7 @@ class SinglePathGAE:
                 obs=obs,
                 actions=batch.flat(batch.actions),
                 scores=adv.reshape(-1),
-                score_scale=getattr(self.sampler, "return_scale", None),  # None: Ray
+                score_scale=self.sampler.return_scale,
             ),
             env_steps=batch.num_steps,
             episodes=EpisodeStats.of(batch.episode_returns, batch.episode_lengths),
@@ -167,7 +167,7 @@ class SinglePathGAE:
                 obs=batch.obs[keep],
                 actions=batch.actions[keep],
                 scores=adv,
-                score_scale=getattr(self.sampler, "return_scale", None),  # None: Ray
+                score_scale=self.sampler.return_scale,
             ),
             env_steps=batch.num_steps,
             episodes=EpisodeStats.of(batch.episode_returns, batch.episode_lengths),

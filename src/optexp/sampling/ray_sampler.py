@@ -41,11 +41,12 @@ import gymnasium as gym
 import numpy as np
 from torch import nn
 
-from optexp.core.normalization import Identity, Normalizer, RunningNormalizer
+from optexp.core.normalization import Identity, Normalizer
 from optexp.data import Batch
 from optexp.envs.base import check_restorable
 from optexp.errors import ConfigError
 from optexp.sampling.numpy_actor import NumpyActor
+from optexp.sampling.return_scale import ReturnScale
 
 STATE_KIND = "ray"
 
@@ -175,7 +176,7 @@ class RaySampler:
             local sampler would); it is not stepped.
         env_id, env_kwargs, vec_env: how each actor builds its block (``make_env``).
         workers: the number of actors ``W`` (1 ≤ W ≤ N).
-        normalizer, seed, reward_scale_gamma: as for ``SinglePathSampler``.
+        normalizer, seed, reward_scale_gamma, return_gamma: as for ``SinglePathSampler``.
         address: a Ray cluster address; empty starts (or uses) a local Ray.
         max_replacements: actor replacements allowed within one batch before it fails.
     """
@@ -191,6 +192,7 @@ class RaySampler:
         normalizer: Normalizer | None = None,
         seed: int = 0,
         reward_scale_gamma: float | None = None,
+        return_gamma: float | None = None,
         address: str = "",
         max_replacements: int = 3,
     ) -> None:
@@ -211,9 +213,11 @@ class RaySampler:
         self.raw_obs = np.array(env.reset(seed=seed))
         self.env_states = [restorable.get_env_state(i) for i in range(n)]
         self.normalizer.update(self.raw_obs)
-        self.reward_scale_gamma = reward_scale_gamma
-        self.disc_return = np.zeros(n)
-        self.return_stats = RunningNormalizer(1)
+        self.returns = ReturnScale(
+            n,
+            gamma=reward_scale_gamma if reward_scale_gamma is not None else return_gamma,
+            scale_rewards=reward_scale_gamma is not None,
+        )
         self.ep_return = np.zeros(n)
         self.ep_length = np.zeros(n, dtype=np.int64)
         self.max_replacements = max_replacements
@@ -237,6 +241,7 @@ class RaySampler:
             normalizer=normalizer,
             seed=cfg.seed,
             reward_scale_gamma=cfg.gamma if cfg.normalize_rewards else None,
+            return_gamma=cfg.gamma,  # the scale TRPO's step compares the advantages with
             address=cfg.ray_address,
         )
 
@@ -327,18 +332,12 @@ class RaySampler:
         timesteps = np.empty((T, n), np.int64)
         ep_returns: list[float] = []
         ep_lengths: list[int] = []
-        g = self.reward_scale_gamma
         for t in range(T):
             r = raw_rew[t]
             timesteps[t] = self.ep_length
             done = term[t] | trunc[t]
-            if g is None:
-                rewards[t] = r
-            else:  # the running std of the discounted return, as SinglePathSampler
-                self.disc_return = self.disc_return * g + r
-                self.return_stats.update(self.disc_return[:, None])
-                rewards[t] = r / np.sqrt(self.return_stats.var[0] + 1e-8)
-                self.disc_return[done] = 0.0
+            rewards[t] = r
+            self.returns.step(r, done)
             self.ep_return += r
             self.ep_length += 1
             if done.any():
@@ -347,6 +346,7 @@ class RaySampler:
                     ep_lengths.append(int(self.ep_length[i]))
                 self.ep_return[done] = 0.0
                 self.ep_length[done] = 0
+        self.returns.scale_batch(rewards)  # one factor for the batch, as SinglePathSampler
         return Batch(
             obs=torch.from_numpy(cat["obs"]),
             next_obs=torch.from_numpy(cat["next_obs"]),
@@ -359,6 +359,11 @@ class RaySampler:
             episode_returns=ep_returns,
             episode_lengths=ep_lengths,
         )
+
+    @property
+    def return_scale(self) -> float | None:
+        """As :attr:`SinglePathSampler.return_scale` (the floor of ``adv_scale_floor``)."""
+        return self.returns.return_scale
 
     def worker_pids(self) -> list[int]:
         """The process id of every actor (for tests that kill one)."""
@@ -376,8 +381,7 @@ class RaySampler:
             "ep_length": self.ep_length.copy(),
             "rng": self.rng.bit_generator.state,
             "normalizer": self.normalizer.state_dict(),
-            "disc_return": self.disc_return.copy(),
-            "return_stats": self.return_stats.state_dict(),
+            **self.returns.state_dict(),
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -397,8 +401,7 @@ class RaySampler:
         self.ep_length = np.array(state["ep_length"])
         self.rng.bit_generator.state = state["rng"]
         self.normalizer.load_state_dict(state["normalizer"])
-        self.disc_return = np.array(state["disc_return"])
-        self.return_stats.load_state_dict(state["return_stats"])
+        self.returns.load_state_dict(state)
         self.ray.get(
             [
                 w.set_state.remote(self.env_states[lo:hi], self.raw_obs[lo:hi])

@@ -14,10 +14,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from optexp.core.normalization import Identity, Normalizer, RunningNormalizer
+from optexp.core.normalization import Identity, Normalizer
 from optexp.data import Batch
 from optexp.envs.base import VecEnv
 from optexp.sampling.numpy_actor import NumpyActor
+from optexp.sampling.return_scale import ReturnScale
 
 
 class SinglePathSampler:
@@ -27,9 +28,9 @@ class SinglePathSampler:
         env: the vector environment (already reset).
         normalizer: observation normalizer, updated with every observation seen.
         seed: seeds the action noise.
-        reward_scale_gamma: if set, rewards handed to learning are divided by the running
-            standard deviation of the discounted return Σ γ^k r (Stable-Baselines3's
-            VecNormalize does the same); ``episode_returns`` stay raw.
+        reward_scale_gamma: if set, each batch's rewards handed to learning are divided by the
+            running standard deviation of the discounted return Σ γ^k r as of the batch's end
+            (:mod:`optexp.sampling.return_scale`); ``episode_returns`` stay raw.
         return_gamma: without ``reward_scale_gamma``, the γ of the discounted return whose
             running standard deviation :attr:`return_scale` reports (None: not tracked).
         numpy_inference: act with a numpy copy of the policy when it is a plain tanh MLP
@@ -54,10 +55,11 @@ class SinglePathSampler:
         n = env.num_envs
         self.raw_obs = env.reset(seed=seed)
         self.normalizer.update(self.raw_obs)
-        self.reward_scale_gamma = reward_scale_gamma
-        self.return_gamma = reward_scale_gamma if reward_scale_gamma is not None else return_gamma
-        self.disc_return = np.zeros(env.num_envs)
-        self.return_stats = RunningNormalizer(1)
+        self.returns = ReturnScale(
+            n,
+            gamma=reward_scale_gamma if reward_scale_gamma is not None else return_gamma,
+            scale_rewards=reward_scale_gamma is not None,
+        )
         self.ep_return = np.zeros(n)
         self.ep_length = np.zeros(n, dtype=np.int64)
         space = env.single_action_space
@@ -104,15 +106,8 @@ class SinglePathSampler:
                 done = res.terminated | res.truncated
                 o = norm(res.obs)
                 next_obs[t] = norm(res.final_obs) if done.any() else o
-                if self.return_gamma is not None:
-                    self.disc_return = self.disc_return * self.return_gamma + res.rewards
-                    self.return_stats.update(self.disc_return[:, None])
-                if self.reward_scale_gamma is None:
-                    rewards[t] = res.rewards
-                else:
-                    rewards[t] = res.rewards / np.sqrt(self.return_stats.var[0] + 1e-8)
-                if self.return_gamma is not None:
-                    self.disc_return[res.terminated | res.truncated] = 0.0
+                rewards[t] = res.rewards
+                self.returns.step(res.rewards, done)
                 terminated[t] = res.terminated
                 truncated[t] = res.truncated
                 self.ep_return += res.score  # the game's score (Atari: unclipped)
@@ -124,6 +119,7 @@ class SinglePathSampler:
                     self.ep_return[done] = 0.0
                     self.ep_length[done] = 0
                 self.raw_obs = res.obs
+        self.returns.scale_batch(rewards)  # one factor for the batch (see return_scale.py)
         return Batch(
             obs=torch.from_numpy(obs),
             next_obs=torch.from_numpy(next_obs),
@@ -142,11 +138,7 @@ class SinglePathSampler:
         """The running standard deviation of the discounted return Σ γ^k r in the units of the
         rewards handed to learning: 1 when they are scaled by it (``reward_scale_gamma``), else
         that of the raw rewards (``return_gamma``); None when not tracked or not yet known."""
-        if self.return_gamma is None or self.return_stats.count < 2:
-            return None
-        if self.reward_scale_gamma is not None:
-            return 1.0
-        return float(np.sqrt(self.return_stats.var[0]))
+        return self.returns.return_scale
 
     def get_state(self) -> dict[str, Any]:
         """The sampler's whole state: env physics and RNGs, current observations, episode
@@ -159,8 +151,7 @@ class SinglePathSampler:
             "generator": self.generator.get_state(),
             "rng": self.rng.bit_generator.state,
             "normalizer": self.normalizer.state_dict(),
-            "disc_return": self.disc_return.copy(),
-            "return_stats": self.return_stats.state_dict(),
+            **self.returns.state_dict(),
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -171,5 +162,4 @@ class SinglePathSampler:
         self.generator.set_state(state["generator"])
         self.rng.bit_generator.state = state["rng"]
         self.normalizer.load_state_dict(state["normalizer"])
-        self.disc_return = np.array(state["disc_return"])
-        self.return_stats.load_state_dict(state["return_stats"])
+        self.returns.load_state_dict(state)
