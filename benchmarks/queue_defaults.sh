@@ -5,6 +5,7 @@
 #   nice -n 19 bash benchmarks/queue_defaults.sh > benchmarks/out_queue_defaults.log 2>&1 &
 #   QUEUE_PART=0 / QUEUE_PART=1: every other cell (two copies on two cores)
 #   PYTHONPATH=<a snapshot of src>: keep the code fixed while the worktree changes
+#   EVIDENCE="t1 d0": also the 1M-step cells of those candidates (seeds 0-4)
 #
 # Screens (tags ending in "s") run 300k steps on the tuning seeds 100-101: they only eliminate
 # candidates. Evidence is 1M steps on seeds 0-4, which no screen used.
@@ -23,6 +24,9 @@ D0="policy_hidden=64,64 vf_hidden=64,64 steps_per_iter=2048 num_envs=8 gamma=0.9
 T1="$D0 steps_per_iter=1024 num_envs=16 log_std_init=-0.5"
 # T2: σ₀ alone (the batch of D0), to tell the two parts of T1 apart.
 T2="$D0 log_std_init=-0.5"
+# T3: T1 with Tianshou's critic as well: 20 full-batch Adam steps a batch (its batch size 99999),
+# not 20 epochs of minibatch 128 (8 steps each): the value fit was 44% of an iteration (#20).
+T3="$T1 vf_batch_size=99999"
 horizon() {  # the one per-task preset the issue allows: Swimmer's γ (and its λ)
   [ "$1" = Swimmer-v5 ] && echo "gamma=0.9999 lam=0.99"
 }
@@ -31,16 +35,20 @@ for s in 100 101; do
   for env in $DEV; do
     cells+=("-d0s $env $s 300000 $D0 $(horizon $env)")
     cells+=("-t1s $env $s 300000 $T1 $(horizon $env)")
+    cells+=("-t3s $env $s 300000 $T3 $(horizon $env)")
   done
 done
 for s in 100 101; do
   for env in $DEV; do cells+=("-t2s $env $s 300000 $T2 $(horizon $env)"); done
 done
-# evidence: 1M steps, fresh seeds 0-4 (the winner of the screens; T1 until they say otherwise)
+# evidence: 1M steps, fresh seeds 0-4, for the candidates in EVIDENCE (the screens' winner; set
+# it once they are summarized: EVIDENCE="t1 d0" runs -t1 and -d0 cells), none by default.
 for s in 0 1 2 3 4; do
   for env in $DEV; do
-    cells+=("-t1 $env $s 1000000 $T1 $(horizon $env)")
-    cells+=("-d0 $env $s 1000000 $D0 $(horizon $env)")
+    for tag in ${EVIDENCE:-}; do
+      var=$(echo "$tag" | tr a-z A-Z)
+      cells+=("-$tag $env $s 1000000 ${!var} $(horizon $env)")
+    done
   done
 done
 i=0

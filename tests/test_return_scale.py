@@ -67,16 +67,16 @@ def test_the_first_rewards_of_a_run_are_not_amplified():
 
 
 def test_return_scale_reports_the_raw_std_or_one_and_survives_a_state_round_trip():
-    rs = ReturnScale(2, gamma=0.5, scale_rewards=False)
+    rs = ReturnScale(num_envs=2, gamma=0.5, scale_rewards=False)
     assert rs.return_scale is None  # nothing seen yet
     rs.step(np.array([1.0, 3.0]), np.array([False, True]))
     rs.step(np.array([1.0, 1.0]), np.array([False, False]))
     seen = np.array([1.0, 3.0, 1.5, 1.0])  # d: (1, 3), then (0.5·1 + 1, 0 + 1): env 1 reset
     assert rs.return_scale == pytest.approx(np.std(seen), rel=1e-12)
-    copy = ReturnScale(2, gamma=0.5, scale_rewards=True)
+    copy = ReturnScale(num_envs=2, gamma=0.5, scale_rewards=True)
     copy.load_state_dict(rs.state_dict())
     assert copy.return_scale == 1.0  # the units of scaled rewards
     x = np.ones((1, 2), np.float32)
     np.testing.assert_allclose(copy.scale_batch(x), 1 / np.sqrt(np.var(seen) + 1e-8), rtol=1e-6)
     with pytest.raises(ValueError, match="γ"):
-        ReturnScale(2, gamma=None, scale_rewards=True)
+        ReturnScale(num_envs=2, gamma=None, scale_rewards=True)

@@ -214,7 +214,7 @@ class RaySampler:
         self.env_states = [restorable.get_env_state(i) for i in range(n)]
         self.normalizer.update(self.raw_obs)
         self.returns = ReturnScale(
-            n,
+            num_envs=n,
             gamma=reward_scale_gamma if reward_scale_gamma is not None else return_gamma,
             scale_rewards=reward_scale_gamma is not None,
         )

@@ -36,7 +36,7 @@ class ReturnScale:
         scale_rewards: divide each batch's rewards by ``sqrt(Var[d] + 1e-8)``.
     """
 
-    def __init__(self, num_envs: int, *, gamma: float | None, scale_rewards: bool) -> None:
+    def __init__(self, *, num_envs: int, gamma: float | None, scale_rewards: bool) -> None:
         if scale_rewards and gamma is None:
             raise ValueError("reward scaling needs the γ of the discounted return")
         self.gamma = gamma

@@ -56,7 +56,7 @@ class SinglePathSampler:
         self.raw_obs = env.reset(seed=seed)
         self.normalizer.update(self.raw_obs)
         self.returns = ReturnScale(
-            n,
+            num_envs=n,
             gamma=reward_scale_gamma if reward_scale_gamma is not None else return_gamma,
             scale_rewards=reward_scale_gamma is not None,
         )
