@@ -2,11 +2,13 @@
 
 For the walker, the biped and the quadruped (``ThesisWalker2d-v0``, ``ThesisHumanoid-v0``,
 ``ThesisAnt-v0``) under the zero action (standing/falling still) and uniformly random actions,
-records every step's ‖f‖² = Σ_bodies ‖F_b‖² (N²) raw and with each component clipped to ±1 N
-(the default ``impact_clip``), the largest force component |F| (N), and the term as the reward
-pays it (weight × clipped ‖f‖²), and prints quantiles over steps.
+and under trained policies (``--trained task=RUN_DIR``: a run folder's latest checkpoint, mean
+actions), records every step's ‖f‖² = Σ_bodies ‖F_b‖² (N²) raw and with each component clipped
+to ±1 N (the default ``impact_clip``), the largest force component |F| (N), and the term as the
+reward pays it (weight × clipped ‖f‖²), and prints quantiles over steps.
 
     python benchmarks/contact_forces.py --steps 3000 --json benchmarks/contact_forces.json
+    python benchmarks/contact_forces.py --trained walker=RUN biped=RUN --json ...trained.json
 """
 
 from __future__ import annotations
@@ -23,7 +25,10 @@ from optexp.envs import locomotion_envs
 TASKS = {"walker": "ThesisWalker2d-v0", "biped": "ThesisHumanoid-v0", "quadruped": "ThesisAnt-v0"}
 
 
-def measure(env_id: str, policy: str, steps: int, seed: int) -> dict[str, list[float]]:
+def measure(
+    env_id: str, policy: str, steps: int, seed: int, agent: object | None = None
+) -> dict[str, list[float]]:
+    """``policy``: ``zero``, ``uniform`` or ``trained`` (``agent.predict``, mean actions)."""
     rec: dict[str, list[float]] = {"raw": [], "clipped": [], "max_component": [], "paid": []}
     real = locomotion_envs.impact_penalty
 
@@ -41,19 +46,21 @@ def measure(env_id: str, policy: str, steps: int, seed: int) -> dict[str, list[f
         env = gym.make(env_id)
         rng = np.random.default_rng(seed)
         env.reset(seed=seed)
+        obs, _ = env.reset(seed=seed)
         lengths, n = [], 0
         for _ in range(steps):
-            a = (
-                np.zeros(env.action_space.shape)
-                if policy == "zero"
-                else rng.uniform(env.action_space.low, env.action_space.high)
-            )
-            _, _, term, trunc, _ = env.step(a)
+            if policy == "zero":
+                a = np.zeros(env.action_space.shape)
+            elif policy == "trained":
+                a = agent.predict(obs, deterministic=True)  # type: ignore[attr-defined]
+            else:
+                a = rng.uniform(env.action_space.low, env.action_space.high)
+            obs, _, term, trunc, _ = env.step(a)
             n += 1
             if term or trunc:
                 lengths.append(n)
                 n = 0
-                env.reset()
+                obs, _ = env.reset()
         env.close()
     finally:
         locomotion_envs.impact_penalty = real
@@ -71,7 +78,15 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
+    ap.add_argument(
+        "--trained", nargs="*", default=[], metavar="TASK=RUN",
+        help="measure only these tasks under the run folder's latest policy (mean actions)",
+    )  # fmt: skip
     args = ap.parse_args()
+    trained = dict(t.split("=", 1) for t in args.trained)
+    bad = sorted(set(trained) - set(TASKS))
+    if bad:
+        raise SystemExit(f"--trained: unknown task {bad[0]!r}; use one of {', '.join(TASKS)}")
     out = {}
     print(
         "| task | policy | ep. length | raw ‖f‖² (N²) median / 90% / 99% / max | clipped ‖f‖² "
@@ -79,8 +94,16 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|")
     for task, env_id in TASKS.items():
-        for policy in ("zero", "uniform"):
-            r = measure(env_id, policy, args.steps, args.seed)
+        if trained and task not in trained:
+            continue
+        policies = ("trained",) if trained else ("zero", "uniform")
+        for policy in policies:
+            agent = None
+            if policy == "trained":
+                import optexp
+
+                agent = optexp.load(trained[task])
+            r = measure(env_id, policy, args.steps, args.seed, agent)
             out[f"{task}/{policy}"] = {
                 "episode_length_mean": r["episode_length_mean"][0],
                 **{k: np.quantile(r[k], [0.5, 0.9, 0.99, 1.0]).tolist()
@@ -96,7 +119,11 @@ def main() -> None:
             )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"steps": args.steps, "seed": args.seed, "rows": out}, f, indent=2)
+            json.dump(
+                {"steps": args.steps, "seed": args.seed, "trained": trained, "rows": out},
+                f,
+                indent=2,
+            )
 
 
 if __name__ == "__main__":
