@@ -29,8 +29,13 @@ def measure(
     env_id: str, policy: str, steps: int, seed: int, agent: object | None = None
 ) -> dict[str, list[float]]:
     """``policy``: ``zero``, ``uniform`` or ``trained`` (``agent.predict``, mean actions)."""
-    rec: dict[str, list[float]] = {"raw": [], "clipped": [], "max_component": [], "paid": []}
+    rec: dict[str, list[float]] = {
+        "raw": [], "clipped": [], "max_component": [], "paid": [], "excess": [], "excess_paid": []
+    }  # fmt: skip
     real = locomotion_envs.impact_penalty
+    env = gym.make(env_id)
+    model = env.unwrapped.model  # type: ignore[attr-defined]
+    robot_weight = float(model.body_mass.sum()) * 9.81  # N: the static support load, standing
 
     def spy(forces: np.ndarray, weight: float, clip: float | None) -> float:
         f = np.asarray(forces, dtype=float)
@@ -39,11 +44,14 @@ def measure(
         rec["max_component"].append(float(np.abs(f).max()) if f.size else 0.0)
         out = real(forces, weight, clip)
         rec["paid"].append(-out)
+        # the candidate "strong impacts only" form: Σ_b max(‖F_b‖ − W, 0)², W the robot's weight
+        over = np.maximum(np.linalg.norm(f.reshape(-1, 3), axis=1) - robot_weight, 0.0)
+        rec["excess"].append(float((over**2).sum()))
+        rec["excess_paid"].append(weight * rec["excess"][-1])
         return out
 
     locomotion_envs.impact_penalty = spy
     try:
-        env = gym.make(env_id)
         rng = np.random.default_rng(seed)
         env.reset(seed=seed)
         obs, _ = env.reset(seed=seed)
@@ -65,6 +73,7 @@ def measure(
     finally:
         locomotion_envs.impact_penalty = real
     rec["episode_length_mean"] = [float(np.mean(lengths)) if lengths else float(steps)]
+    rec["robot_weight"] = [robot_weight]
     return rec
 
 
@@ -90,9 +99,10 @@ def main() -> None:
     out = {}
     print(
         "| task | policy | ep. length | raw ‖f‖² (N²) median / 90% / 99% / max | clipped ‖f‖² "
-        "median / 90% / 99% / max | largest |F| (N) median / 99% | term paid per step, mean |"
+        "median / 90% / 99% / max | largest |F| (N) median / 99% | term paid per step, mean "
+        "| excess over weight: steps > 0, paid per step (mean) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for task, env_id in TASKS.items():
         if trained and task not in trained:
             continue
@@ -107,7 +117,10 @@ def main() -> None:
             out[f"{task}/{policy}"] = {
                 "episode_length_mean": r["episode_length_mean"][0],
                 **{k: np.quantile(r[k], [0.5, 0.9, 0.99, 1.0]).tolist()
-                   for k in ("raw", "clipped", "max_component", "paid")},
+                   for k in ("raw", "clipped", "max_component", "paid", "excess")},
+                "robot_weight": r["robot_weight"][0],
+                "excess_paid_mean": float(np.mean(r["excess_paid"])),
+                "excess_nonzero_frac": float(np.mean(np.asarray(r["excess"]) > 0)),
                 "paid_mean": float(np.mean(r["paid"])),
                 "clipped_saturated_frac": float(np.mean(np.asarray(r["max_component"]) >= 1.0)),
             }  # fmt: skip
@@ -115,7 +128,8 @@ def main() -> None:
             print(
                 f"| {task} | {policy} | {r['episode_length_mean'][0]:.0f} | {quantiles(r['raw'])} "
                 f"| {quantiles(r['clipped'])} | {mc[0]:.3g} / {mc[1]:.3g} | "
-                f"{np.mean(r['paid']):.3g} |"
+                f"{np.mean(r['paid']):.3g} | {np.mean(np.asarray(r['excess']) > 0):.1%}, "
+                f"{np.mean(r['excess_paid']):.3g} |"
             )
     if args.json:
         with open(args.json, "w") as f:

@@ -351,3 +351,51 @@ def test_observation_is_the_full_state():
         assert obs.shape == (dim,) == env.observation_space.shape
         np.testing.assert_array_equal(obs[: d.qpos.size], d.qpos)
         env.close()
+
+
+def test_impact_penalty_excess_form_by_hand():
+    """impact_form='excess': −w Σ_b max(‖F_b‖ − W, 0)², by hand on three bodies."""
+    from optexp.envs.locomotion_envs import impact_penalty
+
+    f = np.array([[0.0, 0.0, 300.0], [30.0, 0.0, 40.0], [0.0, 600.0, 800.0]])  # ‖F‖ 300, 50, 1000
+    want = -1e-5 * ((300.0 - 100.0) ** 2 + 0.0 + (1000.0 - 100.0) ** 2)
+    assert impact_penalty(f, 1e-5, 1.0, excess_over=100.0) == pytest.approx(want, rel=1e-12)
+    assert impact_penalty(f, 1e-5, 1.0) == pytest.approx(-1e-5 * 5.0, rel=1e-12)  # clipped: 5 comps
+
+
+@needs_mujoco
+@pytest.mark.parametrize("env_id", ["ThesisWalker2d-v0", "ThesisAnt-v0"])
+def test_impact_excess_form_costs_nothing_standing_still(env_id):
+    """The zero action (the v5 humanoid falls within 36 steps of it, so it is left out): every
+    step's term is −w Σ_b max(‖F_b‖ − m·g, 0)² of the ground forces. The walker drops onto the
+    floor, then stands on less than its 232 N weight and pays 0; the 0.9 kg ant's limp legs keep
+    striking the floor above its 8.9 N weight, and those strikes are charged."""
+    from optexp.envs.locomotion_envs import ground_contact_forces
+
+    env = gym.make(env_id, impact_form="excess")
+    u = env.unwrapped
+    weight = u.model.body_mass.sum() * 9.81
+    assert u._impact_excess == pytest.approx(weight, rel=1e-6)
+    env.reset(seed=0)
+    impacts = []
+    for _ in range(60):
+        _, _, term, _, info = env.step(np.zeros(env.action_space.shape))
+        f = ground_contact_forces(u.model, u.data)
+        f = f[u._feet] if env_id == "ThesisWalker2d-v0" else f
+        over = np.maximum(np.linalg.norm(f, axis=1) - weight, 0.0)
+        assert info["reward_impact"] == pytest.approx(-IMPACT_W[env_id] * np.sum(over**2), abs=1e-9)
+        impacts.append(info["reward_impact"])
+        assert not term
+    if env_id == "ThesisWalker2d-v0":
+        assert all(x == 0.0 for x in impacts[30:])
+    else:
+        assert min(impacts) < -1.0 and impacts.count(0.0) > 30  # strikes charged, rest free
+    env.close()
+
+
+@needs_mujoco
+def test_impact_form_rejects_bad_values():
+    with pytest.raises(ValueError, match="impact_form must be one of clip, excess"):
+        gym.make("ThesisWalker2d-v0", impact_form="soft")
+    with pytest.raises(ValueError, match="does not clip"):
+        gym.make("ThesisWalker2d-v0", impact_form="excess", impact_clip=2.0)

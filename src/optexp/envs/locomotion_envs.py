@@ -106,17 +106,40 @@ def ground_contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndar
     return out
 
 
-def impact_penalty(forces: np.ndarray, weight: float, clip: float | None) -> float:
+def impact_penalty(
+    forces: np.ndarray, weight: float, clip: float | None, excess_over: float | None = None
+) -> float:
     """−weight · ‖f_impact‖² (sec. 4.6.2), each force component first clipped to ±``clip`` N.
 
     forces: [bodies, 3] ground contact forces (N). ``clip=None`` squares the forces as they are.
     The clip is rllab's (the thesis's code base: ``np.clip(cfrc_ext, -1, 1)`` in its humanoid and
     ant), and it is what makes the thesis's constant offsets reward long episodes on the v5 robots:
     unclipped, the static support force alone costs a standing v5 humanoid about 0.85 a step
-    against its +0.2 (docs/tasks.md).
+    against its +0.2 (docs/tasks.md). ``excess_over`` (N; ``impact_form="excess"``) replaces the
+    clip: −weight · Σ_b max(‖F_b‖ − excess_over, 0)², only the part of each body's force above
+    the robot's weight, so standing costs nothing and a hard landing costs its excess squared.
     """
+    if excess_over is not None:
+        over = np.maximum(np.linalg.norm(forces, axis=-1) - excess_over, 0.0)
+        return -weight * float(np.sum(over * over))
     f = forces if clip is None else np.clip(forces, -clip, clip)
     return -weight * float(np.sum(f * f))
+
+
+IMPACT_FORMS = ("clip", "excess")
+
+
+def _excess_over(model: Any, form: str, clip: float | None) -> float | None:
+    """The threshold of ``impact_form`` (None: the clipped or raw form): the robot's weight."""
+    if form not in IMPACT_FORMS:
+        raise ValueError(f"impact_form must be one of {', '.join(IMPACT_FORMS)}, got {form!r}")
+    if form == "clip":
+        return None
+    if clip != 1.0:
+        raise ValueError(
+            f"impact_form='excess' does not clip: leave impact_clip at 1.0, got {clip!r}"
+        )
+    return float(model.body_mass.sum()) * float(-model.opt.gravity[2])  # W = m g, N
 
 
 def _check_clip(clip: float | None) -> float | None:
@@ -268,6 +291,7 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):  # type: ignore[misc]
         ctrl_cost_weight: float = 1e-5,
         impact_cost_weight: float = 1e-5,
         impact_clip: float | None = 1.0,
+        impact_form: str = "clip",
         alive_bonus: float = 1.0,
         **kwargs: Any,
     ) -> None:
@@ -279,6 +303,8 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):  # type: ignore[misc]
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
         self.impact_clip = _check_clip(impact_clip)
+        self.impact_form = impact_form
+        self._impact_excess = _excess_over(self.model, impact_form, impact_clip)
         self.alive_bonus = alive_bonus
         self._feet = np.array([self.model.body(name).id for name in self.FEET])
 
@@ -293,7 +319,9 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):  # type: ignore[misc]
             "reward_forward": v_fwd,
             "reward_ctrl": -self.thesis_ctrl_cost_weight * float(u @ u),
             "reward_alive": 0.0 if terminated else self.alive_bonus,
-            "reward_impact": impact_penalty(f, self.impact_cost_weight, self.impact_clip),
+            "reward_impact": impact_penalty(
+                f, self.impact_cost_weight, self.impact_clip, self._impact_excess
+            ),
         }
 
 
@@ -331,6 +359,7 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):  # type: ignore[misc]
         ctrl_cost_weight: float = 1e-5,
         impact_cost_weight: float = 1e-5,
         impact_clip: float | None = 1.0,
+        impact_form: str = "clip",
         alive_bonus: float = 0.2,
         min_com_height: float = 0.8,
         **kwargs: Any,
@@ -346,6 +375,8 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):  # type: ignore[misc]
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
         self.impact_clip = _check_clip(impact_clip)
+        self.impact_form = impact_form
+        self._impact_excess = _excess_over(self.model, impact_form, impact_clip)
         self.alive_bonus = alive_bonus
         self.min_com_height = min_com_height
 
@@ -359,7 +390,9 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):  # type: ignore[misc]
         return {  # sec. 4.6.2 table, 3D biped locomotion
             "reward_forward": v_fwd,
             "reward_ctrl": -self.thesis_ctrl_cost_weight * float(u @ u),
-            "reward_impact": impact_penalty(f, self.impact_cost_weight, self.impact_clip),
+            "reward_impact": impact_penalty(
+                f, self.impact_cost_weight, self.impact_clip, self._impact_excess
+            ),
             "reward_alive": self.alive_bonus,
         }
 
@@ -385,6 +418,7 @@ class ThesisAnt(_Thesis3D, AntEnv):  # type: ignore[misc]
         ctrl_cost_weight: float = 1e-6,
         impact_cost_weight: float = 1e-3,
         impact_clip: float | None = 1.0,
+        impact_form: str = "clip",
         alive_bonus: float = 0.05,
         min_com_height: float = 0.2,
         **kwargs: Any,
@@ -399,6 +433,8 @@ class ThesisAnt(_Thesis3D, AntEnv):  # type: ignore[misc]
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
         self.impact_cost_weight = impact_cost_weight
         self.impact_clip = _check_clip(impact_clip)
+        self.impact_form = impact_form
+        self._impact_excess = _excess_over(self.model, impact_form, impact_clip)
         self.alive_bonus = alive_bonus
         self.min_com_height = min_com_height
 
@@ -419,7 +455,9 @@ class ThesisAnt(_Thesis3D, AntEnv):  # type: ignore[misc]
         return {  # sec. 4.6.2 table, quadruped locomotion
             "reward_forward": v_fwd,
             "reward_ctrl": -self.thesis_ctrl_cost_weight * float(u @ u),
-            "reward_impact": impact_penalty(f, self.impact_cost_weight, self.impact_clip),
+            "reward_impact": impact_penalty(
+                f, self.impact_cost_weight, self.impact_clip, self._impact_excess
+            ),
             "reward_alive": self.alive_bonus,
         }
 
