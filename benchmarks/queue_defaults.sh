@@ -27,6 +27,8 @@ T2="$D0 log_std_init=-0.5"
 # T3: T1 with Tianshou's critic as well: 20 full-batch Adam steps a batch (its batch size 99999),
 # not 20 epochs of minibatch 128 (8 steps each): the value fit was 44% of an iteration (#20).
 T3="$T1 vf_batch_size=99999"
+# T4: D0 with that critic (2,048-step batches of 8 envs): the critic change alone.
+T4="$D0 vf_batch_size=99999"
 horizon() {  # the one per-task preset the issue allows: Swimmer's γ (and its λ)
   [ "$1" = Swimmer-v5 ] && echo "gamma=0.9999 lam=0.99"
 }
@@ -37,6 +39,9 @@ for s in 100 101; do
     cells+=("-t1s $env $s 300000 $T1 $(horizon $env)")
     cells+=("-t3s $env $s 300000 $T3 $(horizon $env)")
   done
+done
+for s in 100 101; do
+  for env in $DEV; do cells+=("-t4s $env $s 300000 $T4 $(horizon $env)"); done
 done
 for s in 100 101; do
   for env in $DEV; do cells+=("-t2s $env $s 300000 $T2 $(horizon $env)"); done
