@@ -117,3 +117,21 @@ def test_fused_fvp_declines_other_networks():
         fused_analytic_fvp(FactoredCategoricalPolicy(obs_dim=3, sizes=(2, 2)), torch.randn(4, 3))
         is None
     )
+
+
+def test_fused_fvp_results_are_not_overwritten_by_later_calls():
+    """The product writes Jᵀw into one buffer kept between calls: each returned A v must be
+    its own tensor (CG keeps A p across iterations)."""
+    from optexp.core.optim.fisher import fused_analytic_fvp
+
+    torch.manual_seed(2)
+    policy = GaussianPolicy(obs_dim=3, act_dim=2, hidden=(5, 4), log_std=-0.3)
+    fvp = fused_analytic_fvp(policy, torch.randn(6, 3), damping=0.05)
+    assert fvp is not None
+    n = sum(p.numel() for p in policy.parameters())
+    v1, v2 = torch.randn(n), torch.randn(n)
+    first = fvp(v1)
+    kept = first.clone()
+    fvp(v2)
+    assert torch.equal(first, kept)
+    assert torch.equal(fvp(v1), kept)

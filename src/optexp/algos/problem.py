@@ -142,7 +142,7 @@ class PolicyGradientProblem:
             self.logp_old = self.dist_old.log_prob(batch.actions)
         # L(θ_old), set by gradient() from its forward pass (the line search's reference)
         self.objective_old: float | None = None
-        self._last_eval: tuple[tuple[int, ...], Distribution] | None = None
+        self._last_eval: tuple[tuple[int, ...], Distribution, Tensor] | None = None
 
     def _versions(self) -> tuple[int, ...]:
         """The parameters' in-place-modification counters: equal means θ has not moved."""
@@ -178,23 +178,33 @@ class PolicyGradientProblem:
 
     def divergence(self, dist: Distribution) -> Tensor:
         """D̄_KL (Eq. 14) or D_KL^max over the batch's states (Eq. 13)."""
-        kl = self.dist_old.kl(dist)
+        return self._reduce_kl(self.dist_old.kl(dist))
+
+    def _reduce_kl(self, kl: Tensor) -> Tensor:
         return kl.mean() if self.kl_kind == "mean" else kl.max()
 
     def evaluate(self) -> tuple[Tensor, Tensor]:
         """(L(θ), D(θ_old, θ)) at the policy's current parameters, from one forward pass."""
         dist = self.policy(self.batch.obs)
-        if not torch.is_grad_enabled():  # kept for dist_at_current(): the step's statistics
-            self._last_eval = (self._versions(), dist)
-        return self.surrogate(dist), self.divergence(dist)
+        if torch.is_grad_enabled():
+            return self.surrogate(dist), self.divergence(dist)
+        kl = self.dist_old.kl(dist)  # kept for at_current(): the step's statistics
+        self._last_eval = (self._versions(), dist, kl)
+        return self.surrogate(dist), self._reduce_kl(kl)
+
+    def at_current(self) -> tuple[Distribution, Tensor]:
+        """(π_θ, KL(π_old ‖ π_θ) per state ``[B]``) on the batch's states at the current θ,
+        without grad: the last evaluate()'s if θ has not moved since (the line search's
+        accepted step), else a new forward pass."""
+        if self._last_eval is not None and self._last_eval[0] == self._versions():
+            return self._last_eval[1], self._last_eval[2]
+        with torch.no_grad():
+            dist = self.policy(self.batch.obs)
+            return dist, self.dist_old.kl(dist)
 
     def dist_at_current(self) -> Distribution:
-        """π_θ on the batch's states at the current θ, without grad: the last evaluate()'s if θ
-        has not moved since (the line search's accepted step), else a new forward pass."""
-        if self._last_eval is not None and self._last_eval[0] == self._versions():
-            return self._last_eval[1]
-        with torch.no_grad():
-            return self.policy(self.batch.obs)
+        """π_θ on the batch's states at the current θ, without grad (see :meth:`at_current`)."""
+        return self.at_current()[0]
 
     def gradient(self) -> Tensor:
         """g = ∇_θ L(θ) at θ_old, flat ``[P]``; also sets :attr:`objective_old` = L(θ_old)."""

@@ -84,8 +84,8 @@ class StepRule(Protocol):
 
 def _after(problem: PolicyGradientProblem) -> tuple[float, float, float]:
     with torch.no_grad():
-        dist_new = problem.dist_at_current()  # the line search's last pass, where θ is there
-        kl = problem.dist_old.kl(dist_new)
+        # the line search's last pass and its per-state KL, where θ is there
+        dist_new, kl = problem.at_current()
         return float(kl.mean()), float(kl.max()), float(dist_new.entropy().mean())
 
 

@@ -65,10 +65,11 @@ def conjugate_gradient(
             it -= 1
             break
         alpha = rr / pAp
-        x = x + alpha * p
-        r = r - alpha * Ap
+        # in place, each product rounded before the sum as in x + αp (no fused multiply-add)
+        x.add_(torch.mul(p, alpha))
+        r.sub_(torch.mul(Ap, alpha))
         rr_new = float(r @ r)
-        p = r + (rr_new / rr) * p
+        p = p.mul(rr_new / rr).add_(r)  # r + βp: a new p, since Avp may keep the one it saw
         rr = rr_new
     xAx = float(x @ b - x @ r)
     return CGResult(x=x, xAx=xAx, residual=rr, iterations=it, nonpositive_curvature=bad)

@@ -152,7 +152,6 @@ def fused_analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> 
     for p in params:
         offsets[id(p)] = slice(i, i + p.numel())
         i += p.numel()
-    order = [id(p) for p in params]
     n = obs.shape[0]
     with torch.no_grad():
         h = [obs.reshape(n, -1)]
@@ -168,39 +167,41 @@ def fused_analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> 
             inv_var = torch.exp(-2.0 * log_std.detach())  # M on the means: 1/σ² (Eq. 21)
         else:
             p_old = torch.softmax(z, dim=-1)
-    ls_trainable = log_std is not None and log_std.requires_grad
-    shapes = [(w.shape, b.shape) for w, b in layers]
+    ls_slice = offsets[id(log_std)] if log_std is not None and log_std.requires_grad else None
+    # Per-call work is only the passes' own tensor operations: the slices of v and of the
+    # result, the transposed weights and the layer shapes are fixed here. Jᵀ w is written into
+    # one buffer through views (no concatenation); the returned A v is a new tensor.
+    v_slices = [(offsets[id(w)], w.shape, offsets[id(b)]) for w, b in layers]
+    w_t = [w.t() for w, _ in layers]
+    buf = torch.empty(i, dtype=params[0].dtype)
+    buf_w = [buf[offsets[id(w)]].view(w.shape) for w, _ in layers]
+    buf_b = [buf[offsets[id(b)]] for _, b in layers]
+    buf_ls = None if ls_slice is None else buf[ls_slice]
+    last = len(layers) - 1
 
     def fvp(v: Tensor) -> Tensor:
         with torch.no_grad():
-            vw = [
-                (v[offsets[id(w)]].view(sw), v[offsets[id(b)]].view(sb))
-                for (w, b), (sw, sb) in zip(layers, shapes, strict=True)
-            ]
             t: Tensor | None = None
             dz = v  # set in the loop
-            for k, ((w, _), (dw, db)) in enumerate(zip(layers, vw, strict=True)):
-                dz = torch.nn.functional.linear(h[k], dw, db)  # h δWᵀ + δb
+            for k, (sw, shape, sb) in enumerate(v_slices):
+                dz = torch.nn.functional.linear(h[k], v[sw].view(shape), v[sb])  # h δWᵀ + δb
                 if t is not None:
-                    dz = dz.addmm_(t, w.t())  # + δh W_lᵀ
-                if k + 1 < len(layers):
-                    t = deriv[k] * dz
+                    dz.addmm_(t, w_t[k])  # + δh W_lᵀ
+                if k < last:
+                    t = dz.mul_(deriv[k])  # δh_l = (1 − h_l²) ⊙ δz_l
             if gaussian:
-                g = dz * inv_var / n  # M J v on the means, over B
+                g = dz.mul_(inv_var).div_(n)  # M J v on the means, over B
             else:
                 pdz = p_old * dz
                 g = (pdz - p_old * pdz.sum(-1, keepdim=True)) / n  # (diag(p) − ppᵀ) J v
-            out: dict[int, Tensor] = {}
-            for k in range(len(layers) - 1, -1, -1):
-                w, b = layers[k]
-                out[id(w)] = (g.t() @ h[k]).reshape(-1)  # ∂W = gᵀ h
-                out[id(b)] = g.sum(0)
+            for k in range(last, -1, -1):
+                torch.mm(g.t(), h[k], out=buf_w[k])  # ∂W = gᵀ h
+                torch.sum(g, 0, out=buf_b[k])
                 if k > 0:
-                    g = (g @ w) * deriv[k - 1]
-            if ls_trainable:
-                assert log_std is not None
-                out[id(log_std)] = 2.0 * v[offsets[id(log_std)]]  # M = 2 on log σ, J = 1
-            return torch.cat([out[j] for j in order]) + damping * v
+                    g = torch.mm(g, layers[k][0]).mul_(deriv[k - 1])
+            if buf_ls is not None:
+                torch.mul(v[ls_slice], 2.0, out=buf_ls)  # M = 2 on log σ, J = 1
+            return buf + damping * v
 
     return fvp
 
