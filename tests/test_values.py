@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from torch import nn
 from torch.func import functional_call, jacrev
 
 from optexp.core.networks import flat_params
@@ -134,3 +135,55 @@ def test_trust_region_fit_of_a_linear_v_is_the_closed_form_step(cg_iters):
     other = torch.linalg.solve(A, g) if cg_iters == 1 else g
     cos = float(other @ expect) / float(other.norm() * expect.norm())
     assert cos < 0.99  # the two CG budgets give clearly different steps here
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("hidden", [(16, 8), (5,), ()])
+@pytest.mark.parametrize(("n", "batch_size"), [(300, 64), (77, 10), (1, 5)])
+def test_fused_adam_fit_equals_the_autograd_fit_bit_for_bit(dtype, hidden, n, batch_size):
+    """The hand-written Eq. (32) gradient and the foreach Adam give the parameters that
+    autograd with the per-parameter Adam gives, bit for bit, over epochs with a short last
+    minibatch."""
+    import copy
+
+    from optexp.models.values import fused_mse_gradient
+
+    torch.manual_seed(0)
+    vf = ValueFunction(obs_dim=3, hidden=hidden).to(dtype)
+    g = torch.Generator().manual_seed(1)
+    obs, targets = torch.randn(n, 3, dtype=dtype, generator=g), torch.randn(n, generator=g)
+    targets = (3.0 * targets).to(dtype)
+    fast_vf, ref_vf = copy.deepcopy(vf), copy.deepcopy(vf)
+    fast = ValueFitter(fast_vf, method="adam", iters=3, batch_size=batch_size, lr=1e-2, seed=4)
+    assert fast._fused_gradient is not None
+    fast.fit(obs, targets)
+    # the textbook loop: autograd's graph, the per-tensor Adam, an index per minibatch
+    opt = torch.optim.Adam(ref_vf.parameters(), lr=1e-2, foreach=False)
+    order = torch.Generator().manual_seed(4)
+    for _ in range(3):
+        perm = torch.randperm(n, generator=order)
+        for i in range(0, n, batch_size):
+            idx = perm[i : i + batch_size]
+            loss = (ref_vf(obs[idx]) - targets[idx]).pow(2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    for a, b in zip(fast_vf.parameters(), ref_vf.parameters(), strict=True):
+        assert torch.equal(a, b)
+    # and the gradient alone, against autograd's
+    fused_mse_gradient(fast_vf)(obs, targets)
+    mine = [p.grad.clone() for p in fast_vf.parameters()]
+    loss = (fast_vf(obs) - targets).pow(2).mean()
+    for m, r in zip(mine, torch.autograd.grad(loss, list(fast_vf.parameters())), strict=True):
+        assert torch.equal(m, r)
+
+
+def test_fused_gradient_declines_other_networks():
+    from optexp.models.values import fused_mse_gradient
+
+    vf = ValueFunction(obs_dim=3, hidden=(4,))
+    vf.net[1] = nn.ReLU()
+    assert fused_mse_gradient(vf) is None
+    frozen = ValueFunction(obs_dim=3, hidden=(4,))
+    frozen.net[0].weight.requires_grad_(False)
+    assert fused_mse_gradient(frozen) is None

@@ -29,6 +29,25 @@ def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], out_gain: float = 1.0)
     return nn.Sequential(*layers)
 
 
+def tanh_mlp_layers(net: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]] | None:
+    """(W, b) per layer if ``net`` is ``Sequential(Linear, (Tanh, Linear)*)`` with biases (the
+    networks of :func:`mlp`), else None: for the hand-written passes over such networks."""
+    if not isinstance(net, nn.Sequential):
+        return None
+    mods = list(net)
+    if not mods or len(mods) % 2 == 0:
+        return None
+    out: list[tuple[torch.Tensor, torch.Tensor]] = []
+    for i, m in enumerate(mods):
+        if i % 2 == 0:
+            if not isinstance(m, nn.Linear) or m.bias is None:
+                return None
+            out.append((m.weight, m.bias))
+        elif not isinstance(m, nn.Tanh):
+            return None
+    return out
+
+
 def trainable(module: nn.Module) -> list[torch.Tensor]:
     """The parameters an optimizer moves: those with ``requires_grad`` (frozen ones stay put)."""
     return [p for p in module.parameters() if p.requires_grad]

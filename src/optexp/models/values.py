@@ -22,7 +22,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from optexp.core.networks import flat_grad, trainable
+from optexp.core.networks import flat_grad, tanh_mlp_layers, trainable
 from optexp.core.optim.trust_region import trust_region_step
 from optexp.data import stat
 from optexp.models.torsos import head, torso_names
@@ -94,6 +94,54 @@ def gauss_newton_fvp(
     return fvp, v_old
 
 
+def fused_mse_gradient(vf: nn.Module) -> Callable[[Tensor, Tensor], None] | None:
+    """For a :class:`ValueFunction` on the ``mlp`` torso: ``(obs [B, ...], targets [B]) ->``
+    ∇_φ (1/B) Σ_n (V_φ(s_n) − V̂_n)² (Eq. 32) written into each parameter's ``.grad``; None for
+    any other network.
+
+    The forward and backward passes are written out layer by layer with the tensor operations
+    autograd runs for them (``addmm``; ``mm`` of gᵀ h and of g W; the bias sum; ``tanh_backward``
+    on the kept activations; the loss's ∂/∂V = (2/B)(V − V̂) with 1/B rounded first as in
+    the mean's backward), so the gradient equals autograd's bit for bit
+    (``tests/test_values.py``) without its graph, which at a minibatch of 128 costs more than the
+    arithmetic.
+    """
+    if type(vf) is not ValueFunction or not vf.flatten:
+        return None
+    layers = tanh_mlp_layers(vf.net)
+    if layers is None:
+        return None
+    params = list(vf.parameters())
+    layer_params = [t for wb in layers for t in wb]
+    if not all(p.requires_grad for p in params) or {id(p) for p in params} != {
+        id(t) for t in layer_params
+    }:
+        return None
+    grads = [torch.zeros_like(t) for t in layer_params]
+    last = len(layers) - 1
+
+    def gradient(obs: Tensor, targets: Tensor) -> None:
+        with torch.no_grad():
+            n = obs.shape[0]
+            h = [obs.reshape(n, -1)]
+            z = h[0]
+            for k, (w, b) in enumerate(layers):
+                z = torch.nn.functional.linear(h[k], w, b)
+                if k < last:
+                    h.append(torch.tanh(z))
+            inv_n = torch.ones((), dtype=z.dtype) / n  # the mean's backward: 1/B, then × 2e
+            g = ((z.squeeze(-1) - targets) * 2.0).mul_(inv_n).unsqueeze(-1)  # ∂(Eq. 32)/∂V
+            for k in range(last, -1, -1):
+                torch.mm(g.t(), h[k], out=grads[2 * k])  # ∂W = gᵀ h
+                torch.sum(g, 0, out=grads[2 * k + 1])  # ∂b
+                if k > 0:
+                    g = torch.ops.aten.tanh_backward(g @ layers[k][0], h[k])
+            for t, gr in zip(layer_params, grads, strict=True):
+                t.grad = gr
+
+    return gradient
+
+
 def explained_variance(pred: Tensor, target: Tensor) -> float:
     """1 − Var[target − pred] / Var[target] (1 is perfect, ≤ 0 is no better than a constant)."""
     var = float(target.var())
@@ -136,7 +184,12 @@ class ValueFitter:
         self.batch_size = batch_size
         self.cg_iters = cg_iters
         self.damping = damping
-        self.optimizer = torch.optim.Adam(vf.parameters(), lr=lr) if method == "adam" else None
+        # foreach: one multi-tensor kernel per Adam operation instead of one per parameter,
+        # the same arithmetic element by element (the same parameters bit for bit)
+        self.optimizer = (
+            torch.optim.Adam(vf.parameters(), lr=lr, foreach=True) if method == "adam" else None
+        )
+        self._fused_gradient = fused_mse_gradient(vf) if method == "adam" else None
         self.generator = torch.Generator().manual_seed(seed)
 
     def fit(self, obs: Tensor, targets: Tensor) -> ValueFitStats:
@@ -165,13 +218,19 @@ class ValueFitter:
     def _fit_adam(self, obs: Tensor, targets: Tensor) -> None:
         assert self.optimizer is not None
         n = obs.shape[0]
+        fused = self._fused_gradient
         for _ in range(self.iters):
             perm = torch.randperm(n, generator=self.generator)
+            # one gather per epoch; each minibatch is then a slice (the same rows, same order)
+            obs_e, targets_e = obs[perm], targets[perm]
             for i in range(0, n, self.batch_size):
-                idx = perm[i : i + self.batch_size]
-                loss = (self.vf(obs[idx]) - targets[idx]).pow(2).mean()  # Eq. (32)
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+                o, t = obs_e[i : i + self.batch_size], targets_e[i : i + self.batch_size]
+                if fused is not None:
+                    fused(o, t)  # Eq. (32)'s gradient, into .grad
+                else:
+                    loss = (self.vf(o) - t).pow(2).mean()  # Eq. (32)
+                    self.optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
                 self.optimizer.step()
 
     def _trust_region_step(self, obs: Tensor, targets: Tensor) -> float:
@@ -200,6 +259,8 @@ class ValueFitter:
     def load_state_dict(self, s: dict[str, Any]) -> None:
         if self.optimizer is not None and s["optimizer"] is not None:
             self.optimizer.load_state_dict(s["optimizer"])
+            for group in self.optimizer.param_groups:  # a checkpoint's own flag (older: None)
+                group["foreach"] = True
         self.generator.set_state(s["generator"])
 
 

@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterable
 import torch
 from torch import Tensor, nn
 
-from optexp.core.networks import flat_grad, trainable
+from optexp.core.networks import flat_grad, tanh_mlp_layers, trainable
 
 
 def _tensor_sum(terms: Iterable[Tensor]) -> Tensor:
@@ -95,24 +95,6 @@ def analytic_fvp(
     return fvp
 
 
-def _mlp_layers(net: nn.Module) -> list[tuple[Tensor, Tensor]] | None:
-    """(W, b) per layer if ``net`` is Linear (Tanh Linear)*, else None."""
-    if not isinstance(net, nn.Sequential):
-        return None
-    mods = list(net)
-    if not mods or len(mods) % 2 == 0:
-        return None
-    out: list[tuple[Tensor, Tensor]] = []
-    for i, m in enumerate(mods):
-        if i % 2 == 0:
-            if not isinstance(m, nn.Linear) or m.bias is None:
-                return None
-            out.append((m.weight, m.bias))
-        elif not isinstance(m, nn.Tanh):
-            return None
-    return out
-
-
 _FUSED_POLICIES = {
     "optexp.models.policies.GaussianPolicy": "mean_net",
     "optexp.models.policies.CategoricalPolicy": "logits_net",
@@ -135,7 +117,7 @@ def fused_analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> 
     attr = _FUSED_POLICIES.get(name)
     if attr is None or not getattr(policy, "flatten", False):
         return None
-    layers = _mlp_layers(getattr(policy, attr))
+    layers = tanh_mlp_layers(getattr(policy, attr))
     if layers is None:
         return None
     gaussian = attr == "mean_net"
