@@ -13,7 +13,11 @@ Reports (medians over interleaved repeats):
       the thesis's (analytic, 10% of the states, CG 10) and 5% of the states with CG 10;
   (e) with ``--sb3``: end-to-end steps/s ÷ Stable-Baselines3-contrib's TRPO (one environment, its
       default) with the same network (64-64 tanh), batch, CG iterations and damping, value epochs
-      and minibatch, KL limit and Fisher subsampling (goal ≥ 10).
+      and minibatch, KL limit and Fisher subsampling (goal ≥ 10): each optexp iteration is
+      followed by one of SB3's, the ratio is the median of the pairs' ratios, and SB3's
+      iteration is split into rollout collection and ``train``.
+
+``--parts`` picks the measurements (default ``d,b,c``; ``b`` includes ``e`` with ``--sb3``).
 """
 
 from __future__ import annotations
@@ -106,33 +110,60 @@ def update_cost(cfg, obs, act, adv, settings: dict[str, dict[str, Any]], repeats
     return out
 
 
-def sb3_rate(cfg, total: int, seed: int) -> float:
-    """Steps/s of SB3-contrib TRPO with optexp's settings (one environment, SB3's default)."""
-    import gymnasium as gym
-    from sb3_contrib import TRPO as SB3TRPO
+class SB3Runner:
+    """SB3-contrib TRPO with optexp's settings (one environment, SB3's default), stepped one
+    iteration (``n_steps`` transitions and one ``train``) at a time so that its iterations can
+    interleave with optexp's; each iteration's seconds in rollout collection and in ``train``
+    (policy step and critic epochs) are timed around SB3's own methods."""
 
-    torch.set_num_threads(1)
-    model = SB3TRPO(
-        "MlpPolicy",
-        gym.make(cfg.env),
-        n_steps=cfg.steps_per_iter,
-        batch_size=cfg.vf_batch_size,
-        gamma=cfg.gamma,
-        gae_lambda=cfg.lam,
-        cg_max_steps=cfg.cg_iters,
-        cg_damping=cfg.cg_damping,
-        n_critic_updates=cfg.vf_iters,
-        learning_rate=cfg.vf_lr,
-        target_kl=cfg.max_kl,
-        sub_sampling_factor=max(1, round(1.0 / cfg.fvp_subsample)),
-        policy_kwargs={"net_arch": {"pi": list(cfg.policy_hidden), "vf": list(cfg.vf_hidden)}},
-        seed=seed,
-        verbose=0,
-        device="cpu",
-    )
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=total)
-    return total / (time.perf_counter() - t0)
+    def __init__(self, cfg: Any, seed: int) -> None:
+        import gymnasium as gym
+        from sb3_contrib import TRPO as SB3TRPO
+
+        self.n = cfg.steps_per_iter
+        self.model = SB3TRPO(
+            "MlpPolicy",
+            gym.make(cfg.env),
+            n_steps=cfg.steps_per_iter,
+            batch_size=cfg.vf_batch_size,
+            gamma=cfg.gamma,
+            gae_lambda=cfg.lam,
+            cg_max_steps=cfg.cg_iters,
+            cg_damping=cfg.cg_damping,
+            n_critic_updates=cfg.vf_iters,
+            learning_rate=cfg.vf_lr,
+            target_kl=cfg.max_kl,
+            sub_sampling_factor=max(1, round(1.0 / cfg.fvp_subsample)),
+            policy_kwargs={"net_arch": {"pi": list(cfg.policy_hidden), "vf": list(cfg.vf_hidden)}},
+            seed=seed,
+            verbose=0,
+            device="cpu",
+        )
+        self.spent = {"collect_rollouts": 0.0, "train": 0.0}
+        for name in self.spent:
+            inner = getattr(self.model, name)
+
+            def timed(*a: Any, _inner: Any = inner, _name: str = name, **k: Any) -> Any:
+                t = time.perf_counter()
+                out = _inner(*a, **k)
+                self.spent[_name] += time.perf_counter() - t
+                return out
+
+            setattr(self.model, name, timed)
+        self.first = True
+
+    def iteration(self) -> dict[str, float]:
+        """One SB3 iteration: its wall, rollout and train seconds."""
+        for k in self.spent:
+            self.spent[k] = 0.0
+        t0 = time.perf_counter()
+        self.model.learn(total_timesteps=self.n, reset_num_timesteps=self.first)
+        self.first = False
+        return {
+            "wall": time.perf_counter() - t0,
+            "rollout": self.spent["collect_rollouts"],
+            "train": self.spent["train"],
+        }
 
 
 def main() -> None:
@@ -148,7 +179,9 @@ def main() -> None:
         "--set", nargs="*", default=[], metavar="KEY=VALUE", help="more config overrides"
     )
     ap.add_argument("--big-batch", type=int, default=50_000, help="batch size for (c) at scale")
+    ap.add_argument("--parts", default="d,b,c", help="measurements to run: d, b (and e), c")
     args = ap.parse_args()
+    parts = set(args.parts.split(","))
     torch.set_num_threads(1)
     extra: dict[str, Any] = dict(kv.split("=", 1) for kv in args.set)
     if args.num_envs:
@@ -172,26 +205,51 @@ def main() -> None:
     ref, raw, samp = [], [], []
     c = build(cfg)
     steps = max(cfg.steps_per_iter, 4096)
-    for r in range(args.repeats):
+    for r in range(args.repeats if "d" in parts else 0):
         ref.append(random_rate(args.env, 8, steps, seed=r, backend="gymnasium"))
         raw.append(random_rate(args.env, cfg.num_envs, steps, seed=r, backend=args.vec_env))
         t0 = time.perf_counter()
         c.algo.source.sampler.collect(c.policy, steps)
         samp.append(steps / (time.perf_counter() - t0))
-    res["sync8_random_steps_per_s"] = statistics.median(ref)
-    res["backend_random_steps_per_s"] = statistics.median(raw)
-    res["sampler_steps_per_s"] = statistics.median(samp)
-    res["backend_random_x_sync8"] = statistics.median(a / b for a, b in zip(raw, ref, strict=True))
-    res["sampler_x_sync8"] = statistics.median(a / b for a, b in zip(samp, ref, strict=True))
+    if ref:
+        res["sync8_random_steps_per_s"] = statistics.median(ref)
+        res["backend_random_steps_per_s"] = statistics.median(raw)
+        res["sampler_steps_per_s"] = statistics.median(samp)
+        res["backend_random_x_sync8"] = statistics.median(
+            a / b for a, b in zip(raw, ref, strict=True)
+        )
+        res["sampler_x_sync8"] = statistics.median(a / b for a, b in zip(samp, ref, strict=True))
 
-    # (b) time split over training iterations
+    # (b) time split over training iterations; (e) with --sb3 each one followed by one of
+    # SB3-contrib's (same batch), so that load changes hit both alike
     c = build(cfg)
-    rows = [iteration(c) for _ in range(args.iters)][2:]  # 2 warm-up iterations
-    for k in ("time_sampling", "time_policy", "time_value"):
+    sb3 = SB3Runner(cfg, 0) if args.sb3 else None
+    rows, walls, sb3_rows = [], [], []
+    for i in range(args.iters if "b" in parts else 0):
+        t0 = time.perf_counter()
+        row = iteration(c)
+        wall = time.perf_counter() - t0
+        theirs = sb3.iteration() if sb3 is not None else None
+        if i >= 2:  # 2 warm-up iterations each
+            rows.append(row)
+            walls.append(wall)
+            if theirs is not None:
+                sb3_rows.append(theirs)
+    for k in ("time_sampling", "time_policy", "time_value") if rows else ():
         res[k] = statistics.median(r[k] for r in rows)
-    tot = [r["time_sampling"] + r["time_policy"] + r["time_value"] for r in rows]
-    res["time_iteration"] = statistics.median(tot)
-    res["optexp_steps_per_s"] = statistics.median(cfg.steps_per_iter / t for t in tot)
+    if rows:
+        tot = [r["time_sampling"] + r["time_policy"] + r["time_value"] for r in rows]
+        res["time_iteration"] = statistics.median(tot)
+        res["time_iteration_wall"] = statistics.median(walls)
+        res["optexp_steps_per_s"] = statistics.median(cfg.steps_per_iter / t for t in walls)
+    if sb3_rows:
+        res["sb3_time_iteration"] = statistics.median(r["wall"] for r in sb3_rows)
+        res["sb3_time_rollout"] = statistics.median(r["rollout"] for r in sb3_rows)
+        res["sb3_time_train"] = statistics.median(r["train"] for r in sb3_rows)
+        res["sb3_steps_per_s"] = statistics.median(cfg.steps_per_iter / r["wall"] for r in sb3_rows)
+        res["speedup_vs_sb3"] = statistics.median(
+            r["wall"] / w for r, w in zip(sb3_rows, walls, strict=True)
+        )
 
     # (c) update cost vs one plain gradient on the same batch, then at the thesis's scale
     # (sec. 3.14: 50k-1M steps per iteration) on a synthetic batch of the same shapes
@@ -207,20 +265,19 @@ def main() -> None:
         "thesis": {"fisher": "analytic", "fvp_subsample": 0.1, "cg_iters": 10},
         "sub0.05_cg10": {"fisher": "analytic", "fvp_subsample": 0.05, "cg_iters": 10},
     }
-    for k, v in update_cost(cfg, obs, act, adv, settings, 3 * args.repeats).items():
-        res[k] = v
-    big = args.big_batch
-    g = torch.Generator().manual_seed(1)
-    obs_b = torch.randn(big, *obs.shape[1:], generator=g)
-    act_b = torch.randn(big, *act.shape[1:], generator=g)
-    adv_b = torch.randn(big, generator=g)
-    res["big_batch"] = big
-    for k, v in update_cost(cfg, obs_b, act_b, adv_b, settings, max(3, args.repeats)).items():
-        res[f"{k}_at_{big}"] = v
+    if "c" in parts:
+        for k, v in update_cost(cfg, obs, act, adv, settings, 3 * args.repeats).items():
+            res[k] = v
+        big = args.big_batch
+        g = torch.Generator().manual_seed(1)
+        obs_b = torch.randn(big, *obs.shape[1:], generator=g)
+        act_b = torch.randn(big, *act.shape[1:], generator=g)
+        adv_b = torch.randn(big, generator=g)
+        res["big_batch"] = big
+        for k, v in update_cost(cfg, obs_b, act_b, adv_b, settings, max(3, args.repeats)).items():
+            res[f"{k}_at_{big}"] = v
 
-    if args.sb3:
-        res["sb3_steps_per_s"] = sb3_rate(cfg, cfg.steps_per_iter * 6, 0)
-        res["speedup_vs_sb3"] = res["optexp_steps_per_s"] / res["sb3_steps_per_s"]
+    res["load_average_1min_end"] = os.getloadavg()[0]
 
     width = max(len(k) for k in res)
     for k, v in res.items():
