@@ -6,6 +6,7 @@
 #   QUEUE_PART=0 / QUEUE_PART=1: every other cell (two copies on two cores)
 #   PYTHONPATH=<a snapshot of src>: keep the code fixed while the worktree changes
 #   EVIDENCE="t1 d0": also the 1M-step cells of those candidates (seeds 0-4)
+#   SB3=1: then SB3-contrib's defaults on Reacher, Pusher and InvertedDoublePendulum (seeds 0-4)
 #
 # Screens (tags ending in "s") run 300k steps on the tuning seeds 100-101: they only eliminate
 # candidates. Evidence is 1M steps on seeds 0-4, which no screen used.
@@ -56,6 +57,13 @@ for s in 0 1 2 3 4; do
     done
   done
 done
+# SB3-contrib TRPO with its defaults on the development tasks that have no such run yet (the
+# goal's "ahead of SB3-contrib by two standard errors"): SB3=1 adds them, after the cells above.
+if [ -n "${SB3:-}" ]; then
+  for s in 0 1 2 3 4; do
+    for env in Reacher-v5 Pusher-v5 InvertedDoublePendulum-v5; do cells+=("sb3 $env $s 1000000"); done
+  done
+fi
 i=0
 for c in "${cells[@]}"; do
   i=$((i + 1))
@@ -63,11 +71,16 @@ for c in "${cells[@]}"; do
   # shellcheck disable=SC2086
   set -- $c
   tag=$1; env=$2; seed=$3; steps=$4; shift 4
-  dir="benchmarks/out/$env/optexp$tag-s$seed"
+  if [ "$tag" = sb3 ]; then dir="benchmarks/out/$env/sb3-s$seed"; else
+    dir="benchmarks/out/$env/optexp$tag-s$seed"; fi
   [ -f "$dir/final.json" ] && continue
   mkdir -p "benchmarks/out/$env"
   echo "$(date +%T) start $tag $env seed $seed $steps steps"
-  $B --lib optexp --env "$env" --seed "$seed" --steps "$steps" --tag="$tag" --set "$@" \
-    > "$dir.log" 2>&1 || echo "failed: $dir"
+  if [ "$tag" = sb3 ]; then
+    $B --lib sb3 --env "$env" --seed "$seed" --steps "$steps" > "$dir.log" 2>&1 || echo "failed: $dir"
+  else
+    $B --lib optexp --env "$env" --seed "$seed" --steps "$steps" --tag="$tag" --set "$@" \
+      > "$dir.log" 2>&1 || echo "failed: $dir"
+  fi
   echo "$(date +%T) done  $tag $env seed $seed"
 done
