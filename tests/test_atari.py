@@ -5,6 +5,8 @@ The long replay checks (1000 steps on each Table 1 game) run with OPTEXP_SLOW=1;
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import itertools
 import os
 
@@ -18,6 +20,7 @@ cv2 = pytest.importorskip("cv2")
 import gymnasium as gym  # noqa: E402
 
 from optexp.core.distributions import FactoredCategorical  # noqa: E402
+from optexp.data import FrameStacks  # noqa: E402
 from optexp.envs.atari import (  # noqa: E402
     TABLE1_GAMES,
     FactoredActions,
@@ -241,6 +244,26 @@ def test_cnn_parameter_count():
     assert torch.allclose(chunked, parts, rtol=1e-4, atol=1e-5)
 
 
+def test_cnn_reads_frame_stacks_chunk_by_chunk():
+    """FrameStacks through the CNN equal their gathered tensor, bit for bit, in the chunked
+    no-grad path (more than CHUNK rows) and with autograd."""
+    from optexp.models import cnn
+
+    torch.manual_seed(0)
+    frames = torch.randint(0, 256, (50, 84, 84), dtype=torch.uint8)
+    index = torch.randint(0, 50, (cnn.CHUNK + 7, 4))
+    fs = FrameStacks(frames=frames, index=index)
+    vf = ValueFunction(1, hidden=(20,), torso="cnn", obs_shape=(4, 84, 84))
+    with torch.no_grad():
+        assert torch.equal(vf(fs), vf(fs.tensor()))
+    assert torch.equal(vf(fs[:9]), vf(fs.tensor()[:9]))
+    assert fs.reshape(-1, 4, 84, 84).shape == fs.shape
+    with pytest.raises(ValueError, match="keeps the stack and frame dimensions"):
+        fs.reshape(-1, 84, 84)
+    with pytest.raises(TypeError, match="single stack"):
+        fs[0]
+
+
 @pytest.mark.parametrize("sizes", [(3, 3, 2), (3, 2)])
 def test_factored_kl_and_fisher_against_explicit_joint_and_hessian(sizes):
     """KL over factors = KL of the explicit product distribution (enumeration); the Fisher
@@ -271,16 +294,132 @@ def test_factored_kl_and_fisher_against_explicit_joint_and_hessian(sizes):
 # --- uint8 storage ------------------------------------------------------------------------------
 
 
-def test_batch_keeps_frames_uint8():
-    env = make_env("pong", 4, seed=0)
+@functools.cache
+def _frame_batches(store: bool, *, batches: int = 2, steps: int = 128, n: int = 2):
+    """Two consecutive batches of random-policy Pong (episodes cut at 200 frames = 50 agent
+    steps, so resets and truncations fall inside them), stored with or without frames."""
+    torch.manual_seed(0)
+    env = make_env("pong", n, seed=0, max_frames=200)
     pi = make_policy(env.single_observation_space, env.single_action_space, (20,), torso="cnn")
-    batch = SinglePathSampler(env=env, seed=0).collect(pi, 64)
-    assert batch.obs.dtype == torch.uint8 and batch.next_obs.dtype == torch.uint8
-    assert batch.obs.shape == (16, 4, 4, 84, 84)
-    frame_bytes = batch.obs.numel() * batch.obs.element_size()
-    assert frame_bytes == 64 * 4 * 84 * 84  # one byte a pixel (float32 would be 4)
-    assert batch.actions.shape == (16, 4, 2)
+    sampler = SinglePathSampler(env=env, seed=0, store_frames=store)
+    out = [sampler.collect(pi, steps) for _ in range(batches)]
     env.close()
+    return pi, out
+
+
+def test_frame_storage_gives_the_same_observations():
+    """Frames stored once (FrameStacks) gather to exactly the stacks of the full layout, in
+    obs and next_obs, across resets, truncations and the carry-over into the next batch."""
+    _, full = _frame_batches(False)
+    _, once = _frame_batches(True)
+    for a, b in zip(full, once, strict=True):
+        assert isinstance(b.obs, FrameStacks) and isinstance(b.next_obs, FrameStacks)
+        assert not isinstance(a.obs, FrameStacks)
+        assert b.obs.shape == a.obs.shape == (64, 2, 4, 84, 84) and b.obs.dtype == torch.uint8
+        assert bool((a.terminated | a.truncated).any())  # resets inside the batch
+        assert torch.equal(b.obs.tensor(), a.obs) and torch.equal(b.next_obs.tensor(), a.next_obs)
+        for k in ("actions", "log_probs", "rewards", "terminated", "truncated", "timesteps"):
+            assert torch.equal(getattr(a, k), getattr(b, k)), k
+        assert a.episode_returns == b.episode_returns
+        # flat views and selections as the update takes them
+        fa, fb = a.flat(a.obs), b.flat(b.obs)
+        idx = torch.tensor([5, 0, 77, 3])
+        assert torch.equal(fb[idx].tensor(), fa[idx]) and torch.equal(fb[2:9].tensor(), fa[2:9])
+        keep = a.terminated | a.truncated
+        assert torch.equal(b.obs[keep].tensor(), a.obs[keep])
+
+
+def test_frame_storage_gives_the_same_update():
+    """The update reads the same numbers: GAE, the surrogate's gradient, the Fisher-vector
+    product on a subsample, the line search's evaluation and an Adam value fit, bit for bit."""
+    import copy
+
+    from optexp.algos.problem import PolicyGradientProblem
+    from optexp.models.values import ValueFitter
+    from optexp.sampling.gae import SinglePathGAE
+
+    results = []
+    for store in (False, True):
+        torch.manual_seed(0)
+        env = make_env("pong", 2, seed=0, max_frames=200)
+        space = env.single_observation_space
+        pi = make_policy(space, env.single_action_space, (20,), torso="cnn")
+        vf = ValueFunction(1, hidden=(20,), torso="cnn", obs_shape=tuple(space.shape))
+        sampler = SinglePathSampler(env=env, seed=0, store_frames=store)
+        src = SinglePathGAE(sampler=sampler, vf=vf, steps=128, gamma=0.99, lam=0.95)
+        src.collect(pi)
+        sample = src.collect(pi)  # the second batch: frames carried over
+        prob = PolicyGradientProblem(
+            policy=pi, batch=sample.batch, fvp_subsample=0.5,
+            generator=torch.Generator().manual_seed(1),
+        )  # fmt: skip
+        g = prob.gradient()
+        fvp = prob.fisher_product()(torch.ones_like(g))
+        with torch.no_grad():
+            surr, kl = prob.evaluate()
+        fit = copy.deepcopy(vf)
+        stats = ValueFitter(fit, method="adam", iters=1, batch_size=32).fit(
+            sample.value_obs, sample.value_targets
+        )
+        results.append((sample, g, fvp, surr, kl, stats, [p.detach() for p in fit.parameters()]))
+        env.close()
+    (s0, *r0), (s1, *r1) = results
+    assert isinstance(s1.batch.obs, FrameStacks) and not isinstance(s0.batch.obs, FrameStacks)
+    assert torch.equal(s0.batch.scores, s1.batch.scores)
+    assert torch.equal(s0.value_targets, s1.value_targets)
+    for x, y in zip(r0[:4], r1[:4], strict=True):
+        assert torch.equal(x, y)
+    np.testing.assert_equal(dataclasses.asdict(r0[4]), dataclasses.asdict(r1[4]))  # NaN == NaN
+    for x, y in zip(r0[5], r1[5], strict=True):
+        assert torch.equal(x, y)
+
+
+FRAME = 84 * 84  # bytes of one uint8 frame
+
+
+def test_batch_memory_fits_one_gigabyte_per_100k_steps():
+    """A batch holds each frame once: about (T + S)·N frames plus ~100 bytes a step of indices,
+    actions and rewards, i.e. < 10 KB a step (1 GB for Table 3's 100K steps; the full layout
+    of obs and next_obs stacks is 2 · 4 · 7,056 = 56 KB a step, 5.6 GB)."""
+    (_, (full, _)), (_, (once, _)) = _frame_batches(False), _frame_batches(True)
+    steps, n, s = once.num_steps, 2, 4
+    assert full.nbytes >= 2 * steps * s * FRAME  # the old layout
+    resets = int((once.terminated | once.truncated).sum())
+    frames_needed = (steps + s * n + s * resets) * FRAME
+    overhead = once.nbytes - frames_needed
+    spare = 2 * s * n * FRAME  # the recorder's room for resets, allocated once a batch
+    assert 0 <= overhead <= steps * 100 + spare, overhead
+    per_step = (once.nbytes - s * n * FRAME - spare) / steps
+    assert per_step * 100_000 < 1e9, per_step
+    assert once.nbytes * 5 < full.nbytes
+
+
+@SLOW
+def test_table3_batch_memory():
+    """A real 100K-step batch (Table 3's single-path size) within 1 GB."""
+    env = make_env("pong", 8, seed=0)
+    pi = make_policy(env.single_observation_space, env.single_action_space, (20,), torso="cnn")
+    batch = SinglePathSampler(env=env, seed=0).collect(pi, 100_000)
+    assert batch.num_steps == 100_000 and batch.nbytes < 1e9, batch.nbytes
+    env.close()
+
+
+def test_frame_storage_refuses_stacks_that_do_not_shift():
+    """A backend whose stacks are not shifted by a frame each step raises, never guesses."""
+    from optexp.sampling.frames import FrameRecorder
+
+    rng = np.random.default_rng(0)
+    first = rng.integers(0, 255, (2, 4, 8, 8), dtype=np.uint8)
+    rec = FrameRecorder(first_obs=first, steps=3)
+    ok = np.concatenate([first[:, 1:], rng.integers(0, 255, (2, 1, 8, 8), dtype=np.uint8)], 1)
+    rec.record(ok, ok, np.zeros(2, bool))
+    bad = np.concatenate([ok[:, 1:], ok[:, :1]], 1)
+    bad[1, 0] += 1  # copy 1's oldest frame is not copy 1's previous second frame
+    with pytest.raises(EnvError, match=r"copies \[1\] at step 1"):
+        rec.record(bad, bad, np.zeros(2, bool))
+    env = make_env("CartPole-v1", 2, seed=0)
+    with pytest.raises(ValueError, match="store_frames=True needs uint8 frame stacks"):
+        SinglePathSampler(env=env, seed=0, store_frames=True)
 
 
 # --- state cloning --------------------------------------------------------------------------

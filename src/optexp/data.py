@@ -1,6 +1,8 @@
 """The data types that flow between the layers (a leaf module: it imports nothing of optexp).
 
 * :class:`Batch` — the time-major rollout a sampler collects (``[T, N, ...]``).
+* :class:`FrameStacks` — stacked frames stored once: ``[..., S, H, W]`` observations as unique
+  ``[F, H, W]`` uint8 frames plus ``[..., S]`` indices, gathered chunk by chunk by the networks.
 * :class:`UpdateBatch` — the flat batch a policy update reads (``[B, ...]``); advantage
   estimation turns a :class:`Batch` into one, and the vine sampler produces one directly, so
   every policy update reads one type.
@@ -12,6 +14,7 @@
   is one column with a one-line description and, if the console shows it, a header and format.
 
 Observations keep the dtype the environment gives (uint8 frames stay uint8 until the network).
+:data:`Obs` is either a tensor or :class:`FrameStacks`.
 """
 
 from __future__ import annotations
@@ -19,9 +22,10 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import MISSING, dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, TypeAlias, overload
 
 import numpy as np
+import torch
 from torch import Tensor
 
 _DOC = "optexp.column"
@@ -80,15 +84,105 @@ def columns_of(*records: type) -> tuple[Column, ...]:
     return tuple(out)
 
 
+class FrameStacks:
+    """Observations that are stacks of frames, each frame stored once (Atari, sec. 3.8.2).
+
+    Consecutive observations of one environment share ``S − 1`` frames: a step adds one new
+    frame, not a new stack. ``frames [F, H, W]`` holds each distinct frame once and ``index
+    [..., S]`` (int64) says which frames, oldest first, make each observation; the observations
+    are ``frames[index]``, of shape ``[..., S, H, W]``. Indexing the leading dimensions
+    (``x[idx]``, ``x.reshape(-1, S, H, W)``) selects indices and copies no frames; a network
+    gathers real tensors with :meth:`tensor`, a chunk at a time (:class:`optexp.models.cnn.
+    ConvTorso`). Several ``FrameStacks`` (a batch's ``obs`` and ``next_obs``) may share one
+    ``frames`` tensor.
+
+    Args:
+        frames: ``[F, H, W]`` the distinct frames (any dtype; uint8 for Atari).
+        index: ``[..., S]`` int64 indices into ``frames``.
+    """
+
+    def __init__(self, *, frames: Tensor, index: Tensor) -> None:
+        if frames.dim() != 3:
+            raise ValueError(f"frames must be [F, H, W], got shape {tuple(frames.shape)}")
+        if index.dtype != torch.int64 or index.dim() < 1:
+            raise ValueError(
+                f"index must be an int64 tensor [..., S], got {index.dtype} {tuple(index.shape)}"
+            )
+        self.frames = frames
+        self.index = index
+
+    @property
+    def shape(self) -> torch.Size:
+        """``[..., S, H, W]``, the shape of :meth:`tensor`."""
+        return torch.Size((*self.index.shape, *self.frames.shape[1:]))
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.frames.dtype
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+    def dim(self) -> int:
+        return self.index.dim() + 2
+
+    def __getitem__(self, key: Any) -> FrameStacks:
+        """Select along the leading dimensions (slices, index tensors, boolean masks); the
+        stack and frame dimensions are kept whole."""
+        if isinstance(key, int):
+            raise TypeError("FrameStacks[int] is a single stack: index with a slice or a tensor")
+        index = self.index[key]
+        if index.dim() < 1 or index.shape[-1] != self.index.shape[-1]:
+            raise IndexError(
+                f"FrameStacks indexes only its leading dimensions {tuple(self.index.shape[:-1])}"
+            )
+        return FrameStacks(frames=self.frames, index=index)
+
+    def reshape(self, *shape: int) -> FrameStacks:
+        """A new shape of the leading dimensions; the last three (S, H, W) must stay."""
+        if len(shape) == 1 and isinstance(shape[0], tuple | list | torch.Size):
+            shape = tuple(shape[0])
+        tail = tuple(self.shape[-3:])
+        if len(shape) < 3 or tuple(shape[-3:]) != tail:
+            raise ValueError(
+                f"FrameStacks.reshape keeps the stack and frame dimensions {tail}, got {shape}"
+            )
+        return FrameStacks(frames=self.frames, index=self.index.reshape(*shape[:-3], tail[0]))
+
+    def tensor(self) -> Tensor:
+        """The observations as one tensor ``[..., S, H, W]`` (copies the frames)."""
+        flat = self.index.reshape(-1)
+        return self.frames.index_select(0, flat).view(self.shape)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the frames and the index (frames shared with another object count here
+        too; :meth:`Batch.nbytes` counts shared storage once)."""
+        return _nbytes(self.frames) + _nbytes(self.index)
+
+
+Obs: TypeAlias = Tensor | FrameStacks
+
+
+def as_tensor(x: Obs) -> Tensor:
+    """The observations as a tensor (:meth:`FrameStacks.tensor` gathers the frames)."""
+    return x.tensor() if isinstance(x, FrameStacks) else x
+
+
+def _nbytes(t: Tensor) -> int:
+    return t.untyped_storage().nbytes()
+
+
 @dataclass
 class Batch:
     """A time-major batch of ``T`` steps from ``N`` environments.
 
     Attributes:
         obs: ``[T, N, *obs_shape]`` the (normalized) observations the policy acted on: float32,
-            or the environment's own dtype (uint8 frames) when no normalizer applies.
-        next_obs: ``[T, N, *obs_shape]`` (dtype as ``obs``) the state each step reached, before
-            any reset: the bootstrap state at a truncation.
+            or the environment's own dtype (uint8 frames) when no normalizer applies; stacked
+            frames may come as :class:`FrameStacks` (each frame stored once).
+        next_obs: ``[T, N, *obs_shape]`` (dtype and type as ``obs``) the state each step
+            reached, before any reset: the bootstrap state at a truncation.
         actions: ``[T, N, act_dim]`` float32 (continuous), ``[T, N]`` or ``[T, N, k]`` int64.
         log_probs: ``[T, N]`` log π_old(a_t|s_t) at sampling time.
         rewards: ``[T, N]`` float32, the environment's raw rewards.
@@ -99,8 +193,8 @@ class Batch:
         episode_lengths: their lengths.
     """
 
-    obs: Tensor
-    next_obs: Tensor
+    obs: Obs
+    next_obs: Obs
     actions: Tensor
     log_probs: Tensor
     rewards: Tensor
@@ -115,9 +209,28 @@ class Batch:
         """T × N, the number of environment steps in the batch."""
         return int(self.rewards.numel())
 
-    def flat(self, x: Tensor) -> Tensor:
+    @overload
+    def flat(self, x: Tensor) -> Tensor: ...
+    @overload
+    def flat(self, x: FrameStacks) -> FrameStacks: ...
+    @overload
+    def flat(self, x: Obs) -> Obs: ...
+    def flat(self, x: Obs) -> Obs:
         """``[T, N, ...] -> [T·N, ...]``."""
         return x.reshape(-1, *x.shape[2:])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the batch holds in tensors, each storage counted once (``obs`` and
+        ``next_obs`` share their frames or, without frame storage, are two copies)."""
+        seen: dict[int, int] = {}
+        for f in dataclasses.fields(self):
+            x = getattr(self, f.name)
+            for t in (x.frames, x.index) if isinstance(x, FrameStacks) else (x,):
+                if isinstance(t, Tensor):
+                    st = t.untyped_storage()
+                    seen[st.data_ptr()] = st.nbytes()
+        return sum(seen.values())
 
 
 Estimator = Literal["importance", "self_normalized", "exact_sum"]
@@ -129,7 +242,8 @@ class UpdateBatch:
     """The one flat batch a policy update reads, from any sampler (single path or vine).
 
     Attributes:
-        obs: ``[B, *obs_shape]`` the states s_n the policy acted on (normalized).
+        obs: ``[B, *obs_shape]`` the states s_n the policy acted on (normalized; a tensor or
+            :class:`FrameStacks`).
         actions: ``[B, *act_shape]`` the actions a_n.
         scores: ``[B]`` Â_n (``importance``: single path with GAE, Eq. 35) or Q̂(s_n, a_n)
             (``self_normalized`` / ``exact_sum``: vine, sec. 3.5.2).
@@ -146,7 +260,7 @@ class UpdateBatch:
             ``scores`` (None: unknown); TRPO's step compares the scores' spread with it.
     """
 
-    obs: Tensor
+    obs: Obs
     actions: Tensor
     scores: Tensor
     weights: Tensor | None = None
@@ -215,5 +329,5 @@ class Sample:
     batch: UpdateBatch
     env_steps: int
     episodes: EpisodeStats
-    value_obs: Tensor | None = None
+    value_obs: Obs | None = None
     value_targets: Tensor | None = None

@@ -15,12 +15,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from optexp.data import Batch
+from optexp.data import Batch, FrameStacks, Obs, as_tensor
 from optexp.errors import NonFiniteError
 
 
-def _first_bad(x: torch.Tensor) -> tuple[int, list[int]] | None:
+def _first_bad(x: Obs) -> tuple[int, list[int]] | None:
     """``x [T, N, ...]``: the first step ``t`` with a non-finite entry and the envs bad there."""
+    if isinstance(x, FrameStacks):
+        if not x.dtype.is_floating_point or bool(torch.isfinite(x.frames).all()):
+            return None  # integer frames (Atari's uint8) are always finite
+        x = as_tensor(x)
     bad = ~torch.isfinite(x.reshape(x.shape[0], x.shape[1], -1)).all(-1)  # [T, N]
     rows = torch.nonzero(bad.any(1)).flatten()
     if rows.numel() == 0:

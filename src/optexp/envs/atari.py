@@ -345,6 +345,7 @@ class AtariVecEnv:
         )
         self.single_observation_space = self.env.single_observation_space
         self.single_action_space = self.actions.space()
+        self.frame_stack = opts.stack  # observations stack the last S frames, oldest first
         self.log = _EpisodeLog(n=num_envs, base=0)
         self.obs: np.ndarray | None = None
         self._all = np.arange(num_envs)
@@ -479,6 +480,7 @@ class AtariCloneVecEnv:
         self.tokens = [next(_instances) for _ in range(num_envs)]
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.actions.space()
+        self.frame_stack = opts.stack  # observations stack the last S frames, oldest first
         self.log = _EpisodeLog(n=num_envs, base=0)
         shape = tuple(self.single_observation_space.shape or ())
         self.obs = np.zeros((num_envs, *shape), np.uint8)

@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from optexp.data import FrameStacks, Obs, as_tensor
 from optexp.errors import ConfigError
 from optexp.models.torsos import register_torso
 
@@ -42,7 +43,8 @@ def _out(n: int, k: int, s: int) -> int:
 class ConvTorso(nn.Module):
     """``[B, C, H, W]`` frames (uint8 0-255 or float) -> ``[B, F]`` features (see the module
     docstring). Without autograd the batch is processed in chunks of :data:`CHUNK` rows, so a
-    100K-frame batch never becomes one float32 tensor."""
+    100K-frame batch never becomes one float32 tensor; frames stored once
+    (:class:`~optexp.data.FrameStacks`) are gathered a chunk at a time."""
 
     def __init__(self, *, obs_shape: tuple[int, ...], fc: Sequence[int]) -> None:
         super().__init__()
@@ -76,9 +78,13 @@ class ConvTorso(nn.Module):
             x = torch.relu(fc(x))
         return x
 
-    def forward(self, x: Tensor) -> Tensor:
-        if torch.is_grad_enabled() or x.shape[0] <= CHUNK:
-            return self._forward(x)
+    def forward(self, x: Obs) -> Tensor:
+        """``x``: a tensor or :class:`~optexp.data.FrameStacks` (gathered chunk by chunk)."""
+        n = x.shape[0]
+        if torch.is_grad_enabled() or n <= CHUNK:
+            return self._forward(as_tensor(x))
+        if isinstance(x, FrameStacks):
+            return torch.cat([self._forward(x[i : i + CHUNK].tensor()) for i in range(0, n, CHUNK)])
         return torch.cat([self._forward(c) for c in torch.split(x, CHUNK)])
 
 

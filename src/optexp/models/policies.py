@@ -7,15 +7,17 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import nn
 
 from optexp.core.distributions import Categorical, DiagGaussian, FactoredCategorical
+from optexp.data import Obs, as_tensor
 from optexp.models.torsos import head
 
 
-def _prep(obs: Tensor, flatten: bool) -> Tensor:
-    """``[B, *obs_shape]`` as the torso reads it: flattened for the MLP, as is otherwise."""
-    return obs.reshape(obs.shape[0], -1) if flatten else obs
+def _prep(obs: Obs, flatten: bool) -> Obs:
+    """``[B, *obs_shape]`` as the torso reads it: flattened for the MLP (frames stored once are
+    gathered), as is otherwise (the CNN gathers :class:`~optexp.data.FrameStacks` itself)."""
+    return as_tensor(obs).reshape(obs.shape[0], -1) if flatten else obs
 
 
 class GaussianPolicy(nn.Module):
@@ -39,7 +41,7 @@ class GaussianPolicy(nn.Module):
         self.mean_net = head(torso, obs_shape or (obs_dim,), hidden, act_dim, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std)))
 
-    def forward(self, obs: Tensor) -> DiagGaussian:
+    def forward(self, obs: Obs) -> DiagGaussian:
         """``obs [B, *obs_shape]`` -> a distribution with mean ``[B, act_dim]``."""
         return DiagGaussian(self.mean_net(_prep(obs, self.flatten)), self.log_std)
 
@@ -60,7 +62,7 @@ class CategoricalPolicy(nn.Module):
         self.flatten = torso == "mlp"
         self.logits_net = head(torso, obs_shape or (obs_dim,), hidden, n, out_gain=0.01)
 
-    def forward(self, obs: Tensor) -> Categorical:
+    def forward(self, obs: Obs) -> Categorical:
         """``obs [B, *obs_shape]`` -> logits ``[B, n]``."""
         return Categorical(self.logits_net(_prep(obs, self.flatten)))
 
@@ -84,7 +86,7 @@ class FactoredCategoricalPolicy(nn.Module):
             torso, obs_shape or (obs_dim,), hidden, sum(self.sizes), out_gain=0.01
         )
 
-    def forward(self, obs: Tensor) -> FactoredCategorical:
+    def forward(self, obs: Obs) -> FactoredCategorical:
         """``obs [B, *obs_shape]`` -> logits ``[B, Σ sizes]`` (one block per factor)."""
         return FactoredCategorical(self.logits_net(_prep(obs, self.flatten)), self.sizes)
 

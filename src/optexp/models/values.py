@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from optexp.core.networks import flat_grad, trainable
 from optexp.core.optim.trust_region import trust_region_step
-from optexp.data import stat
+from optexp.data import Obs, as_tensor, stat
 from optexp.models.torsos import head, torso_names
 from optexp.options import Choice, Int, Real, Sizes, option
 
@@ -49,8 +49,9 @@ class ValueFunction(nn.Module):
         self.flatten = torso == "mlp"
         self.net = head(torso, obs_shape or (obs_dim,), hidden, 1, out_gain=1.0)
 
-    def forward(self, obs: Tensor) -> Tensor:
-        x = obs.reshape(obs.shape[0], -1) if self.flatten else obs
+    def forward(self, obs: Obs) -> Tensor:
+        """``obs [B, *obs_shape]`` (a tensor or :class:`~optexp.data.FrameStacks`) -> ``[B]``."""
+        x = as_tensor(obs).reshape(obs.shape[0], -1) if self.flatten else obs
         return self.net(x).squeeze(-1)
 
 
@@ -70,7 +71,7 @@ class ValueFitStats:
 
 
 def gauss_newton_fvp(
-    vf: nn.Module, obs: Tensor, sigma2: float, damping: float
+    vf: nn.Module, obs: Obs, sigma2: float, damping: float
 ) -> tuple[Callable[[Tensor], Tensor], Tensor]:
     """The Hessian at φ_old of Eq. (33)'s divergence, ``v -> JᵀJ v / (Nσ²) + (damping/σ²) v``
     (Eq. 34's Gauss-Newton matrix; j_n = ∇_φ V_φ(s_n)), and V_φold(obs) ``[N]``.
@@ -139,7 +140,7 @@ class ValueFitter:
         self.optimizer = torch.optim.Adam(vf.parameters(), lr=lr) if method == "adam" else None
         self.generator = torch.Generator().manual_seed(seed)
 
-    def fit(self, obs: Tensor, targets: Tensor) -> ValueFitStats:
+    def fit(self, obs: Obs, targets: Tensor) -> ValueFitStats:
         """Fit V to ``targets [B]`` on ``obs [B, ...]``.
 
         ``vf_explained_variance`` is measured *before* the fit, i.e. for the V that the policy
@@ -162,7 +163,7 @@ class ValueFitter:
             vf_divergence=divergence,
         )
 
-    def _fit_adam(self, obs: Tensor, targets: Tensor) -> None:
+    def _fit_adam(self, obs: Obs, targets: Tensor) -> None:
         assert self.optimizer is not None
         n = obs.shape[0]
         for _ in range(self.iters):
@@ -174,7 +175,7 @@ class ValueFitter:
                 loss.backward()
                 self.optimizer.step()
 
-    def _trust_region_step(self, obs: Tensor, targets: Tensor) -> float:
+    def _trust_region_step(self, obs: Obs, targets: Tensor) -> float:
         """One solve of Eq. (34) from φ_old, rescaled to ε and line-searched; returns D."""
         params = trainable(self.vf)
         with torch.no_grad():

@@ -2,7 +2,9 @@
 
 Episodes continue across batches; a batch that ends mid-episode bootstraps from V(s_T), so
 ``n_steps`` need not be a multiple of the episode length. Inference is batched over the ``N``
-environments: one forward pass per vector step, not one per observation.
+environments: one forward pass per vector step, not one per observation. Stacked uint8 frames
+(Atari) are stored once a batch (:mod:`optexp.sampling.frames`): ``obs`` and ``next_obs`` come
+as :class:`~optexp.data.FrameStacks`.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from torch import nn
 from optexp.core.normalization import Identity, Normalizer, RunningNormalizer
 from optexp.data import Batch
 from optexp.envs.base import VecEnv
+from optexp.sampling.frames import FrameRecorder, frame_stack_of
 from optexp.sampling.numpy_actor import NumpyActor
 
 
@@ -34,6 +37,9 @@ class SinglePathSampler:
             running standard deviation :attr:`return_scale` reports (None: not tracked).
         numpy_inference: act with a numpy copy of the policy when it is a plain tanh MLP
             (several times faster per vector step; see :mod:`optexp.sampling.numpy_actor`).
+        store_frames: keep stacked uint8 frames once a batch (:class:`FrameRecorder`): None
+            (default) where the env declares ``frame_stack`` and observations are not
+            normalized, False never, True always (``ValueError`` where it cannot).
     """
 
     def __init__(
@@ -45,6 +51,7 @@ class SinglePathSampler:
         numpy_inference: bool = True,
         reward_scale_gamma: float | None = None,
         return_gamma: float | None = None,
+        store_frames: bool | None = None,
     ) -> None:
         self.env = env
         self.normalizer = normalizer if normalizer is not None else Identity()
@@ -63,6 +70,16 @@ class SinglePathSampler:
         space = env.single_action_space
         self.continuous = isinstance(space, gym.spaces.Box)
         self.act_shape = tuple(space.shape) if space.shape is not None else ()
+        stack = frame_stack_of(env, self.raw_obs)
+        can = stack is not None and isinstance(self.normalizer, Identity)
+        if store_frames and not can:
+            raise ValueError(
+                "store_frames=True needs uint8 frame stacks [N, S, H, W] from an env that "
+                f"declares frame_stack (got observations {self.raw_obs.dtype} "
+                f"{self.raw_obs.shape[1:]}, frame_stack {getattr(env, 'frame_stack', None)}) "
+                "and no observation normalizer"
+            )
+        self.store_frames = can if store_frames is None else store_frames
 
     def collect(self, policy: nn.Module, n_steps: int) -> Batch:
         """Run ``ceil(n_steps / N)`` vector steps of ``policy`` and return the batch."""
@@ -73,9 +90,11 @@ class SinglePathSampler:
         T = -(-n_steps // n)
         obs_shape = self.raw_obs.shape[1:]
         o = norm(self.raw_obs)
+        frames = FrameRecorder(first_obs=o, steps=T) if self.store_frames else None
         # the normalized dtype: float32, or uint8 frames kept as they are (4x smaller)
-        obs = np.empty((T, n, *obs_shape), o.dtype)
-        next_obs = np.empty((T, n, *obs_shape), o.dtype)
+        shape = (0, n, *obs_shape) if frames is not None else (T, n, *obs_shape)
+        obs = np.empty(shape, o.dtype)
+        next_obs = np.empty(shape, o.dtype)
         act_dtype = np.float32 if self.continuous else np.int64
         actions = np.empty((T, n, *self.act_shape), act_dtype)
         log_probs = np.empty((T, n), np.float32)
@@ -96,14 +115,18 @@ class SinglePathSampler:
                     a = dist.sample(self.generator)
                     log_probs[t] = dist.log_prob(a).numpy()
                     a_np = a.numpy()
-                obs[t] = o
+                if frames is None:
+                    obs[t] = o
                 actions[t] = a_np
                 timesteps[t] = self.ep_length
                 res = env.step(a_np)
                 norm.update(res.obs)
                 done = res.terminated | res.truncated
                 o = norm(res.obs)
-                next_obs[t] = norm(res.final_obs) if done.any() else o
+                if frames is not None:
+                    frames.record(res.final_obs, o, done)
+                else:
+                    next_obs[t] = norm(res.final_obs) if done.any() else o
                 if self.return_gamma is not None:
                     self.disc_return = self.disc_return * self.return_gamma + res.rewards
                     self.return_stats.update(self.disc_return[:, None])
@@ -124,9 +147,14 @@ class SinglePathSampler:
                     self.ep_return[done] = 0.0
                     self.ep_length[done] = 0
                 self.raw_obs = res.obs
+        stacks = (
+            frames.stacks()
+            if frames is not None
+            else (torch.from_numpy(obs), torch.from_numpy(next_obs))
+        )
         return Batch(
-            obs=torch.from_numpy(obs),
-            next_obs=torch.from_numpy(next_obs),
+            obs=stacks[0],
+            next_obs=stacks[1],
             actions=torch.from_numpy(actions),
             log_probs=torch.from_numpy(log_probs),
             rewards=torch.from_numpy(rewards),

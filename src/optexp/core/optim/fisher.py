@@ -25,6 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from optexp.core.networks import flat_grad, trainable
+from optexp.data import Obs, as_tensor
 
 
 def _tensor_sum(terms: Iterable[Tensor]) -> Tensor:
@@ -65,9 +66,7 @@ def _flatten(ts: tuple[Tensor, ...]) -> Tensor:
     return torch.cat([t.reshape(-1) for t in ts])
 
 
-def analytic_fvp(
-    policy: nn.Module, obs: Tensor, damping: float = 0.1, *, fused: bool = True
-) -> FVP:
+def analytic_fvp(policy: nn.Module, obs: Obs, damping: float = 0.1, *, fused: bool = True) -> FVP:
     """Eq. (21): ``v -> Jᵀ M J v / B + damping·v`` on the states ``obs [B, obs_dim]``.
 
     The network is evaluated once. With ``fused`` and a tanh-MLP policy, J v and Jᵀ w are
@@ -119,7 +118,7 @@ _FUSED_POLICIES = {
 }
 
 
-def fused_analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP | None:
+def fused_analytic_fvp(policy: nn.Module, obs: Obs, damping: float = 0.1) -> FVP | None:
     """Eq. (21) for a tanh MLP, ``v -> Jᵀ M J v / B + damping·v``, without autograd; None for
     any other policy.
 
@@ -155,7 +154,7 @@ def fused_analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> 
     order = [id(p) for p in params]
     n = obs.shape[0]
     with torch.no_grad():
-        h = [obs.reshape(n, -1)]
+        h = [as_tensor(obs).reshape(n, -1)]
         deriv: list[Tensor] = []
         for k, (w, b) in enumerate(layers):
             z = torch.nn.functional.linear(h[-1], w, b)
@@ -235,7 +234,7 @@ def _jacobian_products(
     return jv, jtv
 
 
-def per_state_kl_matrices(policy: nn.Module, obs: Tensor) -> Tensor:
+def per_state_kl_matrices(policy: nn.Module, obs: Obs) -> Tensor:
     """``[N, P, P]``: every state's A_n = J_nᵀ M_n J_n (Eq. 21 per state), explicitly.
 
     Built from P Jacobian-vector products (one per basis vector), so it costs P times one
@@ -264,7 +263,7 @@ def per_state_kl_matrices(policy: nn.Module, obs: Tensor) -> Tensor:
     return 0.5 * (out + out.transpose(1, 2))
 
 
-def kl_hessian_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
+def kl_hessian_fvp(policy: nn.Module, obs: Obs, damping: float = 0.1) -> FVP:
     """``v -> ∇²_θ mean KL(π_old ‖ π_θ) v + damping·v`` by double backprop (sec. 3.12.1)."""
     params = trainable(policy)
     dist = policy(obs)
@@ -277,7 +276,7 @@ def kl_hessian_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
     return fvp
 
 
-def empirical_fvp(policy: nn.Module, obs: Tensor, actions: Tensor, damping: float = 0.1) -> FVP:
+def empirical_fvp(policy: nn.Module, obs: Obs, actions: Tensor, damping: float = 0.1) -> FVP:
     """The empirical FIM (sec. 3.6): ``v -> Gᵀ G v / B + damping·v`` with ``G [B, P]`` the rows
     ∇_θ log π_θ(a_n|s_n) on ``obs [B, ...]``, ``actions [B, ...]``.
 
@@ -301,7 +300,7 @@ def empirical_fvp(policy: nn.Module, obs: Tensor, actions: Tensor, damping: floa
     return fvp
 
 
-def per_state_kl_curvature(policy: nn.Module, obs: Tensor) -> Callable[[Tensor], Tensor]:
+def per_state_kl_curvature(policy: nn.Module, obs: Obs) -> Callable[[Tensor], Tensor]:
     """``v -> [B]``: vᵀ A_n v for each state, A_n = J_nᵀ M_n J_n the Hessian of
     KL(π_old(·|s_n) ‖ π_θ(·|s_n)) at θ_old (Eq. 21 per state).
 
