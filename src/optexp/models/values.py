@@ -227,7 +227,7 @@ class ValueFitter:
             for i in range(0, n, self.batch_size):
                 o, t = obs_e[i : i + self.batch_size], targets_e[i : i + self.batch_size]
                 if fused is not None:
-                    fused(o, t)  # Eq. (32)'s gradient, into .grad
+                    fused(as_tensor(o), t)  # Eq. (32)'s gradient, into .grad
                 else:
                     loss = (self.vf(o) - t).pow(2).mean()  # Eq. (32)
                     self.optimizer.zero_grad(set_to_none=True)
