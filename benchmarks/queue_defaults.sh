@@ -41,11 +41,12 @@ for s in 100 101; do
     cells+=("-t3s $env $s 300000 $T3 $(horizon $env)")
   done
 done
-for s in 100 101; do
-  for env in $DEV; do cells+=("-t4s $env $s 300000 $T4 $(horizon $env)"); done
-done
+# T2 before T4: D0 led the first seeds everywhere but Ant-v5, where σ₀ = 1 stalls it
 for s in 100 101; do
   for env in $DEV; do cells+=("-t2s $env $s 300000 $T2 $(horizon $env)"); done
+done
+for s in 100 101; do
+  for env in $DEV; do cells+=("-t4s $env $s 300000 $T4 $(horizon $env)"); done
 done
 # evidence: 1M steps, fresh seeds 0-4, for the candidates in EVIDENCE (the screens' winner; set
 # it once they are summarized: EVIDENCE="t1 d0" runs -t1 and -d0 cells), none by default.
