@@ -61,24 +61,27 @@ def random_rate(env_id: str, num_envs: int, steps: int, seed: int, backend: str)
 
 
 def update_cost(cfg, obs, act, adv, settings: dict[str, dict[str, Any]], repeats: int) -> dict:
-    """Median seconds of one plain gradient and of one TRPO update per setting, interleaved
-    (gradient, update, gradient, ...) so that load changes hit both alike; and the median of
-    the per-repeat ratios."""
+    """One plain gradient and one TRPO update per setting, interleaved (gradient, update,
+    gradient, ...) so that load changes hit both alike: median seconds, the median of the
+    per-repeat ratios of wall-clock time, and the same for this thread's CPU time
+    (``time.thread_time``; torch runs on one thread here), which time spent preempted by other
+    processes does not inflate: on a shared, loaded machine the CPU-time ratio is the cost
+    ratio, the wall-clock one is noise around it."""
     policy = build(cfg).policy
     params = list(policy.parameters())
     with torch.no_grad():
         logp_old = policy(obs).log_prob(act)
     state = {k: v.clone() for k, v in policy.state_dict().items()}
 
-    def grad() -> float:
-        t0 = time.perf_counter()
+    def grad() -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.thread_time()
         flat_grad(surrogate_loss(policy(obs), logp_old, act, adv), params)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.thread_time() - c0
 
-    def update(kw: dict[str, Any]) -> float:
+    def update(kw: dict[str, Any]) -> tuple[float, float]:
         policy.load_state_dict(state)
         rule = TrustRegionRule(max_kl=cfg.max_kl, cg_iters=kw["cg_iters"])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         problem = PolicyGradientProblem(
             policy=policy,
             batch=UpdateBatch(obs=obs, actions=act, scores=adv),
@@ -88,25 +91,33 @@ def update_cost(cfg, obs, act, adv, settings: dict[str, dict[str, Any]], repeats
             generator=torch.Generator().manual_seed(0),
         )
         rule.step(problem)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.thread_time() - c0
 
     for kw in settings.values():  # warm-up
         grad(), update(kw)
     g_times: list[float] = []
+    g_cpu: list[float] = []
     u_times: dict[str, list[float]] = {k: [] for k in settings}
     ratios: dict[str, list[float]] = {k: [] for k in settings}
+    cpu_ratios: dict[str, list[float]] = {k: [] for k in settings}
     for _ in range(repeats):
         for name, kw in settings.items():
-            g = grad()
-            u = update(kw)
+            g, gc = grad()
+            u, uc = update(kw)
             g_times.append(g)
+            g_cpu.append(gc)
             u_times[name].append(u)
             ratios[name].append(u / g)
+            cpu_ratios[name].append(uc / max(gc, 1e-9))
     policy.load_state_dict(state)
-    out: dict[str, float] = {"plain_gradient_s": statistics.median(g_times)}
+    out: dict[str, float] = {
+        "plain_gradient_s": statistics.median(g_times),
+        "plain_gradient_cpu_s": statistics.median(g_cpu),
+    }
     for name in settings:
         out[f"update_{name}_s"] = statistics.median(u_times[name])
         out[f"update_{name}_x_grad"] = statistics.median(ratios[name])
+        out[f"update_{name}_x_grad_cpu"] = statistics.median(cpu_ratios[name])
     return out
 
 
