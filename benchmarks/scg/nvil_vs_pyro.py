@@ -33,6 +33,10 @@ import pyro  # noqa: E402
 import pyro.distributions as pdist  # noqa: E402
 from nvil import SBN, BaselineMLP, NVILTrainer, load_digits  # noqa: E402
 from pyro.infer import SVI, TraceGraph_ELBO  # noqa: E402
+from sbn_fast import FastNVILTrainer  # noqa: E402
+
+# optexp.scg's trainers: the example's model code, and the same estimator written for speed
+OURS = {"fast": FastNVILTrainer, "example": NVILTrainer}
 
 
 class PyroNVIL:
@@ -98,23 +102,34 @@ def fresh(train_x: Tensor) -> SBN:
 
 
 def timing(train_x: Tensor, use_b: bool, rounds: int, steps: int) -> dict[str, float]:
-    ours = NVILTrainer(fresh(train_x), use_b)
-    pyr = PyroNVIL(fresh(train_x), use_b)
-    t_ours: list[float] = []
-    t_pyro: list[float] = []
+    """Median wall time per step: ``ours`` (fast model code), ``example`` (examples/nvil.py),
+    ``pyro``; interleaved rounds, and per round the ratio to Pyro (paired: same load)."""
+    libs = {
+        "ours": FastNVILTrainer(fresh(train_x), use_b),
+        "example": NVILTrainer(fresh(train_x), use_b),
+        "pyro": PyroNVIL(fresh(train_x), use_b),
+    }
+    times: dict[str, list[float]] = {k: [] for k in libs}
+    ratios: dict[str, list[float]] = {k: [] for k in libs}
     gen = torch.Generator().manual_seed(0)
     for r in range(rounds):
-        for lib, times in ((ours, t_ours), (pyr, t_pyro)):
+        med = {}
+        for name, lib in libs.items():
+            ts = []
             for _ in range(steps):
                 idx = torch.randint(0, train_x.shape[0], (100,), generator=gen)
                 t0 = time.perf_counter()
                 lib.step(train_x[idx])
-                if r > 0:  # first round is warm-up
-                    times.append(time.perf_counter() - t0)
-    return {
-        "ours_ms": 1e3 * statistics.median(t_ours),
-        "pyro_ms": 1e3 * statistics.median(t_pyro),
-    }
+                ts.append(time.perf_counter() - t0)
+            med[name] = statistics.median(ts)
+            if r > 0:  # first round is warm-up
+                times[name] += ts
+        if r > 0:
+            for name in libs:
+                ratios[name].append(med[name] / med["pyro"])
+    out = {f"{k}_ms": 1e3 * statistics.median(v) for k, v in times.items()}
+    out |= {f"{k}_over_pyro": statistics.median(ratios[k]) for k in ("ours", "example")}
+    return out
 
 
 def variance(train_x: Tensor, repeats: int, warm: int) -> dict[str, float]:
@@ -165,13 +180,20 @@ def variance(train_x: Tensor, repeats: int, warm: int) -> dict[str, float]:
 
 
 def equal_time(
-    train_x: Tensor, test_x: Tensor, use_b: bool, seconds: float, eval_every: float
+    train_x: Tensor,
+    test_x: Tensor,
+    use_b: bool,
+    seconds: float,
+    eval_every: float,
+    libs: tuple[str, ...] = ("ours", "pyro"),
+    ours: str = "fast",
+    lr: float = 3e-4,
 ) -> dict[str, list[tuple[float, int, float]]]:
     """Held-out ELBO against training time; the libraries alternate in 5-second slices."""
     runs = {}
-    for name in ("ours", "pyro"):
+    for name in libs:
         model = fresh(train_x)
-        lib = NVILTrainer(model, use_b) if name == "ours" else PyroNVIL(model, use_b)
+        lib = OURS[ours](model, use_b, lr=lr) if name == "ours" else PyroNVIL(model, use_b, lr=lr)
         runs[name] = {
             "model": model,
             "lib": lib,
@@ -215,6 +237,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip", default="", help="comma list of parts to skip: timing,variance,time")
+    ap.add_argument("--libs", default="ours,pyro", help="equal-time runs: ours,pyro or ours")
+    ap.add_argument("--ours", default="fast", choices=sorted(OURS), help="optexp.scg trainer")
+    ap.add_argument("--lr", type=float, default=3e-4, help="Adam step size (both libraries)")
     ap.add_argument("--replot", action="store_true", help="only redraw the PNG from the JSON")
     ap.add_argument(
         "--out",
@@ -234,6 +259,8 @@ def main() -> None:
         "torch": torch.__version__,
         "threads": args.threads,
         "load_average_at_start": os.getloadavg(),
+        "ours": args.ours,
+        "lr": args.lr,
     }
     if "timing" not in skip:
         for use_b in (False, True):
@@ -245,10 +272,14 @@ def main() -> None:
         res["variance"] = v
         print(f"gradient variance of V: {v}", flush=True)
     if "time" not in skip:
-        res["equal_time_baselines"] = equal_time(train_x, test_x, True, args.seconds, 10.0)
-        res["equal_time_no_baseline"] = equal_time(
-            train_x, test_x, False, args.seconds_no_baseline, 10.0
-        )
+        libs = tuple(args.libs.split(","))
+        kw = {"libs": libs, "ours": args.ours, "lr": args.lr}
+        res["equal_time_baselines"] = equal_time(train_x, test_x, True, args.seconds, 10.0, **kw)
+        res["load_average_after_baselines"] = os.getloadavg()
+        if args.seconds_no_baseline > 0:
+            res["equal_time_no_baseline"] = equal_time(
+                train_x, test_x, False, args.seconds_no_baseline, 10.0, **kw
+            )
         plot(res, args.out)
     res["load_average_at_end"] = os.getloadavg()
     with open(args.out, "w") as f:
@@ -263,7 +294,7 @@ def plot(res: dict[str, object], out: str) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=80)
     for key, style in (("equal_time_baselines", "-"), ("equal_time_no_baseline", ":")):
-        curves = res[key]
+        curves = res.get(key, {})
         assert isinstance(curves, dict)
         for name, curve in curves.items():
             t, _, e = zip(*curve, strict=True)

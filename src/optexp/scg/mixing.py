@@ -64,15 +64,17 @@ def mixes_samples(
         per_sample: whether an argument is a per-sample value (computed from per-sample draws).
     """
     first = out[0] if isinstance(out, (tuple, list)) and out else out
-    if (  # fast path: an elementwise op that keeps the samples in place
+    if (  # fast paths: the samples stay in place
         isinstance(first, Tensor)
         and first.dim() > 0
         and first.shape[0] == n
-        and name not in _SPECIAL
         and "dim" not in kwargs
         and "dims" not in kwargs
     ):
-        return False
+        if name not in _SPECIAL:  # an elementwise op
+            return False
+        if name == "__getitem__" and not per_sample(args[0]):
+            return False  # table[a]: row i reads only a's row i (the rule below says the same)
     inputs = [a for a in args if isinstance(a, Tensor) and per_sample(a)]
     for v in args:
         if isinstance(v, (list, tuple)):

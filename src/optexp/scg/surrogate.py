@@ -192,7 +192,8 @@ def surrogate(
 def _surrogate(
     sample: Sample, form: str, baselines: bool, fit_baselines: bool, reduction: str
 ) -> Tensor:
-    b, _ = baseline_values(sample, fit=False) if baselines else ({}, None)
+    has_b = baselines and any(r.baseline is not None for r in sample.stochastic.values())
+    b, _ = baseline_values(sample, fit=False) if has_b else ({}, None)
     per = sample.costs if form != "dice" else torch.zeros_like(sample.costs)  # never in place
     if form == "dice":
         tau: dict[str, Tensor] = {c: torch.zeros_like(per) for c in sample.cost_values}

@@ -54,7 +54,6 @@ distribution (for :func:`~optexp.scg.surrogate.mm_bound` and
 
 from __future__ import annotations
 
-import contextlib
 import re
 import warnings
 import weakref
@@ -77,14 +76,14 @@ from .record import Sample, StochasticRecord
 from .tracked import (
     CURRENT,
     TraceState,
+    Tracked,
+    _wrap_new,
     check_sink,
     collect,
     install,
-    outside_trace,
     plain,
     provenance,
     release,
-    wrap,
 )
 
 __all__ = ["Tracer", "cost", "provenance", "sample", "trace"]
@@ -103,18 +102,13 @@ def _dist_tensors(dist: Any, depth: int = 0) -> list[Tensor]:
             out.append(v)
         elif isinstance(v, Distribution):
             out += _dist_tensors(v, depth + 1)
-        elif isinstance(v, list | tuple):
+        elif isinstance(v, list | tuple) and not isinstance(v, torch.Size):
             for o in v:
                 if isinstance(o, Tensor):
                     out.append(o)
                 elif hasattr(o, "__dict__"):
                     out += _dist_tensors(o, depth + 1)
     return out
-
-
-def _storage_key(t: Tensor) -> int:
-    with torch._C.DisableTorchFunctionSubclass():
-        return t.untyped_storage().data_ptr()
 
 
 class Tracer:
@@ -152,8 +146,8 @@ class Tracer:
     def _record(self, what: str, t: Tensor) -> None:
         """Protect a recorded tensor: in-place writes raise (auto) or are found at the end."""
         self._versions.append((what, t, t._version))
-        if self.state.auto and t.numel() > 0:
-            self.state.recorded[_storage_key(t)] = what
+        if self.state.auto:
+            self.state.pending.append((what, t))
 
     def sample(
         self,
@@ -194,8 +188,11 @@ class Tracer:
         timed = self.dependencies == "time"
         st = self.state
         params = _dist_tensors(dist)
-        anc, _, pool = collect(params, st)
-        check_sink(f"the distribution of sample {name!r}", params)
+        if any(isinstance(p, Tracked) for p in params):
+            anc, _, pool = collect(params, st)
+            check_sink(f"the distribution of sample {name!r}", params)
+        else:  # parameters and data only: no provenance, no hazard
+            anc, pool = _EMPTY, _EMPTY
         if timed:
             anc = frozenset(self._records)
             self._sink_roots += [p for p in params if p.requires_grad]
@@ -223,7 +220,7 @@ class Tracer:
         self._sample = None
         if timed:
             return value
-        return wrap(value, anc | {name}, (), pool)
+        return _wrap_new(value, anc | {name}, (), pool)
 
     def _draw(
         self, name: str, dist: Distribution, reparam: bool, baseline_inputs: tuple[Tensor, ...]
@@ -252,7 +249,7 @@ class Tracer:
         """Record a cost node: one scalar per sample (shape ``[n]``) or one shared scalar."""
         self._check_name(name)
         prov, _, pool = collect(value, self.state)
-        if isinstance(value, Tensor):
+        if isinstance(value, Tracked) and value.__dict__.get("_scg_haz"):
             check_sink(f"cost {name!r}", [value])
         if not isinstance(value, Tensor):
             try:
@@ -287,8 +284,11 @@ class Tracer:
         if self._sample is not None:
             self._sample.check_unchanged()
             return self._sample
-        with outside_trace():
+        token = CURRENT.set(None)  # the library's own ops: no trace checks
+        try:
             return self._build()
+        finally:
+            CURRENT.reset(token)
 
     def _build(self) -> Sample:
         if not self._costs:
@@ -436,13 +436,14 @@ class _TraceContext:
 
     def __exit__(self, tp: Any, exc: Any, tb: Any) -> None:
         CURRENT.reset(self._token)
-        release(self.tracer.state)
+        if self.tracer.state.patched:
+            release(self.tracer.state)
         if self._filtered:
             if _filters_mutated is None:
                 self._catch.__exit__(None, None, None)
             else:
                 # (already gone if a catch_warnings inside the trace restored the filters)
-                with contextlib.suppress(ValueError):
+                if _COPY_FILTER in warnings.filters:  # type: ignore[attr-defined]
                     warnings.filters.remove(_COPY_FILTER)  # type: ignore[attr-defined]
                 _filters_mutated()
         if isinstance(exc, UserWarning) and _COPY_WARNING in str(exc):

@@ -68,6 +68,7 @@ __all__ = [
 ]
 
 _EMPTY: frozenset = frozenset()
+_NO_KWARGS: dict = {}  # never written: ops receive it as **kwargs (a copy)
 
 
 @dataclass(eq=False, frozen=True, kw_only=True)
@@ -103,7 +104,10 @@ class TraceState:
         auto: provenance mode (``dependencies="auto"``); ``False`` for ``"time"``.
         n: the number of samples (leading size of the first per-sample site's log-prob).
         per_sample: sites with an independent draw per sample.
-        recorded: storage pointers of recorded sample values and costs → their description.
+        recorded: storage pointers of recorded sample values and costs → their description
+            (filled from ``pending`` when an in-place write is first checked: most traces have
+            none, and a storage pointer costs a Python object per tensor).
+        pending: ``(description, tensor)`` of recorded values not yet in ``recorded``.
         writes: provenance written in place into tracked storage (pointer → sites), so views
             taken before the write see it too.
         suspended: inside the library's own calls (sampling, log-probs): detect nothing.
@@ -116,10 +120,20 @@ class TraceState:
     n: int | None = None
     per_sample: set[str] = field(default_factory=set)
     recorded: dict[int, str] = field(default_factory=dict)
+    pending: list[tuple[str, Tensor]] = field(default_factory=list)
     writes: dict[int, frozenset[str]] = field(default_factory=dict)
     suspended: bool = False
     owner: Any = None
     patched: list[Distribution] = field(default_factory=list)
+
+    def recorded_as(self, t: Tensor) -> str | None:
+        """The description of the recorded value whose storage ``t`` shares, if any."""
+        if self.pending:
+            for what, x in self.pending:
+                if x.numel() > 0:
+                    self.recorded[_storage_key(x)] = what
+            self.pending.clear()
+        return self.recorded.get(_storage_key(t)) if self.recorded else None
 
 
 CURRENT: ContextVar[TraceState | None] = ContextVar("optexp_scg_trace_state", default=None)
@@ -159,13 +173,15 @@ class Tracked(Tensor):
         haz: tuple = ()
         pool: frozenset = _EMPTY
         st = CURRENT.get()
+        writes = st.writes if st is not None else None
         for a in args:  # collect(), unrolled for the common flat case (speed)
             if isinstance(a, Tracked):
                 d = a.__dict__
                 p = d.get("_scg_prov", _EMPTY)
-                if st is not None and st.writes:
-                    p = p | st.writes.get(_storage_key(a), _EMPTY)
-                prov = p if not prov else prov | p
+                if writes:
+                    p = p | writes.get(_storage_key(a), _EMPTY)
+                if p is not prov:
+                    prov = p if not prov else prov | p
                 h = d.get("_scg_haz")
                 if h:
                     haz = _merge(haz, h)
@@ -179,7 +195,7 @@ class Tracked(Tensor):
             p, h, q = collect(kwargs, st)
             prov, haz, pool = prov | p, _merge(haz, h), pool | q
         else:
-            kwargs = {}
+            kwargs = _NO_KWARGS
         if not prov and not haz:
             with torch._C.DisableTorchFunctionSubclass():
                 return func(*args, **kwargs)
@@ -202,13 +218,27 @@ class Tracked(Tensor):
             if target is not None:
                 _record_write(target, prov, st)
             if st is not None and not st.suspended:
-                haz, step = _new_hazards(name, args, out, prov, haz)
+                if (
+                    type(out) is not Tensor
+                    or not out.requires_grad
+                    or name in _SELECTS
+                    or type(out.grad_fn) in ZERO_GRAD_FNS
+                ):  # (else: the result carries the gradient, nothing new to record)
+                    haz, step = _new_hazards(name, args, out, prov, haz)
                 if (
                     st.n is not None
                     and not st.per_sample.isdisjoint(prov)
                     and mixes_samples(name, args, kwargs, out, st.n, _per_sample_fn(st))
                 ):
                     pool = pool | {(s, name) for s in prov if s in st.per_sample}
+            if type(out) is Tensor and step is None:  # wrap(), inlined for one plain result
+                out = out.as_subclass(Tracked)
+                out._scg_prov = prov
+                if haz:
+                    out._scg_haz = haz
+                if pool:
+                    out._scg_pool = pool
+                return out
             return wrap(out, prov, haz, pool, step)
 
 
@@ -226,10 +256,13 @@ def _per_sample_fn(st: TraceState) -> Any:
 
 
 def _grad_inputs(args: tuple) -> list[Tensor]:
-    out = [a for a in args if isinstance(a, Tensor) and a.requires_grad]
-    for v in args:
-        if isinstance(v, (list, tuple)):
-            out += [a for a in v if isinstance(a, Tensor) and a.requires_grad]
+    out = []
+    for a in args:
+        if isinstance(a, Tensor):
+            if a.requires_grad:
+                out.append(a)
+        elif isinstance(a, (list, tuple)):
+            out += [v for v in a if isinstance(v, Tensor) and v.requires_grad]
     return out
 
 
@@ -480,8 +513,8 @@ def _check_call(
         return None
     targets = target if isinstance(target, (list, tuple)) else (target,)
     for t in targets:
-        if isinstance(t, Tracked) and st.recorded and t.numel() > 0:
-            what = st.recorded.get(_storage_key(t))
+        if isinstance(t, Tracked) and (st.recorded or st.pending) and t.numel() > 0:
+            what = st.recorded_as(t)
             if what is not None and not called_from_torch():
                 raise TraceError(
                     f"in-place {name} on {what} after it was recorded: the recorded value (and"
