@@ -92,17 +92,22 @@ _EMPTY: frozenset[str] = frozenset()
 _COPY_WARNING = "To copy construct from a tensor"
 
 
+_PLAIN = frozenset({bool, int, float, str, type(None), torch.Size})
+
+
 def _dist_tensors(dist: Any, depth: int = 0) -> list[Tensor]:
     """The tensors a distribution was built from (its parameters), nested ones included."""
     if depth > 4:
         return []
     out: list[Tensor] = []
     for v in vars(dist).values():
+        if type(v) in _PLAIN:  # shapes, flags, sizes (most attributes)
+            continue
         if isinstance(v, Tensor):
             out.append(v)
         elif isinstance(v, Distribution):
             out += _dist_tensors(v, depth + 1)
-        elif isinstance(v, list | tuple) and not isinstance(v, torch.Size):
+        elif isinstance(v, (list, tuple)) and not isinstance(v, torch.Size):
             for o in v:
                 if isinstance(o, Tensor):
                     out.append(o)
@@ -436,8 +441,9 @@ class _TraceContext:
 
     def __exit__(self, tp: Any, exc: Any, tb: Any) -> None:
         CURRENT.reset(self._token)
-        if self.tracer.state.patched:
-            release(self.tracer.state)
+        st = self.tracer.state
+        if st.patched:
+            release(st)
         if self._filtered:
             if _filters_mutated is None:
                 self._catch.__exit__(None, None, None)
