@@ -144,8 +144,8 @@ class Sample:
         One check of the reduced value replaces a check per node: NaN and ±inf in any cost or
         log-probability propagate into it. ``also``: further samples the value was built from.
         """
-        v = value.detach()
-        if math.isfinite(float(v if v.dim() == 0 else v.sum())):
+        # .item() of the value itself: no copy, and (unlike float()) no requires-grad warning
+        if math.isfinite((value if value.dim() == 0 else value.detach().sum()).item()):
             return value
         for smp in (self, *also):
             smp._raise_nonfinite()

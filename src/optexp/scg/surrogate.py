@@ -217,7 +217,7 @@ def _surrogate(
             assert rec.log_prob is not None
             adv = sample.q_hat(name) - b[name] if name in b else sample.q_hat(name)
             if form == "logprob":
-                per = per + rec.log_prob * adv  # Corollary 1 / Theorem 2
+                per = torch.addcmul(per, rec.log_prob, adv)  # per + log p · adv: Corollary 1, Th. 2
             else:
                 per = per + torch.exp(rec.log_prob - rec.log_prob.detach()) * adv  # ratio form
     fit = baseline_fit_loss(sample, per) if baselines and fit_baselines and b else None
