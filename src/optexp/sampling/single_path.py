@@ -2,7 +2,9 @@
 
 Episodes continue across batches; a batch that ends mid-episode bootstraps from V(s_T), so
 ``n_steps`` need not be a multiple of the episode length. Inference is batched over the ``N``
-environments: one forward pass per vector step, not one per observation.
+environments: one forward pass per vector step, not one per observation. Stacked uint8 frames
+(Atari) are stored once a batch (:mod:`optexp.sampling.frames`): ``obs`` and ``next_obs`` come
+as :class:`~optexp.data.FrameStacks`.
 """
 
 from __future__ import annotations
@@ -14,10 +16,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from optexp.core.normalization import Identity, Normalizer, RunningNormalizer
+from optexp.core.normalization import Identity, Normalizer
 from optexp.data import Batch
 from optexp.envs.base import VecEnv
+from optexp.sampling.frames import FrameRecorder, frame_stack_of
 from optexp.sampling.numpy_actor import NumpyActor
+from optexp.sampling.return_scale import ReturnScale
 
 
 class SinglePathSampler:
@@ -27,13 +31,16 @@ class SinglePathSampler:
         env: the vector environment (already reset).
         normalizer: observation normalizer, updated with every observation seen.
         seed: seeds the action noise.
-        reward_scale_gamma: if set, rewards handed to learning are divided by the running
-            standard deviation of the discounted return Σ γ^k r (Stable-Baselines3's
-            VecNormalize does the same); ``episode_returns`` stay raw.
+        reward_scale_gamma: if set, each batch's rewards handed to learning are divided by the
+            running standard deviation of the discounted return Σ γ^k r as of the batch's end
+            (:mod:`optexp.sampling.return_scale`); ``episode_returns`` stay raw.
         return_gamma: without ``reward_scale_gamma``, the γ of the discounted return whose
             running standard deviation :attr:`return_scale` reports (None: not tracked).
         numpy_inference: act with a numpy copy of the policy when it is a plain tanh MLP
             (several times faster per vector step; see :mod:`optexp.sampling.numpy_actor`).
+        store_frames: keep stacked uint8 frames once a batch (:class:`FrameRecorder`): None
+            (default) where the env declares ``frame_stack`` and observations are not
+            normalized, False never, True always (``ValueError`` where it cannot).
     """
 
     def __init__(
@@ -45,6 +52,7 @@ class SinglePathSampler:
         numpy_inference: bool = True,
         reward_scale_gamma: float | None = None,
         return_gamma: float | None = None,
+        store_frames: bool | None = None,
     ) -> None:
         self.env = env
         self.normalizer = normalizer if normalizer is not None else Identity()
@@ -54,15 +62,26 @@ class SinglePathSampler:
         n = env.num_envs
         self.raw_obs = env.reset(seed=seed)
         self.normalizer.update(self.raw_obs)
-        self.reward_scale_gamma = reward_scale_gamma
-        self.return_gamma = reward_scale_gamma if reward_scale_gamma is not None else return_gamma
-        self.disc_return = np.zeros(env.num_envs)
-        self.return_stats = RunningNormalizer(1)
+        self.returns = ReturnScale(
+            num_envs=n,
+            gamma=reward_scale_gamma if reward_scale_gamma is not None else return_gamma,
+            scale_rewards=reward_scale_gamma is not None,
+        )
         self.ep_return = np.zeros(n)
         self.ep_length = np.zeros(n, dtype=np.int64)
         space = env.single_action_space
         self.continuous = isinstance(space, gym.spaces.Box)
         self.act_shape = tuple(space.shape) if space.shape is not None else ()
+        stack = frame_stack_of(env, self.raw_obs)
+        can = stack is not None and isinstance(self.normalizer, Identity)
+        if store_frames and not can:
+            raise ValueError(
+                "store_frames=True needs uint8 frame stacks [N, S, H, W] from an env that "
+                f"declares frame_stack (got observations {self.raw_obs.dtype} "
+                f"{self.raw_obs.shape[1:]}, frame_stack {getattr(env, 'frame_stack', None)}) "
+                "and no observation normalizer"
+            )
+        self.store_frames = can if store_frames is None else store_frames
 
     def collect(self, policy: nn.Module, n_steps: int) -> Batch:
         """Run ``ceil(n_steps / N)`` vector steps of ``policy`` and return the batch."""
@@ -73,9 +92,11 @@ class SinglePathSampler:
         T = -(-n_steps // n)
         obs_shape = self.raw_obs.shape[1:]
         o = norm(self.raw_obs)
+        frames = FrameRecorder(first_obs=o, steps=T) if self.store_frames else None
         # the normalized dtype: float32, or uint8 frames kept as they are (4x smaller)
-        obs = np.empty((T, n, *obs_shape), o.dtype)
-        next_obs = np.empty((T, n, *obs_shape), o.dtype)
+        shape = (0, n, *obs_shape) if frames is not None else (T, n, *obs_shape)
+        obs = np.empty(shape, o.dtype)
+        next_obs = np.empty(shape, o.dtype)
         act_dtype = np.float32 if self.continuous else np.int64
         actions = np.empty((T, n, *self.act_shape), act_dtype)
         log_probs = np.empty((T, n), np.float32)
@@ -96,23 +117,20 @@ class SinglePathSampler:
                     a = dist.sample(self.generator)
                     log_probs[t] = dist.log_prob(a).numpy()
                     a_np = a.numpy()
-                obs[t] = o
+                if frames is None:
+                    obs[t] = o
                 actions[t] = a_np
                 timesteps[t] = self.ep_length
                 res = env.step(a_np)
                 norm.update(res.obs)
                 done = res.terminated | res.truncated
                 o = norm(res.obs)
-                next_obs[t] = norm(res.final_obs) if done.any() else o
-                if self.return_gamma is not None:
-                    self.disc_return = self.disc_return * self.return_gamma + res.rewards
-                    self.return_stats.update(self.disc_return[:, None])
-                if self.reward_scale_gamma is None:
-                    rewards[t] = res.rewards
+                if frames is not None:
+                    frames.record(res.final_obs, o, done)
                 else:
-                    rewards[t] = res.rewards / np.sqrt(self.return_stats.var[0] + 1e-8)
-                if self.return_gamma is not None:
-                    self.disc_return[res.terminated | res.truncated] = 0.0
+                    next_obs[t] = norm(res.final_obs) if done.any() else o
+                rewards[t] = res.rewards
+                self.returns.step(res.rewards, done)
                 terminated[t] = res.terminated
                 truncated[t] = res.truncated
                 self.ep_return += res.score  # the game's score (Atari: unclipped)
@@ -124,9 +142,15 @@ class SinglePathSampler:
                     self.ep_return[done] = 0.0
                     self.ep_length[done] = 0
                 self.raw_obs = res.obs
+        self.returns.scale_batch(rewards)  # one factor for the batch (see return_scale.py)
+        stacks = (
+            frames.stacks()
+            if frames is not None
+            else (torch.from_numpy(obs), torch.from_numpy(next_obs))
+        )
         return Batch(
-            obs=torch.from_numpy(obs),
-            next_obs=torch.from_numpy(next_obs),
+            obs=stacks[0],
+            next_obs=stacks[1],
             actions=torch.from_numpy(actions),
             log_probs=torch.from_numpy(log_probs),
             rewards=torch.from_numpy(rewards),
@@ -142,11 +166,7 @@ class SinglePathSampler:
         """The running standard deviation of the discounted return Σ γ^k r in the units of the
         rewards handed to learning: 1 when they are scaled by it (``reward_scale_gamma``), else
         that of the raw rewards (``return_gamma``); None when not tracked or not yet known."""
-        if self.return_gamma is None or self.return_stats.count < 2:
-            return None
-        if self.reward_scale_gamma is not None:
-            return 1.0
-        return float(np.sqrt(self.return_stats.var[0]))
+        return self.returns.return_scale
 
     def get_state(self) -> dict[str, Any]:
         """The sampler's whole state: env physics and RNGs, current observations, episode
@@ -159,8 +179,7 @@ class SinglePathSampler:
             "generator": self.generator.get_state(),
             "rng": self.rng.bit_generator.state,
             "normalizer": self.normalizer.state_dict(),
-            "disc_return": self.disc_return.copy(),
-            "return_stats": self.return_stats.state_dict(),
+            **self.returns.state_dict(),
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -171,5 +190,4 @@ class SinglePathSampler:
         self.generator.set_state(state["generator"])
         self.rng.bit_generator.state = state["rng"]
         self.normalizer.load_state_dict(state["normalizer"])
-        self.disc_return = np.array(state["disc_return"])
-        self.return_stats.load_state_dict(state["return_stats"])
+        self.returns.load_state_dict(state)

@@ -24,7 +24,8 @@ from collections.abc import Callable, Iterable
 import torch
 from torch import Tensor, nn
 
-from optexp.core.networks import flat_grad, trainable
+from optexp.core.networks import flat_grad, tanh_mlp_layers, trainable
+from optexp.data import Obs, as_tensor
 
 
 def _tensor_sum(terms: Iterable[Tensor]) -> Tensor:
@@ -65,9 +66,7 @@ def _flatten(ts: tuple[Tensor, ...]) -> Tensor:
     return torch.cat([t.reshape(-1) for t in ts])
 
 
-def analytic_fvp(
-    policy: nn.Module, obs: Tensor, damping: float = 0.1, *, fused: bool = True
-) -> FVP:
+def analytic_fvp(policy: nn.Module, obs: Obs, damping: float = 0.1, *, fused: bool = True) -> FVP:
     """Eq. (21): ``v -> Jᵀ M J v / B + damping·v`` on the states ``obs [B, obs_dim]``.
 
     The network is evaluated once. With ``fused`` and a tanh-MLP policy, J v and Jᵀ w are
@@ -95,31 +94,13 @@ def analytic_fvp(
     return fvp
 
 
-def _mlp_layers(net: nn.Module) -> list[tuple[Tensor, Tensor]] | None:
-    """(W, b) per layer if ``net`` is Linear (Tanh Linear)*, else None."""
-    if not isinstance(net, nn.Sequential):
-        return None
-    mods = list(net)
-    if not mods or len(mods) % 2 == 0:
-        return None
-    out: list[tuple[Tensor, Tensor]] = []
-    for i, m in enumerate(mods):
-        if i % 2 == 0:
-            if not isinstance(m, nn.Linear) or m.bias is None:
-                return None
-            out.append((m.weight, m.bias))
-        elif not isinstance(m, nn.Tanh):
-            return None
-    return out
-
-
 _FUSED_POLICIES = {
     "optexp.models.policies.GaussianPolicy": "mean_net",
     "optexp.models.policies.CategoricalPolicy": "logits_net",
 }
 
 
-def fused_analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP | None:
+def fused_analytic_fvp(policy: nn.Module, obs: Obs, damping: float = 0.1) -> FVP | None:
     """Eq. (21) for a tanh MLP, ``v -> Jᵀ M J v / B + damping·v``, without autograd; None for
     any other policy.
 
@@ -135,7 +116,7 @@ def fused_analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> 
     attr = _FUSED_POLICIES.get(name)
     if attr is None or not getattr(policy, "flatten", False):
         return None
-    layers = _mlp_layers(getattr(policy, attr))
+    layers = tanh_mlp_layers(getattr(policy, attr))
     if layers is None:
         return None
     gaussian = attr == "mean_net"
@@ -152,10 +133,9 @@ def fused_analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> 
     for p in params:
         offsets[id(p)] = slice(i, i + p.numel())
         i += p.numel()
-    order = [id(p) for p in params]
     n = obs.shape[0]
     with torch.no_grad():
-        h = [obs.reshape(n, -1)]
+        h = [as_tensor(obs).reshape(n, -1)]
         deriv: list[Tensor] = []
         for k, (w, b) in enumerate(layers):
             z = torch.nn.functional.linear(h[-1], w, b)
@@ -168,39 +148,41 @@ def fused_analytic_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> 
             inv_var = torch.exp(-2.0 * log_std.detach())  # M on the means: 1/σ² (Eq. 21)
         else:
             p_old = torch.softmax(z, dim=-1)
-    ls_trainable = log_std is not None and log_std.requires_grad
-    shapes = [(w.shape, b.shape) for w, b in layers]
+    ls_slice = offsets[id(log_std)] if log_std is not None and log_std.requires_grad else None
+    # Per-call work is only the passes' own tensor operations: the slices of v and of the
+    # result, the transposed weights and the layer shapes are fixed here. Jᵀ w is written into
+    # one buffer through views (no concatenation); the returned A v is a new tensor.
+    v_slices = [(offsets[id(w)], w.shape, offsets[id(b)]) for w, b in layers]
+    w_t = [w.t() for w, _ in layers]
+    buf = torch.empty(i, dtype=params[0].dtype)
+    buf_w = [buf[offsets[id(w)]].view(w.shape) for w, _ in layers]
+    buf_b = [buf[offsets[id(b)]] for _, b in layers]
+    buf_ls = None if ls_slice is None else buf[ls_slice]
+    last = len(layers) - 1
 
     def fvp(v: Tensor) -> Tensor:
         with torch.no_grad():
-            vw = [
-                (v[offsets[id(w)]].view(sw), v[offsets[id(b)]].view(sb))
-                for (w, b), (sw, sb) in zip(layers, shapes, strict=True)
-            ]
             t: Tensor | None = None
             dz = v  # set in the loop
-            for k, ((w, _), (dw, db)) in enumerate(zip(layers, vw, strict=True)):
-                dz = torch.nn.functional.linear(h[k], dw, db)  # h δWᵀ + δb
+            for k, (sw, shape, sb) in enumerate(v_slices):
+                dz = torch.nn.functional.linear(h[k], v[sw].view(shape), v[sb])  # h δWᵀ + δb
                 if t is not None:
-                    dz = dz.addmm_(t, w.t())  # + δh W_lᵀ
-                if k + 1 < len(layers):
-                    t = deriv[k] * dz
+                    dz.addmm_(t, w_t[k])  # + δh W_lᵀ
+                if k < last:
+                    t = dz.mul_(deriv[k])  # δh_l = (1 − h_l²) ⊙ δz_l
             if gaussian:
-                g = dz * inv_var / n  # M J v on the means, over B
+                g = dz.mul_(inv_var).div_(n)  # M J v on the means, over B
             else:
                 pdz = p_old * dz
                 g = (pdz - p_old * pdz.sum(-1, keepdim=True)) / n  # (diag(p) − ppᵀ) J v
-            out: dict[int, Tensor] = {}
-            for k in range(len(layers) - 1, -1, -1):
-                w, b = layers[k]
-                out[id(w)] = (g.t() @ h[k]).reshape(-1)  # ∂W = gᵀ h
-                out[id(b)] = g.sum(0)
+            for k in range(last, -1, -1):
+                torch.mm(g.t(), h[k], out=buf_w[k])  # ∂W = gᵀ h
+                torch.sum(g, 0, out=buf_b[k])
                 if k > 0:
-                    g = (g @ w) * deriv[k - 1]
-            if ls_trainable:
-                assert log_std is not None
-                out[id(log_std)] = 2.0 * v[offsets[id(log_std)]]  # M = 2 on log σ, J = 1
-            return torch.cat([out[j] for j in order]) + damping * v
+                    g = torch.mm(g, layers[k][0]).mul_(deriv[k - 1])
+            if buf_ls is not None:
+                torch.mul(v[ls_slice], 2.0, out=buf_ls)  # M = 2 on log σ, J = 1
+            return buf + damping * v
 
     return fvp
 
@@ -235,7 +217,7 @@ def _jacobian_products(
     return jv, jtv
 
 
-def per_state_kl_matrices(policy: nn.Module, obs: Tensor) -> Tensor:
+def per_state_kl_matrices(policy: nn.Module, obs: Obs) -> Tensor:
     """``[N, P, P]``: every state's A_n = J_nᵀ M_n J_n (Eq. 21 per state), explicitly.
 
     Built from P Jacobian-vector products (one per basis vector), so it costs P times one
@@ -264,7 +246,7 @@ def per_state_kl_matrices(policy: nn.Module, obs: Tensor) -> Tensor:
     return 0.5 * (out + out.transpose(1, 2))
 
 
-def kl_hessian_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
+def kl_hessian_fvp(policy: nn.Module, obs: Obs, damping: float = 0.1) -> FVP:
     """``v -> ∇²_θ mean KL(π_old ‖ π_θ) v + damping·v`` by double backprop (sec. 3.12.1)."""
     params = trainable(policy)
     dist = policy(obs)
@@ -277,7 +259,7 @@ def kl_hessian_fvp(policy: nn.Module, obs: Tensor, damping: float = 0.1) -> FVP:
     return fvp
 
 
-def empirical_fvp(policy: nn.Module, obs: Tensor, actions: Tensor, damping: float = 0.1) -> FVP:
+def empirical_fvp(policy: nn.Module, obs: Obs, actions: Tensor, damping: float = 0.1) -> FVP:
     """The empirical FIM (sec. 3.6): ``v -> Gᵀ G v / B + damping·v`` with ``G [B, P]`` the rows
     ∇_θ log π_θ(a_n|s_n) on ``obs [B, ...]``, ``actions [B, ...]``.
 
@@ -301,7 +283,7 @@ def empirical_fvp(policy: nn.Module, obs: Tensor, actions: Tensor, damping: floa
     return fvp
 
 
-def per_state_kl_curvature(policy: nn.Module, obs: Tensor) -> Callable[[Tensor], Tensor]:
+def per_state_kl_curvature(policy: nn.Module, obs: Obs) -> Callable[[Tensor], Tensor]:
     """``v -> [B]``: vᵀ A_n v for each state, A_n = J_nᵀ M_n J_n the Hessian of
     KL(π_old(·|s_n) ‖ π_θ(·|s_n)) at θ_old (Eq. 21 per state).
 
