@@ -33,7 +33,7 @@ import pyro  # noqa: E402
 import pyro.distributions as pdist  # noqa: E402
 from nvil import SBN, BaselineMLP, NVILTrainer, load_digits  # noqa: E402
 from pyro.infer import SVI, TraceGraph_ELBO  # noqa: E402
-from sbn_fast import FastNVILTrainer  # noqa: E402
+from sbn_fast import FastNVILTrainer, HandFastNVIL  # noqa: E402
 
 # optexp.scg's trainers: the example's model code, and the same estimator written for speed
 OURS = {"fast": FastNVILTrainer, "example": NVILTrainer}
@@ -103,12 +103,15 @@ def fresh(train_x: Tensor) -> SBN:
 
 def timing(train_x: Tensor, use_b: bool, rounds: int, steps: int) -> dict[str, float]:
     """Median wall time per step: ``ours`` (fast model code), ``example`` (examples/nvil.py),
-    ``pyro``; interleaved rounds, and per round the ratio to Pyro (paired: same load)."""
+    ``pyro`` and, without baselines, ``hand`` (the same estimator by hand); interleaved rounds,
+    and per round the ratio to Pyro (paired: same load)."""
     libs = {
         "ours": FastNVILTrainer(fresh(train_x), use_b),
         "example": NVILTrainer(fresh(train_x), use_b),
         "pyro": PyroNVIL(fresh(train_x), use_b),
     }
+    if not use_b:  # the floor: the same estimator and model code, written by hand
+        libs["hand"] = HandFastNVIL(fresh(train_x))
     times: dict[str, list[float]] = {k: [] for k in libs}
     ratios: dict[str, list[float]] = {k: [] for k in libs}
     gen = torch.Generator().manual_seed(0)
@@ -128,7 +131,7 @@ def timing(train_x: Tensor, use_b: bool, rounds: int, steps: int) -> dict[str, f
             for name in libs:
                 ratios[name].append(med[name] / med["pyro"])
     out = {f"{k}_ms": 1e3 * statistics.median(v) for k, v in times.items()}
-    out |= {f"{k}_over_pyro": statistics.median(ratios[k]) for k in ("ours", "example")}
+    out |= {f"{k}_over_pyro": statistics.median(ratios[k]) for k in libs if k != "pyro"}
     return out
 
 

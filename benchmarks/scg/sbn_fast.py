@@ -39,7 +39,13 @@ sys.path.insert(0, os.path.join(HERE, "..", "..", "examples"))
 
 from nvil import SBN, BaselineMLP  # noqa: E402
 
-__all__ = ["FastNVILTrainer", "UniformBernoulli", "build_fast_graph", "log_bernoulli"]
+__all__ = [
+    "FastNVILTrainer",
+    "HandFastNVIL",
+    "UniformBernoulli",
+    "build_fast_graph",
+    "log_bernoulli",
+]
 
 
 class UniformBernoulli(Bernoulli):
@@ -121,3 +127,47 @@ class FastNVILTrainer:
         loss.backward()
         self.opt.step()
         return float(s.costs.detach().mean())
+
+
+class HandFastNVIL:
+    """The same estimator without baselines written by hand with the same fast model code.
+
+    Eq. (42)-(43): ``L = mean[Σ_l r_l + Σ_l log q(h_l | h_{l−1}) · Q̂_l]``, ``Q̂_l = Σ_{k ≥ l} r_k``
+    (Corollary 1); the floor under any SCG library's step on this model.
+    """
+
+    def __init__(self, model: SBN, use_baselines: bool = False, lr: float = 3e-4) -> None:
+        if use_baselines:
+            raise ValueError("HandFastNVIL has no baselines; use FastNVILTrainer")
+        self.model = model
+        self.opt = torch.optim.Adam(model.parameters(), lr=lr, fused=True)
+
+    def loss(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``(surrogate, Σ_l r_l per sample [B])`` of one draw for the minibatch ``x``."""
+        m = self.model
+        hs, lqs = [x], []
+        for k in range(1, m.layers + 1):
+            logits = m.inf[k - 1](hs[-1])
+            with torch.no_grad():
+                h = (torch.rand_like(logits) < torch.sigmoid(logits)).to(logits.dtype)
+            lqs.append(log_bernoulli(logits, h))
+            hs.append(h)
+        rs = []
+        for k in range(1, m.layers + 1):
+            lp = log_bernoulli(m.gen[k - 1](hs[k]), hs[k - 1])
+            if k == m.layers:
+                lp = lp + (hs[k] @ m.prior - nnf.softplus(m.prior).sum())
+            rs.append(lqs[k - 1] - lp)  # r_k, Eq. (42)
+        total = rs[0] if len(rs) == 1 else torch.stack(rs).sum(0)
+        loss, q_hat = total, torch.zeros_like(total)
+        for k in reversed(range(m.layers)):
+            q_hat = q_hat + rs[k].detach()  # Q̂_k: the costs of layers ≥ k (Eq. 43)
+            loss = loss + lqs[k] * q_hat  # Corollary 1
+        return loss.mean(), total.detach()
+
+    def step(self, x: Tensor) -> float:
+        loss, total = self.loss(x)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return float(total.mean())

@@ -20,7 +20,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "..", "benchmarks", "scg"))
 sys.path.insert(0, os.path.join(HERE, "..", "..", "examples"))
 
 from nvil import SBN, BaselineMLP, build_graph  # noqa: E402
-from sbn_fast import UniformBernoulli, build_fast_graph  # noqa: E402
+from sbn_fast import FastNVILTrainer, HandFastNVIL, UniformBernoulli, build_fast_graph  # noqa: E402
 
 
 def _grads(model: SBN, nets: list[BaselineMLP] | None, graph, fixed) -> tuple[float, list]:  # type: ignore[no-untyped-def]
@@ -67,3 +67,24 @@ def test_uniform_bernoulli_draws_bernoulli() -> None:
     v = torch.tensor([1.0, 0.0, 1.0])
     ref = torch.distributions.Bernoulli(logits=lg).log_prob(v)
     torch.testing.assert_close(UniformBernoulli(logits=lg).log_prob(v), ref)
+
+
+@pytest.mark.parametrize("sizes", [(784, 200), (784, 200, 200)])
+def test_hand_written_floor_is_the_same_estimator(sizes: tuple[int, ...]) -> None:
+    torch.manual_seed(1)
+    x = (torch.rand(50, 784) < 0.3).float()
+    model = SBN(sizes, data_mean=x.mean(0))
+    params = list(model.parameters())
+    ours = FastNVILTrainer(model, use_baselines=False)
+    ours.graph.set_value("x", x)
+    torch.manual_seed(5)
+    s = ours.graph.sample()
+    loss_ours = s.surrogate()
+    g_ours = torch.autograd.grad(loss_ours, params)
+    torch.manual_seed(5)  # the same uniforms: the same draws
+    loss_hand, total = HandFastNVIL(model).loss(x)
+    g_hand = torch.autograd.grad(loss_hand, params)
+    torch.testing.assert_close(total, s.costs.detach())
+    assert float(loss_hand.detach()) == pytest.approx(float(loss_ours.detach()), rel=1e-5)
+    for a, b in zip(g_hand, g_ours, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
