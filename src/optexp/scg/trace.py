@@ -449,7 +449,7 @@ class _TraceContext:
                 self._catch.__exit__(None, None, None)
             else:
                 # (already gone if a catch_warnings inside the trace restored the filters)
-                if _COPY_FILTER in warnings.filters:  # type: ignore[attr-defined]
+                if _COPY_FILTER in warnings.filters:
                     warnings.filters.remove(_COPY_FILTER)  # type: ignore[attr-defined]
                 _filters_mutated()
         if isinstance(exc, UserWarning) and _COPY_WARNING in str(exc):
