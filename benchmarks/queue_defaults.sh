@@ -30,6 +30,9 @@ T2="$D0 log_std_init=-0.5"
 T3="$T1 vf_batch_size=99999"
 # T4: D0 with that critic (2,048-step batches of 8 envs): the critic change alone.
 T4="$D0 vf_batch_size=99999"
+# T5: T2 + T4 (σ₀ e^-0.5 and the full-batch critic), added after the first screens: σ₀ helped
+# Ant-v5, the critic Hopper-v5 and Walker2d-v5 (docs/tuning.md).
+T5="$D0 log_std_init=-0.5 vf_batch_size=99999"
 horizon() {  # the one per-task preset the issue allows: Swimmer's γ (and its λ)
   [ "$1" = Swimmer-v5 ] && echo "gamma=0.9999 lam=0.99"
 }
@@ -47,6 +50,9 @@ for s in 100 101; do
 done
 for s in 100 101; do
   for env in $DEV; do cells+=("-t4s $env $s 300000 $T4 $(horizon $env)"); done
+done
+for s in 100 101; do
+  for env in $DEV; do cells+=("-t5s $env $s 300000 $T5 $(horizon $env)"); done
 done
 # evidence: 1M steps, fresh seeds 0-4, for the candidates in EVIDENCE (the screens' winner; set
 # it once they are summarized: EVIDENCE="t1 d0" runs -t1 and -d0 cells), none by default.

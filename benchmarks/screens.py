@@ -3,7 +3,7 @@ per candidate, each cell the mean over the screen's seeds of the mean-action eva
 the training return over the last 10% of steps), every seed listed; a cell still running shows
 its latest training return.
 
-    python benchmarks/screens.py                       # tags d0s t1s t3s t4s t2s, seeds 100 101
+    python benchmarks/screens.py                       # tags d0s t1s t3s t2s t4s t5s, seeds 100 101
     python benchmarks/screens.py --tags d0s t1s --seeds 100 101
 
 Screens only eliminate candidates (2 tuning seeds, 300k steps); evidence is the 1M-step table.
@@ -51,7 +51,7 @@ def _cell(out: Path, task: str, tag: str, seeds: list[int]) -> tuple[str, float]
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--tags", nargs="+", default=["d0s", "t1s", "t3s", "t4s", "t2s"])
+    ap.add_argument("--tags", nargs="+", default=["d0s", "t1s", "t3s", "t2s", "t4s", "t5s"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[100, 101])
     ap.add_argument("--tasks", nargs="+", default=list(DEV))
     ap.add_argument("--out", type=Path, default=OUT, help="the runs' folder (benchmarks/out)")
