@@ -264,6 +264,42 @@ def test_cnn_reads_frame_stacks_chunk_by_chunk():
         fs[0]
 
 
+def test_cnn_pooling_is_avg_pool2d_bit_for_bit():
+    from optexp.models.cnn import avg_pool_2x2
+
+    g = torch.Generator().manual_seed(0)
+    for shape in ((3, 4, 84, 84), (2, 1, 7, 9)):
+        x = torch.randint(0, 256, shape, generator=g, dtype=torch.uint8).float() / 255.0
+        assert torch.equal(avg_pool_2x2(x), torch.nn.functional.avg_pool2d(x, 2))
+
+
+def test_cnn_checkpointed_chunks_with_autograd(monkeypatch):
+    """With autograd a batch above GRAD_CHUNK rows runs in checkpointed chunks: the same
+    values, gradient and Fisher-vector product (double backprop) as one pass, to float32
+    rounding (the conv kernels' sums depend on the batch size)."""
+    from optexp.core.optim.fisher import analytic_fvp
+    from optexp.models import cnn
+
+    torch.manual_seed(0)
+    space = gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
+    pi = make_policy(space, gym.spaces.MultiDiscrete([3, 2]), (20,), torso="cnn")
+    frames = torch.randint(0, 256, (30, 84, 84), dtype=torch.uint8)
+    fs = FrameStacks(frames=frames, index=torch.randint(0, 30, (40, 4)))
+    params = list(pi.parameters())
+    v = torch.randn(sum(p.numel() for p in params))
+
+    def run(x):
+        lp = pi(x).log_prob(torch.zeros(40, 2, dtype=torch.int64))
+        g = torch.autograd.grad(lp.sum(), params)
+        return lp.detach(), torch.cat([t.reshape(-1) for t in g]), analytic_fvp(pi, x, 0.1)(v)
+
+    one = run(fs.tensor())
+    monkeypatch.setattr(cnn, "GRAD_CHUNK", 16)
+    for x in (fs, fs.tensor()):
+        for a, b in zip(one, run(x), strict=True):
+            assert torch.allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
 @pytest.mark.parametrize("sizes", [(3, 3, 2), (3, 2)])
 def test_factored_kl_and_fisher_against_explicit_joint_and_hessian(sizes):
     """KL over factors = KL of the explicit product distribution (enumeration); the Fisher

@@ -13,6 +13,14 @@ parameters), so this torso first averages 2×2 pixel blocks (no parameters) and 
 
 With the policy's 8 logits (3 + 3 + 2) that is 1,040 + 4,112 + 25,940 + 168 = 31,260
 parameters (the thesis: about 33,500); the value function's scalar head makes it 31,113.
+
+Memory and speed: the 2×2 average is four strided adds (bit for bit ``avg_pool2d``, about 3×
+faster on a sampler's 8 frames). Without autograd a batch runs in chunks of :data:`CHUNK` rows;
+with autograd a batch of more than :data:`GRAD_CHUNK` rows runs in checkpointed chunks
+(``torch.utils.checkpoint``): the graph keeps each chunk's rows (for
+:class:`~optexp.data.FrameStacks`, only their indices) and recomputes the chunk's activations
+in the backward pass, so the gradient of Table 3's 100K-step batch needs about 1 GB instead of
+one float32 copy of all its frames (11 GB) and their activations.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from optexp.data import FrameStacks, Obs, as_tensor
 from optexp.errors import ConfigError
@@ -34,10 +43,22 @@ KERNEL = 4
 STRIDE = 2
 POOL = 2
 CHUNK = 2048  # rows per forward chunk without autograd (bounds the float32 copy of the frames)
+GRAD_CHUNK = 4096  # rows per checkpointed chunk with autograd (above it: checkpointed chunks)
 
 
 def _out(n: int, k: int, s: int) -> int:
     return (n - k) // s + 1
+
+
+def avg_pool_2x2(x: Tensor) -> Tensor:
+    """``[..., H, W] -> [..., H // 2, W // 2]``, the mean of each 2×2 block: the same four
+    additions in the same order as ``torch.nn.functional.avg_pool2d(x, 2)`` (so the same bits),
+    as strided adds (faster on small batches)."""
+    h, w = x.shape[-2] // 2 * 2, x.shape[-1] // 2 * 2
+    x = x[..., :h, :w]
+    return (
+        ((x[..., 0::2, 0::2] + x[..., 0::2, 1::2]) + x[..., 1::2, 0::2]) + x[..., 1::2, 1::2]
+    ) / 4
 
 
 class ConvTorso(nn.Module):
@@ -59,7 +80,8 @@ class ConvTorso(nn.Module):
             h, w = _out(h, KERNEL, STRIDE), _out(w, KERNEL, STRIDE)
         if h < 1 or w < 1:
             raise ConfigError(f"frames of shape {obs_shape} are too small for the cnn torso")
-        self.pool = nn.AvgPool2d(POOL)
+        if POOL != 2:
+            raise ConfigError(f"the cnn torso pools 2×2 blocks, not {POOL}")
         self.conv1 = nn.Conv2d(c, CHANNELS, KERNEL, STRIDE)
         self.conv2 = nn.Conv2d(CHANNELS, CHANNELS, KERNEL, STRIDE)
         sizes = [CHANNELS * h * w, *fc]
@@ -71,21 +93,37 @@ class ConvTorso(nn.Module):
             nn.init.zeros_(m.bias)
 
     def _forward(self, x: Tensor) -> Tensor:
-        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
-        x = torch.relu(self.conv2(torch.relu(self.conv1(self.pool(x)))))
+        # uint8 / 255 into a fresh float copy (in place: the same bits as x.float() / 255)
+        x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.float()
+        x = torch.relu(self.conv2(torch.relu(self.conv1(avg_pool_2x2(x)))))
         x = x.flatten(1)
         for fc in self.fcs:
             x = torch.relu(fc(x))
         return x
 
+    def _forward_stacks(self, frames: Tensor, index: Tensor) -> Tensor:
+        return self._forward(FrameStacks(frames=frames, index=index).tensor())
+
     def forward(self, x: Obs) -> Tensor:
         """``x``: a tensor or :class:`~optexp.data.FrameStacks` (gathered chunk by chunk)."""
         n = x.shape[0]
-        if torch.is_grad_enabled() or n <= CHUNK:
+        grad = torch.is_grad_enabled()
+        if n <= (GRAD_CHUNK if grad else CHUNK):
             return self._forward(as_tensor(x))
-        if isinstance(x, FrameStacks):
-            return torch.cat([self._forward(x[i : i + CHUNK].tensor()) for i in range(0, n, CHUNK)])
-        return torch.cat([self._forward(c) for c in torch.split(x, CHUNK)])
+        step = GRAD_CHUNK if grad else CHUNK
+        out: list[Tensor] = []
+        for i in range(0, n, step):
+            if isinstance(x, FrameStacks):
+                idx = x.index[i : i + step]
+                if grad:  # the graph keeps the indices only
+                    y = checkpoint(self._forward_stacks, x.frames, idx, use_reentrant=False)
+                else:
+                    y = self._forward_stacks(x.frames, idx)
+            else:
+                c = x[i : i + step]
+                y = checkpoint(self._forward, c, use_reentrant=False) if grad else self._forward(c)
+            out.append(y)
+        return torch.cat(out)
 
 
 @register_torso("cnn")
