@@ -440,19 +440,113 @@ def test_table3_batch_memory():
     env.close()
 
 
+def test_halves_change_no_trajectory():
+    """The ale backend's two halves (two AtariVectorEnv instances) give each copy the same
+    episodes as one instance: same frames, rewards, ends and seeded resets."""
+    out = []
+    for halves in (False, True):
+        env = make_env("pong", 3, seed=4, max_frames=200, halves=halves)
+        assert len(env.parts) == (2 if halves else 1)
+        rng = np.random.default_rng(0)
+        steps = [env.step(_random_actions(env.single_action_space, 3, rng)) for _ in range(70)]
+        out.append(steps)
+        env.close()
+    assert any(bool((r.terminated | r.truncated).any()) for r in out[0])
+    for a, b in zip(*out, strict=True):
+        for k in ("obs", "rewards", "terminated", "truncated", "final_obs", "scores"):
+            assert np.array_equal(getattr(a, k), getattr(b, k)), k
+
+
+def test_overlapped_sampling_is_the_sequential_batch():
+    """Inferring for one half while the other emulates changes nothing: the overlapped
+    sampler's batches equal those of stepping the halves one after the other, bit for bit."""
+    out = []
+    for overlap in (False, True):
+        torch.manual_seed(0)
+        env = make_env("pong", 3, seed=0, max_frames=200, halves=True)
+        assert len(env.parts) == 2
+        pi = make_policy(env.single_observation_space, env.single_action_space, (20,), torso="cnn")
+        sampler = SinglePathSampler(env=env, seed=0, overlap=overlap)
+        out.append([sampler.collect(pi, 3 * 40) for _ in range(2)] + [sampler.get_state()])
+        env.close()
+    (a1, a2, sa), (b1, b2, sb) = out
+    assert bool((a2.terminated | a2.truncated).any())  # resets in the second batch
+    for a, b in ((a1, b1), (a2, b2)):
+        assert torch.equal(a.obs.tensor(), b.obs.tensor())
+        assert torch.equal(a.next_obs.tensor(), b.next_obs.tensor())
+        for k in ("actions", "log_probs", "rewards", "terminated", "truncated", "timesteps"):
+            assert torch.equal(getattr(a, k), getattr(b, k)), k
+        assert a.episode_returns == b.episode_returns and a.episode_lengths == b.episode_lengths
+    np.testing.assert_equal(sa["ep_return"], sb["ep_return"])
+    np.testing.assert_equal(sa["raw_obs"], sb["raw_obs"])
+
+
+def test_logits_actor_draws_from_the_policy():
+    """The sampler's numpy draws from the CNN's logits: log π(a|s) is the policy's own
+    (FactoredCategorical.log_prob) and each factor's frequencies match its softmax within
+    4 standard errors."""
+    from optexp.sampling.numpy_actor import LogitsActor
+
+    torch.manual_seed(0)
+    space = gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
+    pi = make_policy(space, gym.spaces.MultiDiscrete([3, 3, 2]), (20,), torso="cnn")
+    with torch.no_grad():
+        pi.logits_net[-1].weight.mul_(300.0)  # logits far from uniform
+    obs = np.random.default_rng(0).integers(0, 256, (2, 4, 84, 84), dtype=np.uint8)
+    obs = np.repeat(obs, 3000, axis=0)
+    actor = LogitsActor.from_policy(pi)
+    assert actor is not None
+    a, logp = actor.act(obs, np.random.default_rng(1))
+    with torch.no_grad():
+        dist = pi(torch.from_numpy(obs[[0, 3000]]))
+        want = pi(torch.from_numpy(obs)).log_prob(torch.from_numpy(a))
+    assert a.shape == (6000, 3) and np.allclose(logp, want.numpy(), atol=1e-5)
+    for s, rows in enumerate((slice(0, 3000), slice(3000, 6000))):
+        for j, f in enumerate(dist.factors()):
+            p = torch.softmax(f.logits[s], -1).numpy()
+            freq = np.bincount(a[rows, j], minlength=len(p)) / 3000
+            assert np.all(np.abs(freq - p) <= 4 * np.sqrt(p * (1 - p) / 3000) + 1e-12), (p, freq)
+    assert LogitsActor.from_policy(make_policy(space, gym.spaces.Discrete(4), (8,))) is None
+
+
+def test_frame_buffer_is_reused_only_when_the_last_batch_is_gone():
+    """The sampler writes a batch's frames over the previous batch's buffer only when nothing
+    holds that batch any more; a batch still held keeps its frames."""
+    env = make_env("pong", 2, seed=0)
+    pi = make_policy(env.single_observation_space, env.single_action_space, (20,), torso="cnn")
+    sampler = SinglePathSampler(env=env, seed=0)
+    first = sampler.collect(pi, 16)
+    kept = first.obs.tensor().clone()
+    ptr = first.obs.frames.data_ptr()
+    second = sampler.collect(pi, 16)  # first is alive: a new buffer
+    assert second.obs.frames.data_ptr() != ptr and torch.equal(first.obs.tensor(), kept)
+    ptr2 = second.obs.frames.data_ptr()
+    del first, second
+    third = sampler.collect(pi, 16)  # second is gone: its buffer is written over
+    assert third.obs.frames.data_ptr() == ptr2
+    env.close()
+
+
 def test_frame_storage_refuses_stacks_that_do_not_shift():
     """A backend whose stacks are not shifted by a frame each step raises, never guesses."""
     from optexp.sampling.frames import FrameRecorder
 
     rng = np.random.default_rng(0)
     first = rng.integers(0, 255, (2, 4, 8, 8), dtype=np.uint8)
+    new = rng.integers(0, 255, (2, 1, 8, 8), dtype=np.uint8)
+    ok = np.concatenate([first[:, 1:], new], 1)
+    wrong = ok.copy()
+    wrong[0, 0] += 1  # the first step checks whole stacks: copy 0's oldest frame is off
+    with pytest.raises(EnvError, match=r"copies \[0\] at step 0"):
+        FrameRecorder(first_obs=first, steps=3).record(
+            0, slice(0, 2), wrong, wrong, np.zeros(2, bool)
+        )
     rec = FrameRecorder(first_obs=first, steps=3)
-    ok = np.concatenate([first[:, 1:], rng.integers(0, 255, (2, 1, 8, 8), dtype=np.uint8)], 1)
-    rec.record(ok, ok, np.zeros(2, bool))
+    rec.record(0, slice(0, 2), ok, ok, np.zeros(2, bool))
     bad = np.concatenate([ok[:, 1:], ok[:, :1]], 1)
-    bad[1, 0] += 1  # copy 1's oldest frame is not copy 1's previous second frame
+    bad[1, -2] += 1  # then the newest carried frame: copy 1's is not its previous newest
     with pytest.raises(EnvError, match=r"copies \[1\] at step 1"):
-        rec.record(bad, bad, np.zeros(2, bool))
+        rec.record(1, slice(0, 2), bad, bad, np.zeros(2, bool))
     env = make_env("CartPole-v1", 2, seed=0)
     with pytest.raises(ValueError, match="store_frames=True needs uint8 frame stacks"):
         SinglePathSampler(env=env, seed=0, store_frames=True)

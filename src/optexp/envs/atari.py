@@ -140,6 +140,9 @@ class AtariOptions:
         factored: the factored action space of sec. 3.13 (False: ALE's 18 actions, Discrete).
         max_frames: episodes are truncated after this many frames.
         threads: C++ threads of the ``ale`` backend.
+        halves: the ``ale`` backend steps its copies as two halves, each on half the threads,
+            so that a sampler can infer for one half while the other emulates (for machines
+            with a core to spare beyond ``threads``; on 2 busy cores it measured slower).
     """
 
     frameskip: int = 4
@@ -154,6 +157,7 @@ class AtariOptions:
     factored: bool = True
     max_frames: int = 108_000
     threads: int = 2
+    halves: bool = False
 
     @classmethod
     def from_opts(cls, env_id: str, opts: dict[str, Any]) -> AtariOptions:
@@ -316,6 +320,13 @@ class AtariVecEnv:
     """``AtariVectorEnv`` (C++ threads, preprocessing built in) behind :class:`VecEnv`.
 
     Observations ``[N, stack, size, size]`` uint8; actions ``[N, n_factors]`` (factored) int64.
+
+    With ``halves`` the copies are two ``AtariVectorEnv`` instances (the first
+    ⌈N/2⌉ copies and the rest), each on half of the ``threads``: :meth:`send_part` and
+    :meth:`recv_part` step one half while the caller works on the other (the single-path
+    sampler infers the actions of one half while the other emulates). :meth:`step` steps both
+    halves at once. Each copy's episodes depend only on its own seeds and actions, so the split
+    changes no trajectory.
     """
 
     def __init__(self, *, env_id: str, num_envs: int, opts: AtariOptions) -> None:
@@ -325,65 +336,91 @@ class AtariVecEnv:
         self.opts = opts
         self.num_envs = num_envs
         self.actions = FactoredActions.for_game(env_id, factored=opts.factored)
-        self.env = AtariVectorEnv(
-            rom_of(env_id),
-            num_envs,
-            num_threads=opts.threads,
-            autoreset_mode="SameStep",
-            full_action_space=True,
-            repeat_action_probability=opts.sticky,
-            img_height=opts.size,
-            img_width=opts.size,
-            stack_num=opts.stack,
-            frameskip=opts.frameskip,
-            maxpool=opts.maxpool,
-            noop_max=opts.noop_max,
-            episodic_life=opts.episodic_life,
-            reward_clipping=False,
-            use_fire_reset=opts.fire_reset,
-            max_num_frames_per_episode=opts.max_frames,
+        halves = opts.halves and num_envs >= 2 and opts.threads != 1
+        sizes = [-(-num_envs // 2), num_envs // 2] if halves else [num_envs]
+        threads = (
+            [opts.threads // 2, opts.threads - opts.threads // 2] if halves else [opts.threads]
         )
-        self.single_observation_space = self.env.single_observation_space
+        self.parts: list[slice] = []
+        self.envs: list[Any] = []
+        lo = 0
+        for size, thr in zip(sizes, threads, strict=True):
+            self.parts.append(slice(lo, lo + size))
+            lo += size
+            self.envs.append(
+                AtariVectorEnv(
+                    rom_of(env_id),
+                    size,
+                    num_threads=thr,
+                    autoreset_mode="SameStep",
+                    full_action_space=True,
+                    repeat_action_probability=opts.sticky,
+                    img_height=opts.size,
+                    img_width=opts.size,
+                    stack_num=opts.stack,
+                    frameskip=opts.frameskip,
+                    maxpool=opts.maxpool,
+                    noop_max=opts.noop_max,
+                    episodic_life=opts.episodic_life,
+                    reward_clipping=False,
+                    use_fire_reset=opts.fire_reset,
+                    max_num_frames_per_episode=opts.max_frames,
+                )
+            )
+        self.single_observation_space = self.envs[0].single_observation_space
         self.single_action_space = self.actions.space()
         self.frame_stack = opts.stack  # observations stack the last S frames, oldest first
         self.log = _EpisodeLog(n=num_envs, base=0)
-        self.obs: np.ndarray | None = None
-        self._all = np.arange(num_envs)
+        self.obs = np.zeros((num_envs, *self.single_observation_space.shape), np.uint8)
+        self._order = [np.arange(size) for size in sizes]
+        self._sent: list[np.ndarray | None] = [None] * len(self.parts)
 
-    def _reset_some(self, mask: np.ndarray) -> np.ndarray:
-        idx = np.flatnonzero(mask)
+    # -- the halves --------------------------------------------------------------------------
+    def _reset_rows(self, p: int, mask: np.ndarray) -> np.ndarray:
+        """Seeded reset of part ``p``'s copies where ``mask`` (over the part's rows)."""
+        rows = self.parts[p]
+        idx = np.flatnonzero(mask) + rows.start
         seeds = np.array([self.log.seed(int(i)) for i in idx], np.int64)
-        obs, _ = self.env.reset(seed=seeds, options={"reset_mask": mask})
+        if mask.all():
+            obs, _ = self.envs[p].reset(seed=seeds)
+        else:
+            obs, _ = self.envs[p].reset(seed=seeds, options={"reset_mask": mask})
         for i in idx:
             self.log.actions[int(i)] = []
         return obs
 
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        self.log = _EpisodeLog(n=self.num_envs, base=0 if seed is None else int(seed))
-        seeds = np.array([self.log.seed(i) for i in range(self.num_envs)], np.int64)
-        obs, _ = self.env.reset(seed=seeds)
-        self.obs = obs
-        return obs
-
-    def _raw_step(self, ids: np.ndarray) -> tuple[Any, ...]:
-        obs, rew, term, trunc, info = self.env.step(ids.astype(np.int32))
-        if not np.array_equal(info["env_id"], self._all):
+    def _raw_recv(self, p: int) -> tuple[Any, ...]:
+        obs, rew, term, trunc, info = self.envs[p].recv()
+        if not np.array_equal(info["env_id"], self._order[p]):
             raise EnvError(f"AtariVectorEnv returned environments {info['env_id']} out of order")
         return obs, rew, term, trunc, info
 
-    def step(self, actions: np.ndarray) -> StepResult:
+    def send_part(self, p: int, actions: np.ndarray) -> None:
+        """Start stepping part ``p`` (rows :attr:`parts` ``[p]``) with ``actions [m, k]``."""
+        if self._sent[p] is not None:
+            raise EnvError(f"part {p} of {self.env_id} was sent actions twice without recv_part")
         ids = self.actions.to_ale(actions)
-        obs, rew, term, trunc, info = self._raw_step(ids)
-        for i in range(self.num_envs):
-            self.log.actions[i].append(int(ids[i]))
+        self.envs[p].send(ids.astype(np.int32))
+        self._sent[p] = ids
+
+    def recv_part(self, p: int) -> StepResult:
+        """Wait for part ``p``'s step; its rows of a :class:`StepResult`."""
+        ids = self._sent[p]
+        if ids is None:
+            raise EnvError(f"part {p} of {self.env_id} has no step in flight: send_part first")
+        self._sent[p] = None
+        rows = self.parts[p]
+        obs, rew, term, trunc, info = self._raw_recv(p)
+        for j, i in enumerate(range(rows.start, rows.stop)):
+            self.log.actions[i].append(int(ids[j]))
         done = term | trunc
         final_obs = obs
         if done.any():
             final_obs = obs.copy()
             final_obs[done] = info["final_obs"][done]
-            self.log.episode[done] += 1
-            obs = self._reset_some(done)  # our seeded reset replaces ALE's own autoreset
-        self.obs = obs
+            self.log.episode[rows.start + np.flatnonzero(done)] += 1
+            obs = self._reset_rows(p, done)  # our seeded reset replaces ALE's own autoreset
+        self.obs[rows] = obs
         score = np.asarray(rew, np.float64)
         return StepResult(
             obs,
@@ -394,8 +431,30 @@ class AtariVecEnv:
             scores=score,
         )
 
+    # -- VecEnv ------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        self.log = _EpisodeLog(n=self.num_envs, base=0 if seed is None else int(seed))
+        for p, rows in enumerate(self.parts):
+            self.obs[rows] = self._reset_rows(p, np.ones(rows.stop - rows.start, bool))
+        return self.obs.copy()
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        a = np.asarray(actions)
+        for p, rows in enumerate(self.parts):
+            self.send_part(p, a[rows])
+        res = [self.recv_part(p) for p in range(len(self.parts))]
+        if len(res) == 1:
+            return res[0]
+        return StepResult(
+            np.concatenate([r.obs for r in res]),
+            np.concatenate([r.rewards for r in res]),
+            np.concatenate([r.terminated for r in res]),
+            np.concatenate([r.truncated for r in res]),
+            np.concatenate([r.final_obs for r in res]),
+            scores=np.concatenate([r.score for r in res]),
+        )
+
     def get_state(self) -> dict[str, Any]:
-        assert self.obs is not None
         return {"log": self.log.state(), "obs": self.obs.copy()}
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -405,26 +464,32 @@ class AtariVecEnv:
         L = int(lens.max(initial=0))
         start = L - lens  # copy i is reset at vector step start[i], then replays its actions
         logged = [list(a) for a in self.log.actions]
-        seeds = np.array([self.log.seed(i) for i in range(self.num_envs)], np.int64)
-        obs, _ = self.env.reset(seed=seeds)
+        for p, rows in enumerate(self.parts):
+            self.obs[rows] = self._reset_rows(p, np.ones(rows.stop - rows.start, bool))
         for s in range(L):
             fresh = (start == s) & (s > 0)
-            if fresh.any():
-                obs, _ = self.env.reset(seed=seeds[fresh], options={"reset_mask": fresh})
+            for p, rows in enumerate(self.parts):
+                if fresh[rows].any():
+                    self.obs[rows] = self._reset_rows(p, fresh[rows])
             ids = np.array(
                 [logged[i][s - start[i]] if s >= start[i] else 0 for i in range(self.num_envs)],
                 np.int32,
             )
-            obs, *_ = self._raw_step(ids)
+            for p, rows in enumerate(self.parts):
+                self.envs[p].send(ids[rows])
+            for p, rows in enumerate(self.parts):
+                self.obs[rows] = self._raw_recv(p)[0]
         late = start == L
         if L > 0 and late.any():
-            obs, _ = self.env.reset(seed=seeds[late], options={"reset_mask": late})
+            for p, rows in enumerate(self.parts):
+                if late[rows].any():
+                    self.obs[rows] = self._reset_rows(p, late[rows])
         self.log.actions = logged
-        _check_replay(self.env_id, obs, state["obs"])
-        self.obs = obs
+        _check_replay(self.env_id, self.obs, state["obs"])
 
     def close(self) -> None:
-        self.env.close()
+        for e in self.envs:
+            e.close()
 
 
 def _check_replay(env_id: str, got: np.ndarray, want: np.ndarray) -> None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -68,6 +68,26 @@ class VecEnv(Protocol):
     def set_state(self, state: dict[str, Any]) -> None: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class PartedVecEnv(VecEnv, Protocol):
+    """A :class:`VecEnv` whose copies are stepped in parts, each on its own threads, so that a
+    caller can work on one part while the others step (the Atari backend's halves: the
+    single-path sampler infers for one half while the other emulates)."""
+
+    @property
+    def parts(self) -> list[slice]:
+        """The parts' rows, in order, covering ``0 .. N``."""
+        ...
+
+    def send_part(self, p: int, actions: np.ndarray) -> None:
+        """Start a step of part ``p`` with its rows' ``actions``."""
+        ...
+
+    def recv_part(self, p: int) -> StepResult:
+        """Wait for part ``p``'s step; the :class:`StepResult` of its rows."""
+        ...
 
 
 class RestorableVecEnv(VecEnv, Protocol):

@@ -7,6 +7,11 @@ PyTorch; ``benchmarks/speed.py``). Stable-Baselines3 spends 39% of a Hopper run 
 policy inference (ANCHORS.md). The sampler therefore copies the weights into numpy once per
 batch (the policy is fixed while a batch is collected) and acts with this; any policy it does
 not recognize falls back to PyTorch.
+
+:class:`LogitsActor` is the same idea for a categorical or factored categorical policy on
+another torso (the Atari CNN): the network runs in PyTorch, the draws and their
+log-probabilities in numpy (a tenth of the cost of building the distribution and sampling it
+through PyTorch on a vector step's 4-8 states).
 """
 
 from __future__ import annotations
@@ -14,9 +19,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
 from torch import nn
 
-from optexp.models.policies import CategoricalPolicy, GaussianPolicy
+from optexp.models.policies import CategoricalPolicy, FactoredCategoricalPolicy, GaussianPolicy
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -98,3 +104,53 @@ class NumpyActor:
         a = (np.exp(logp_all).cumsum(-1) < u).sum(-1)
         a = np.minimum(a, out.shape[1] - 1)
         return a.astype(np.int64), logp_all[np.arange(out.shape[0]), a]
+
+
+def _sample_categorical(logits: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse-CDF draws from softmax(``logits [N, K]``) with uniforms ``u [N, 1]``: choices
+    ``[N]`` and their log-probabilities ``[N]``."""
+    out = logits - logits.max(-1, keepdims=True)
+    logp_all = out - np.log(np.exp(out).sum(-1, keepdims=True))
+    a = (np.exp(logp_all).cumsum(-1) < u).sum(-1)
+    a = np.minimum(a, out.shape[1] - 1)
+    return a, logp_all[np.arange(out.shape[0]), a]
+
+
+class LogitsActor:
+    """Acts with a (factored) categorical policy whose torso runs in PyTorch: logits from the
+    network, draws and log π(a|s) in numpy (one uniform per state and factor)."""
+
+    def __init__(self, *, net: nn.Module, sizes: tuple[int, ...], factored: bool) -> None:
+        self.net = net
+        self.sizes = sizes
+        self.factored = factored
+        self.bounds = np.cumsum((0, *sizes))
+
+    @classmethod
+    def from_policy(cls, policy: nn.Module) -> LogitsActor | None:
+        """The actor for a categorical policy whose torso reads observations unflattened (a
+        CNN); None for any other policy."""
+        if isinstance(policy, FactoredCategoricalPolicy) and not policy.flatten:
+            return cls(net=policy.logits_net, sizes=policy.sizes, factored=True)
+        if isinstance(policy, CategoricalPolicy) and not policy.flatten:
+            return cls(net=policy.logits_net, sizes=(), factored=False)
+        return None
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """``obs [N, ...]`` -> actions (``[N, n_factors]`` or ``[N]`` int64) and log π(a|s)
+        ``[N]`` (the sum over factors, as :class:`~optexp.core.distributions.
+        FactoredCategorical`)."""
+        with torch.inference_mode():
+            z = self.net(torch.from_numpy(obs)).numpy().astype(np.float64)
+        n = z.shape[0]
+        if not self.factored:
+            a, logp = _sample_categorical(z, rng.random((n, 1)))
+            return a.astype(np.int64), logp
+        u = rng.random((n, len(self.sizes)))
+        acts = np.empty((n, len(self.sizes)), np.int64)
+        logp = np.zeros(n)
+        for j in range(len(self.sizes)):
+            a, lp = _sample_categorical(z[:, self.bounds[j] : self.bounds[j + 1]], u[:, j : j + 1])
+            acts[:, j] = a
+            logp += lp
+        return acts, logp

@@ -18,9 +18,9 @@ from torch import nn
 
 from optexp.core.normalization import Identity, Normalizer
 from optexp.data import Batch
-from optexp.envs.base import VecEnv
-from optexp.sampling.frames import FrameRecorder, frame_stack_of
-from optexp.sampling.numpy_actor import NumpyActor
+from optexp.envs.base import PartedVecEnv, StepResult, VecEnv
+from optexp.sampling.frames import FrameRecorder, frame_stack_of, reusable
+from optexp.sampling.numpy_actor import LogitsActor, NumpyActor
 from optexp.sampling.return_scale import ReturnScale
 
 
@@ -41,6 +41,9 @@ class SinglePathSampler:
         store_frames: keep stacked uint8 frames once a batch (:class:`FrameRecorder`): None
             (default) where the env declares ``frame_stack`` and observations are not
             normalized, False never, True always (``ValueError`` where it cannot).
+        overlap: with an env stepped in parts (:class:`~optexp.envs.base.PartedVecEnv`, the
+            Atari backend's halves), infer for one part while the others step; False steps
+            the parts one after another with the same draws (the same batch, bit for bit).
     """
 
     def __init__(
@@ -53,6 +56,7 @@ class SinglePathSampler:
         reward_scale_gamma: float | None = None,
         return_gamma: float | None = None,
         store_frames: bool | None = None,
+        overlap: bool = True,
     ) -> None:
         self.env = env
         self.normalizer = normalizer if normalizer is not None else Identity()
@@ -82,6 +86,8 @@ class SinglePathSampler:
                 "and no observation normalizer"
             )
         self.store_frames = can if store_frames is None else store_frames
+        self.overlap = overlap
+        self._frame_buffer: np.ndarray | None = None  # the last batch's frames, for reuse
 
     def collect(self, policy: nn.Module, n_steps: int) -> Batch:
         """Run ``ceil(n_steps / N)`` vector steps of ``policy`` and return the batch."""
@@ -92,7 +98,11 @@ class SinglePathSampler:
         T = -(-n_steps // n)
         obs_shape = self.raw_obs.shape[1:]
         o = norm(self.raw_obs)
-        frames = FrameRecorder(first_obs=o, steps=T) if self.store_frames else None
+        frames = None
+        if self.store_frames:
+            buf, self._frame_buffer = self._frame_buffer, None
+            frames = FrameRecorder(first_obs=o, steps=T, reuse=reusable(buf))
+            del buf
         # the normalized dtype: float32, or uint8 frames kept as they are (4x smaller)
         shape = (0, n, *obs_shape) if frames is not None else (T, n, *obs_shape)
         obs = np.empty(shape, o.dtype)
@@ -107,42 +117,84 @@ class SinglePathSampler:
         ep_returns: list[float] = []
         ep_lengths: list[int] = []
         flat = len(obs_shape) == 1
-        actor = NumpyActor.from_policy(policy) if self.numpy_inference and flat else None
+        actor: NumpyActor | LogitsActor | None = None
+        if self.numpy_inference:  # numpy copies of tanh MLPs; numpy draws from a CNN's logits
+            actor = NumpyActor.from_policy(policy) if flat else LogitsActor.from_policy(policy)
+        parts = _parts_of(env)
+
+        def act(t: int, rows: slice, o: np.ndarray) -> np.ndarray:
+            """Draw a_t ~ π(·|o) for the copies ``rows``; record the step's inputs."""
+            if actor is not None:
+                a_np, log_probs[t, rows] = actor.act(o, self.rng)
+            else:
+                dist = policy(torch.from_numpy(o))
+                a = dist.sample(self.generator)
+                log_probs[t, rows] = dist.log_prob(a).numpy()
+                a_np = a.numpy()
+            if frames is None:
+                obs[t, rows] = o
+            actions[t, rows] = a_np
+            timesteps[t, rows] = self.ep_length[rows]
+            return a_np
+
+        def record(t: int, rows: slice, res: StepResult) -> np.ndarray:
+            """Fold the step's result for the copies ``rows``; the observations to act on."""
+            norm.update(res.obs)
+            done = res.terminated | res.truncated
+            o = norm(res.obs)
+            if frames is not None:
+                frames.record(t, rows, res.final_obs, o, done)
+            else:
+                next_obs[t, rows] = norm(res.final_obs) if done.any() else o
+            rewards[t, rows] = res.rewards
+            terminated[t, rows] = res.terminated
+            truncated[t, rows] = res.truncated
+            self.ep_return[rows] += res.score  # the game's score (Atari: unclipped)
+            self.ep_length[rows] += 1
+            if done.any():
+                for i in np.flatnonzero(done) + rows.start:
+                    ep_returns.append(float(self.ep_return[i]))
+                    ep_lengths.append(int(self.ep_length[i]))
+                self.ep_return[rows][done] = 0.0
+                self.ep_length[rows][done] = 0
+            return o
+
         with torch.inference_mode():
-            for t in range(T):
-                if actor is not None:
-                    a_np, log_probs[t] = actor.act(o, self.rng)
-                else:
-                    dist = policy(torch.from_numpy(o))
-                    a = dist.sample(self.generator)
-                    log_probs[t] = dist.log_prob(a).numpy()
-                    a_np = a.numpy()
-                if frames is None:
-                    obs[t] = o
-                actions[t] = a_np
-                timesteps[t] = self.ep_length
-                res = env.step(a_np)
-                norm.update(res.obs)
-                done = res.terminated | res.truncated
-                o = norm(res.obs)
-                if frames is not None:
-                    frames.record(res.final_obs, o, done)
-                else:
-                    next_obs[t] = norm(res.final_obs) if done.any() else o
-                rewards[t] = res.rewards
-                self.returns.step(res.rewards, done)
-                terminated[t] = res.terminated
-                truncated[t] = res.truncated
-                self.ep_return += res.score  # the game's score (Atari: unclipped)
-                self.ep_length += 1
-                if done.any():
-                    for i in np.flatnonzero(done):
-                        ep_returns.append(float(self.ep_return[i]))
-                        ep_lengths.append(int(self.ep_length[i]))
-                    self.ep_return[done] = 0.0
-                    self.ep_length[done] = 0
-                self.raw_obs = res.obs
+            if parts is None:
+                every = slice(0, n)
+                for t in range(T):
+                    res = env.step(act(t, every, o))
+                    o = record(t, every, res)
+                    self.returns.step(res.rewards, res.terminated | res.truncated)
+                    self.raw_obs = res.obs
+            else:
+                # two (or more) parts in flight: the policy infers for one part while the
+                # emulators step the others (sec. 3.8.2's sampling at the emulators' rate)
+                assert isinstance(env, PartedVecEnv)
+                step_rewards = np.empty(n)
+                step_done = np.empty(n, bool)
+                raw = [self.raw_obs[rows] for rows in parts]
+                cur = [o[rows] for rows in parts]
+                overlap = self.overlap
+                for p, rows in enumerate(parts):
+                    if overlap:
+                        env.send_part(p, act(0, rows, cur[p]))
+                for t in range(T):
+                    for p, rows in enumerate(parts):
+                        if not overlap:  # the same draws in the same order, one part at a time
+                            env.send_part(p, act(t, rows, cur[p]))
+                        res = env.recv_part(p)
+                        cur[p] = record(t, rows, res)
+                        raw[p] = res.obs
+                        step_rewards[rows] = res.rewards
+                        step_done[rows] = res.terminated | res.truncated
+                        if overlap and t + 1 < T:
+                            env.send_part(p, act(t + 1, rows, cur[p]))
+                    self.returns.step(step_rewards, step_done)
+                self.raw_obs = np.concatenate(raw)
         self.returns.scale_batch(rewards)  # one factor for the batch (see return_scale.py)
+        if frames is not None:
+            self._frame_buffer = frames.frames  # reused if the batch is gone by the next one
         stacks = (
             frames.stacks()
             if frames is not None
@@ -191,3 +243,12 @@ class SinglePathSampler:
         self.rng.bit_generator.state = state["rng"]
         self.normalizer.load_state_dict(state["normalizer"])
         self.returns.load_state_dict(state)
+
+
+def _parts_of(env: VecEnv) -> list[slice] | None:
+    """The env's parts (:class:`~optexp.envs.base.PartedVecEnv`) when it has two or more,
+    else None (stepped whole)."""
+    parts = getattr(env, "parts", None)
+    if isinstance(env, PartedVecEnv) and parts is not None and len(parts) > 1:
+        return list(parts)
+    return None
