@@ -192,7 +192,8 @@ def surrogate(
 def _surrogate(
     sample: Sample, form: str, baselines: bool, fit_baselines: bool, reduction: str
 ) -> Tensor:
-    b, _ = baseline_values(sample, fit=False) if baselines else ({}, None)
+    has_b = baselines and any(r.baseline is not None for r in sample.stochastic.values())
+    b, _ = baseline_values(sample, fit=False) if has_b else ({}, None)
     per = sample.costs if form != "dice" else torch.zeros_like(sample.costs)  # never in place
     if form == "dice":
         tau: dict[str, Tensor] = {c: torch.zeros_like(per) for c in sample.cost_values}
@@ -216,7 +217,7 @@ def _surrogate(
             assert rec.log_prob is not None
             adv = sample.q_hat(name) - b[name] if name in b else sample.q_hat(name)
             if form == "logprob":
-                per = per + rec.log_prob * adv  # Corollary 1 / Theorem 2
+                per = torch.addcmul(per, rec.log_prob, adv)  # per + log p · adv: Corollary 1, Th. 2
             else:
                 per = per + torch.exp(rec.log_prob - rec.log_prob.detach()) * adv  # ratio form
     fit = baseline_fit_loss(sample, per) if baselines and fit_baselines and b else None
