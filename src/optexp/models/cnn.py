@@ -19,8 +19,8 @@ faster on a sampler's 8 frames). Without autograd a batch runs in chunks of :dat
 with autograd a batch of more than :data:`GRAD_CHUNK` rows runs in checkpointed chunks
 (``torch.utils.checkpoint``): the graph keeps each chunk's rows (for
 :class:`~optexp.data.FrameStacks`, only their indices) and recomputes the chunk's activations
-in the backward pass, so the gradient of Table 3's 100K-step batch needs about 1 GB instead of
-one float32 copy of all its frames (11 GB) and their activations.
+in the backward pass, so the gradient of Table 3's 100K-step batch needs tens of MB beyond the
+frames instead of one float32 copy of all its frames (11 GB) and their activations.
 """
 
 from __future__ import annotations
@@ -42,8 +42,12 @@ CHANNELS = 16
 KERNEL = 4
 STRIDE = 2
 POOL = 2
-CHUNK = 2048  # rows per forward chunk without autograd (bounds the float32 copy of the frames)
-GRAD_CHUNK = 4096  # rows per checkpointed chunk with autograd (above it: checkpointed chunks)
+# Rows per chunk without autograd, and per checkpointed chunk with it. 256 rows keep every
+# temporary (the float32 frames: 29 MB) under glibc's 32 MB mmap threshold, so freed blocks are
+# reused instead of mapped afresh: with 2048 rows a forward pass spent a third of its time in
+# page faults (8192 rows: 2.6M minor faults, no-grad 1.6x and gradient 1.6-2x slower).
+CHUNK = 256
+GRAD_CHUNK = 256
 
 
 def _out(n: int, k: int, s: int) -> int:
