@@ -423,9 +423,8 @@ def test_batch_memory_fits_one_gigabyte_per_100k_steps():
     resets = int((once.terminated | once.truncated).sum())
     frames_needed = (steps + s * n + s * resets) * FRAME
     overhead = once.nbytes - frames_needed
-    spare = 2 * s * n * FRAME  # the recorder's room for resets, allocated once a batch
-    assert 0 <= overhead <= steps * 100 + spare, overhead
-    per_step = (once.nbytes - s * n * FRAME - spare) / steps
+    assert 0 <= overhead <= steps * 100, overhead  # room never written is not counted
+    per_step = (once.nbytes - s * n * FRAME) / steps
     assert per_step * 100_000 < 1e9, per_step
     assert once.nbytes * 5 < full.nbytes
 
@@ -525,6 +524,32 @@ def test_frame_buffer_is_reused_only_when_the_last_batch_is_gone():
     third = sampler.collect(pi, 16)  # second is gone: its buffer is written over
     assert third.obs.frames.data_ptr() == ptr2
     env.close()
+
+
+def test_frame_recorder_grows_with_many_resets():
+    """A batch with more resets than the recorder has room for grows its buffer and still
+    gives every stack (a synthetic env: a new random frame a step, resets half the time)."""
+    from optexp.sampling.frames import FrameRecorder
+
+    rng = np.random.default_rng(0)
+    n, s, T = 3, 4, 40
+    obs = rng.integers(0, 255, (n, s, 5, 5), dtype=np.uint8)
+    rec = FrameRecorder(first_obs=obs, steps=T)
+    size0 = rec.frames.shape[0]
+    want_obs, want_next = [], []
+    for t in range(T):
+        want_obs.append(obs.copy())
+        reached = np.concatenate([obs[:, 1:], rng.integers(0, 255, (n, 1, 5, 5), np.uint8)], 1)
+        done = rng.random(n) < 0.5
+        nxt = reached.copy()
+        nxt[done] = rng.integers(0, 255, (int(done.sum()), s, 5, 5), np.uint8)
+        want_next.append(reached)
+        rec.record(t, slice(0, n), reached, nxt, done)
+        obs = nxt
+    assert rec.frames.shape[0] > size0  # it grew
+    o, x = rec.stacks()
+    assert np.array_equal(o.tensor().numpy(), np.stack(want_obs))
+    assert np.array_equal(x.tensor().numpy(), np.stack(want_next))
 
 
 def test_frame_storage_refuses_stacks_that_do_not_shift():

@@ -61,9 +61,10 @@ class FrameRecorder:
     ) -> None:
         n, s, h, w = first_obs.shape
         self.n, self.s, self.steps = n, s, steps
-        # the first stacks, one new frame per step and copy, and room for a few resets (grown
-        # if a batch has more)
-        size = (steps + s) * n + 2 * s * n
+        # the first stacks, one new frame per step and copy, and room for a reset stack every
+        # 16 steps of each copy (pages never written cost no memory; grown by a quarter if a
+        # batch has more: a copy of the frames)
+        size = (steps + s) * n + s * n * (steps // 16 + 2)
         if reuse is not None and reuse.shape[0] >= size and reuse.shape[1:] == (h, w):
             self.frames = reuse
         else:
@@ -78,7 +79,7 @@ class FrameRecorder:
     def _append(self, frames: np.ndarray) -> np.ndarray:
         k = frames.shape[0]
         if self.count + k > self.frames.shape[0]:
-            size = self.frames.shape[0] + max(k, 4 * self.s * self.n)
+            size = self.frames.shape[0] + max(k, self.frames.shape[0] // 4)
             grown = np.empty((size, *frames.shape[1:]), np.uint8)
             grown[: self.count] = self.frames[: self.count]
             self.frames = grown
