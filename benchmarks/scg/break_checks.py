@@ -160,6 +160,35 @@ breaks = [
         'via = ""',
         "integer_valued",
     ),
+    # the fast paths of round 2 must not skip a check that is needed
+    (
+        "sample fast path",
+        "src/optexp/scg/trace.py",
+        "        if any(isinstance(p, Tracked) for p in params):",
+        "        if False:",
+        "step_of or forgotten",
+    ),
+    (
+        "cost fast path",
+        "src/optexp/scg/trace.py",
+        '        if isinstance(value, Tracked) and value.__dict__.get("_scg_haz"):',
+        "        if False:",
+        "detached_pathwise or step_of",
+    ),
+    (
+        "hazard fast path",
+        "src/optexp/scg/tracked.py",
+        "                    or not out.requires_grad\n",
+        "                    or False\n",
+        "step_of or integer_valued",
+    ),
+    (
+        "lazy recorded",
+        "src/optexp/scg/tracked.py",
+        "                    self.recorded[_storage_key(x)] = what",
+        "                    pass",
+        "in_place_write_into_a_sample or in_place_write_into_a_recorded",
+    ),
 ]
 only = sys.argv[1:]
 for name, f, old, new, k in breaks:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import sys
@@ -101,10 +102,14 @@ def fresh(train_x: Tensor) -> SBN:
     return SBN((784, 200), data_mean=train_x.mean(0))
 
 
-def timing(train_x: Tensor, use_b: bool, rounds: int, steps: int) -> dict[str, float]:
+def timing(
+    train_x: Tensor, use_b: bool, rounds: int, steps: int, clock: str = "wall"
+) -> dict[str, float]:
     """Median wall time per step: ``ours`` (fast model code), ``example`` (examples/nvil.py),
     ``pyro`` and, without baselines, ``hand`` (the same estimator by hand); interleaved rounds,
-    and per round the ratio to Pyro (paired: same load)."""
+    and per round the ratio to Pyro (paired: same load). ``clock="cpu"``: this process's CPU
+    time (with one thread, immune to other processes on a shared machine)."""
+    now = time.process_time if clock == "cpu" else time.perf_counter
     libs = {
         "ours": FastNVILTrainer(fresh(train_x), use_b),
         "example": NVILTrainer(fresh(train_x), use_b),
@@ -121,9 +126,9 @@ def timing(train_x: Tensor, use_b: bool, rounds: int, steps: int) -> dict[str, f
             ts = []
             for _ in range(steps):
                 idx = torch.randint(0, train_x.shape[0], (100,), generator=gen)
-                t0 = time.perf_counter()
+                t0 = now()
                 lib.step(train_x[idx])
-                ts.append(time.perf_counter() - t0)
+                ts.append(now() - t0)
             med[name] = statistics.median(ts)
             if r > 0:  # first round is warm-up
                 times[name] += ts
@@ -182,6 +187,15 @@ def variance(train_x: Tensor, repeats: int, warm: int) -> dict[str, float]:
     return out
 
 
+def set_lr(lib: object, lr: float) -> None:
+    """Set Adam's step size of either library's trainer."""
+    pyro_opts = lib.svi.optim.optim_objs.values() if isinstance(lib, PyroNVIL) else None
+    opts = list(pyro_opts) if pyro_opts is not None else [lib.opt]  # type: ignore[attr-defined]
+    for o in opts:
+        for g in o.param_groups:
+            g["lr"] = lr
+
+
 def equal_time(
     train_x: Tensor,
     test_x: Tensor,
@@ -191,8 +205,13 @@ def equal_time(
     libs: tuple[str, ...] = ("ours", "pyro"),
     ours: str = "fast",
     lr: float = 3e-4,
+    schedule: str = "constant",
 ) -> dict[str, list[tuple[float, int, float]]]:
-    """Held-out ELBO against training time; the libraries alternate in 5-second slices."""
+    """Held-out ELBO against training time; the libraries alternate in 5-second slices.
+
+    ``schedule="cosine"``: Adam's step size follows ``lr · (1 + cos(π t / seconds)) / 2`` in the
+    library's own training time ``t`` (the budget is wall-clock, so the schedule is too).
+    """
     runs = {}
     for name in libs:
         model = fresh(train_x)
@@ -218,6 +237,8 @@ def equal_time(
                     )
                     r["next_eval"] += eval_every
                 idx = torch.randint(0, train_x.shape[0], (100,), generator=r["gen"])
+                if schedule == "cosine":
+                    set_lr(r["lib"], lr * 0.5 * (1.0 + math.cos(math.pi * r["elapsed"] / seconds)))
                 t0 = time.perf_counter()
                 r["lib"].step(train_x[idx])
                 r["elapsed"] += time.perf_counter() - t0
@@ -243,6 +264,8 @@ def main() -> None:
     ap.add_argument("--libs", default="ours,pyro", help="equal-time runs: ours,pyro or ours")
     ap.add_argument("--ours", default="fast", choices=sorted(OURS), help="optexp.scg trainer")
     ap.add_argument("--lr", type=float, default=3e-4, help="Adam step size (both libraries)")
+    ap.add_argument("--clock", default="wall", choices=("wall", "cpu"), help="timing clock")
+    ap.add_argument("--schedule", default="constant", choices=("constant", "cosine"))
     ap.add_argument("--replot", action="store_true", help="only redraw the PNG from the JSON")
     ap.add_argument(
         "--out",
@@ -264,10 +287,12 @@ def main() -> None:
         "load_average_at_start": os.getloadavg(),
         "ours": args.ours,
         "lr": args.lr,
+        "clock": args.clock,
+        "schedule": args.schedule,
     }
     if "timing" not in skip:
         for use_b in (False, True):
-            t = timing(train_x, use_b, args.rounds, args.steps)
+            t = timing(train_x, use_b, args.rounds, args.steps, args.clock)
             res[f"timing_{'baselines' if use_b else 'no_baseline'}"] = t
             print(f"time per step, baselines={use_b}: {t}", flush=True)
     if "variance" not in skip:
@@ -276,7 +301,7 @@ def main() -> None:
         print(f"gradient variance of V: {v}", flush=True)
     if "time" not in skip:
         libs = tuple(args.libs.split(","))
-        kw = {"libs": libs, "ours": args.ours, "lr": args.lr}
+        kw = {"libs": libs, "ours": args.ours, "lr": args.lr, "schedule": args.schedule}
         res["equal_time_baselines"] = equal_time(train_x, test_x, True, args.seconds, 10.0, **kw)
         res["load_average_after_baselines"] = os.getloadavg()
         if args.seconds_no_baseline > 0:
