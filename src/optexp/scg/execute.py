@@ -26,7 +26,7 @@ from .errors import (
 from .gradcheck import DropRecorder, check_drops, check_output, check_parents, check_support
 from .graph import Graph, check_baseline_inputs
 from .nodes import Node, NodeKind
-from .record import Sample, StochasticRecord
+from .record import Sample, StochasticRecord, own_log_prob
 
 __all__ = ["run_graph"]
 
@@ -324,7 +324,10 @@ class _Forward:
             value = self.fixed[name]
         else:
             value = dist.sample(shape)
-        lp = _reduce_log_prob(dist.log_prob(value), self.n, name)
+        own = not self.enumerate_ and name not in self.fixed  # drawn here: in the support
+        lp = _reduce_log_prob(
+            own_log_prob(dist, value) if own else dist.log_prob(value), self.n, name
+        )
         if self.grad_on:
             # Condition 1: a score node needs d/dθ log p; a pathwise node a differentiable draw.
             out = value if node.reparam else lp

@@ -27,7 +27,7 @@ from typing import Any
 
 from torch import Tensor
 
-__all__ = ["mixes_samples"]
+__all__ = ["NAMED_OPS", "mixes_samples"]
 
 # Ops with a dimension argument and the position of that argument (after the tensor itself).
 _DIM_POS: dict[str, int] = {
@@ -39,6 +39,8 @@ _DIM_POS: dict[str, int] = {
 }  # fmt: skip
 _MATMUL = frozenset({"matmul", "mm", "__matmul__", "__rmatmul__", "bmm", "dot", "inner", "mv"})
 _SPECIAL = frozenset({*_DIM_POS, *(k + "_" for k in _DIM_POS), "__getitem__", *_MATMUL})
+# ops that may mix samples while keeping the leading size (the rest: only if it changes)
+NAMED_OPS = _SPECIAL
 
 
 def _names_dim0(value: Any, ndim: int) -> bool:

@@ -20,7 +20,23 @@ from .errors import InvalidValueError, NodeSpecError
 if TYPE_CHECKING:
     from .graph import Graph
 
-__all__ = ["Sample", "StochasticRecord"]
+__all__ = ["Sample", "StochasticRecord", "own_log_prob"]
+
+
+def own_log_prob(dist: Any, value: Tensor) -> Tensor:
+    """``dist.log_prob(value)`` of a value that ``dist`` itself just drew.
+
+    The draw is in the support by construction, so torch's check of it (several ops over the
+    sample) is skipped; the distribution's arguments were validated when it was built. Values the
+    library did not draw (replays, fixed values, enumerations) go through ``dist.log_prob``.
+    """
+    if getattr(dist, "_validate_args", False):
+        dist._validate_args = False
+        try:
+            return dist.log_prob(value)
+        finally:
+            dist._validate_args = True
+    return dist.log_prob(value)
 
 
 @dataclass

@@ -72,7 +72,7 @@ from .errors import (
     TraceError,
 )
 from .gradcheck import check_support, reaches
-from .record import Sample, StochasticRecord
+from .record import Sample, StochasticRecord, own_log_prob
 from .tracked import (
     CURRENT,
     TraceState,
@@ -243,11 +243,10 @@ class Tracer:
                     f"sample({name!r}): replay does not support pathwise (reparam=True) sites"
                 )
             value = old.value
-        elif reparam:
-            value = plain(dist.rsample())
+            lp = plain(dist.log_prob(value))  # a replayed value: torch checks its support
         else:
-            value = plain(type(dist).sample(dist))
-        lp = plain(dist.log_prob(value))
+            value = plain(dist.rsample() if reparam else type(dist).sample(dist))
+            lp = plain(own_log_prob(dist, value))
         return value, lp, tuple(plain(b).detach().clone() for b in baseline_inputs)
 
     def cost(self, name: str, value: Any) -> None:

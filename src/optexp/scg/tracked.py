@@ -53,7 +53,7 @@ from torch.distributions import Distribution
 
 from .errors import Condition1Error, InvalidValueError, TraceError
 from .gradcheck import ZERO_GRAD_FNS, drops_gradient, reaches
-from .mixing import mixes_samples
+from .mixing import NAMED_OPS, mixes_samples
 
 __all__ = [
     "Hazard",
@@ -218,17 +218,26 @@ class Tracked(Tensor):
             if target is not None:
                 _record_write(target, prov, st)
             if st is not None and not st.suspended:
+                single = type(out) is Tensor
                 if (
-                    type(out) is not Tensor
+                    not single
                     or not out.requires_grad
                     or name in _SELECTS
                     or type(out.grad_fn) in ZERO_GRAD_FNS
                 ):  # (else: the result carries the gradient, nothing new to record)
                     haz, step = _new_hazards(name, args, out, prov, haz)
+                n = st.n
                 if (
-                    st.n is not None
+                    n is not None
                     and not st.per_sample.isdisjoint(prov)
-                    and mixes_samples(name, args, kwargs, out, st.n, _per_sample_fn(st))
+                    and not (  # mixes_samples' first fast path, inlined: elementwise, rows kept
+                        single
+                        and kwargs is _NO_KWARGS
+                        and name not in NAMED_OPS
+                        and out.dim() > 0
+                        and out.shape[0] == n
+                    )
+                    and mixes_samples(name, args, kwargs, out, n, _per_sample_fn(st))
                 ):
                     pool = pool | {(s, name) for s in prov if s in st.per_sample}
             if type(out) is Tensor and step is None:  # wrap(), inlined for one plain result
