@@ -10,6 +10,12 @@ Measured: (1) time per gradient step, the two libraries interleaved in rounds so
 machine's load; (2) gradient variance of V for the sum-ELBO on one fixed minibatch, at the same
 parameters for both libraries; (3) held-out ELBO against training wall time.
 
+optexp.scg trains with ``--ours fast`` (default: ``benchmarks/scg/sbn_fast.py``, the same
+estimator with faster model code) or ``--ours example`` (``examples/nvil.py``); the timing part
+reports both, and without baselines the hand-written floor. ``--libs ours`` runs the equal-time
+part for optexp.scg only; ``--lr`` and ``--schedule cosine`` set Adam's step size (both
+libraries); ``--clock cpu`` times CPU instead of wall time.
+
 Run: ``python benchmarks/scg/nvil_vs_pyro.py --seconds 120``
 Writes ``benchmarks/scg/nvil_vs_pyro.json`` and ``benchmarks/scg/nvil_vs_pyro.png``.
 """
