@@ -32,7 +32,7 @@ def random_rate(game: str, n: int, threads: int, steps: int) -> float:
     """Agent steps per second of ``AtariVectorEnv`` with uniformly random actions."""
     from ale_py.vector_env import AtariVectorEnv
 
-    from optexp.envs.atari import rom_of
+    from optexp.envs.atari_ids import rom_of
 
     env = AtariVectorEnv(
         rom_of(game), n, num_threads=threads, autoreset_mode="SameStep", full_action_space=True,

@@ -21,12 +21,9 @@ import gymnasium as gym  # noqa: E402
 
 from optexp.core.distributions import FactoredCategorical  # noqa: E402
 from optexp.data import FrameStacks  # noqa: E402
-from optexp.envs.atari import (  # noqa: E402
-    TABLE1_GAMES,
-    FactoredActions,
-    episode_seed,
-    resolve_alias,
-)
+from optexp.envs.atari import episode_seed  # noqa: E402
+from optexp.envs.atari_actions import FactoredActions  # noqa: E402
+from optexp.envs.atari_ids import TABLE1_GAMES, resolve_alias  # noqa: E402
 from optexp.envs.make import make_env  # noqa: E402
 from optexp.errors import EnvError  # noqa: E402
 from optexp.models.policies import make_policy  # noqa: E402

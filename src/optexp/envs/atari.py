@@ -25,6 +25,8 @@ fire ∈ {no, yes}) on ALE's full 18-action set via ``AtariEnv.map_action_idx(h,
 factor whose value never varies over the game's minimal action set is dropped and a factor keeps
 only the values the minimal set uses (the reduced product): Pong gets 3 × 2 = 6 actions, Q*bert
 3 × 3 × 2. The policy is a :class:`~optexp.core.distributions.FactoredCategorical` over them.
+(Ids and game names: :mod:`optexp.envs.atari_ids`; the factored actions:
+:mod:`optexp.envs.atari_actions`; this module: the options, the action log and both backends.)
 
 Resume: neither backend serializes emulator states across processes (restoring an ALE state
 into a different emulator instance diverged on Q*bert and Tetris in ale-py 0.12.1). Instead each
@@ -36,7 +38,6 @@ checked against the saved one.
 from __future__ import annotations
 
 import itertools
-import re
 import sys
 import warnings
 from dataclasses import dataclass, fields
@@ -45,79 +46,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from optexp.envs.atari_actions import FactoredActions
+from optexp.envs.atari_ids import (
+    is_atari_id,
+    register_ids,
+    rom_of,
+)
 from optexp.envs.backends import register_backend
 from optexp.envs.base import StepResult
 from optexp.errors import EnvError
-
-# Table 1's seven games (Mnih et al. 2013), by their ALE id names
-TABLE1_GAMES: tuple[str, ...] = (
-    "BeamRider",
-    "Breakout",
-    "Enduro",
-    "Pong",
-    "Qbert",
-    "Seaquest",
-    "SpaceInvaders",
-)
-_ID = re.compile(r"^ALE/([A-Za-z0-9]+)-v5$")
-_registered: list[bool] = []
-
-
-def _register() -> None:
-    """Import ale_py and register its ``ALE/...`` ids with Gymnasium (once)."""
-    if _registered:
-        return
-    try:
-        import ale_py
-    except ImportError:
-        raise EnvError("Atari environments need ale-py: pip install 'optexp[atari]'") from None
-    gym.register_envs(ale_py)
-    _registered.append(True)
-
-
-def is_atari_id(env_id: str) -> bool:
-    """Whether ``env_id`` is an ``ALE/<Game>-v5`` id."""
-    return _ID.match(env_id) is not None
-
-
-def resolve_alias(name: str) -> str | None:
-    """``ALE/<Game>-v5`` for an ALE id or a short game name (``pong``, ``Pong``,
-    ``space_invaders``, ``SpaceInvaders``; case and underscores ignored), else None. Registers
-    the ALE ids when it answers."""
-    if not isinstance(name, str) or "/" in name.replace("ALE/", "", 1) or ":" in name:
-        return None
-    if is_atari_id(name):
-        _register()
-        return name if name in gym.registry else None
-    key = name.replace("_", "").lower()
-    if not key.isalnum():
-        return None
-    try:
-        from ale_py import roms
-    except ImportError:
-        return None
-    if key not in {r.replace("_", "") for r in roms.get_all_rom_ids()}:
-        return None
-    _register()
-    for env_id in gym.registry:
-        m = _ID.match(env_id)
-        if m and m.group(1).lower() == key:
-            return env_id
-    return None
-
-
-def game_of(env_id: str) -> str:
-    """``ALE/Pong-v5`` -> ``Pong``."""
-    m = _ID.match(env_id)
-    if m is None:
-        raise EnvError(f"{env_id!r} is not an Atari id: use ALE/<Game>-v5 or a game name")
-    return m.group(1)
-
-
-def rom_of(env_id: str) -> str:
-    """The ROM name ale_py uses: ``ALE/SpaceInvaders-v5`` -> ``space_invaders``."""
-    return re.sub(r"(?<!^)(?=[A-Z])", "_", game_of(env_id)).lower()
-
 
 # ---------------------------------------------------------------------------------------------
 # Options
@@ -184,95 +121,6 @@ class AtariOptions:
         if not 0.0 <= o.sticky <= 1.0:
             raise EnvError(f"Atari option sticky must be in [0, 1], got {o.sticky}")
         return o
-
-
-# ---------------------------------------------------------------------------------------------
-# The factored action space (sec. 3.13)
-
-FACTOR_NAMES: tuple[str, ...] = ("horizontal", "vertical", "fire")
-FULL_VALUES: tuple[tuple[int, ...], ...] = ((-1, 0, 1), (-1, 0, 1), (0, 1))
-
-
-@dataclass(frozen=True, kw_only=True)
-class FactoredActions:
-    """The reduced product of the (horizontal, vertical, fire) factors for one game.
-
-    Attributes:
-        names: the factors kept, e.g. ``("horizontal", "fire")`` for Pong.
-        values: per kept factor its values, in index order (horizontal: −1 left, 0, +1 right;
-            vertical: −1 down, 0, +1 up; fire: 0, 1).
-        table: ``[Π sizes]`` int32, the index into ALE's full action set of each factored
-            action (row-major over the factors).
-    """
-
-    names: tuple[str, ...]
-    values: tuple[tuple[int, ...], ...]
-    table: np.ndarray
-
-    @property
-    def sizes(self) -> tuple[int, ...]:
-        return tuple(len(v) for v in self.values)
-
-    def to_ale(self, actions: np.ndarray) -> np.ndarray:
-        """``[N, n_factors]`` factor indices -> ``[N]`` int32 indices into the full set."""
-        a = np.asarray(actions)
-        if a.ndim != 2 or a.shape[1] != len(self.sizes):
-            raise EnvError(
-                f"Atari actions must be [N, {len(self.sizes)}] factor indices "
-                f"({', '.join(self.names)}), got shape {a.shape}"
-            )
-        flat = np.ravel_multi_index(tuple(a.T.astype(np.int64)), self.sizes, mode="clip")
-        return self.table[flat]
-
-    @classmethod
-    def for_game(cls, env_id: str, *, factored: bool = True) -> FactoredActions:
-        """The reduced product over the game's minimal action set (``factored=False``: one
-        factor, ALE's 18 actions)."""
-        from ale_py import Action, AtariEnv
-
-        full: list[Any] = list(Action)  # type: ignore[call-overload]  # the 18 actions, in id order
-        if not factored:
-            return cls(
-                names=("action",),
-                values=(tuple(range(len(full))),),
-                table=np.arange(len(full), dtype=np.int32),
-            )
-        minimal = _minimal_action_set(env_id)
-        triple = {
-            AtariEnv.map_action_idx(h, v, bool(f)): (h, v, f)
-            for h, v, f in itertools.product(*FULL_VALUES)
-        }
-        used = [sorted({triple[a][j] for a in minimal}) for j in range(3)]
-        keep = [j for j in range(3) if len(used[j]) > 1]
-        if not keep:
-            raise EnvError(f"{env_id}'s minimal action set {minimal} has no factor that varies")
-        values = tuple(tuple(used[j]) for j in keep)
-        table = np.empty(int(np.prod([len(v) for v in values])), np.int32)
-        for flat, combo in enumerate(itertools.product(*values)):
-            hvf = [0, 0, 0]
-            for j, x in zip(keep, combo, strict=True):
-                hvf[j] = x
-            table[flat] = full.index(AtariEnv.map_action_idx(hvf[0], hvf[1], bool(hvf[2])))
-        return cls(names=tuple(FACTOR_NAMES[j] for j in keep), values=values, table=table)
-
-    def space(self) -> gym.Space:
-        if len(self.sizes) == 1:
-            return gym.spaces.MultiDiscrete([self.sizes[0]])
-        return gym.spaces.MultiDiscrete(list(self.sizes))
-
-
-_MINIMAL: dict[str, list[Any]] = {}
-
-
-def _minimal_action_set(env_id: str) -> list[Any]:
-    if env_id not in _MINIMAL:
-        from ale_py import ALEInterface, LoggerMode, roms
-
-        ALEInterface.setLoggerMode(LoggerMode.Error)
-        ale = ALEInterface()
-        ale.loadROM(str(roms.get_rom_path(rom_of(env_id))))
-        _MINIMAL[env_id] = list(ale.getMinimalActionSet())
-    return _MINIMAL[env_id]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -523,7 +371,7 @@ class AtariCloneVecEnv:
     def __init__(
         self, *, env_id: str, num_envs: int, opts: AtariOptions, allow_cross_instance: bool = False
     ) -> None:
-        _register()
+        register_ids()
         try:
             import cv2  # noqa: F401  (AtariPreprocessing resizes with OpenCV)
         except ImportError:
@@ -709,7 +557,7 @@ def _supports(env_id: str) -> str | None:
 @register_backend("ale", supports=_supports, auto=is_atari_id, priority=60, restorable=False)
 def make_ale(env_id: str, num_envs: int, opts: dict[str, Any]) -> AtariVecEnv:
     """ALE's threaded vector env with the thesis's preprocessing (single path)."""
-    _register()
+    register_ids()
     return AtariVecEnv(env_id=env_id, num_envs=num_envs, opts=AtariOptions.from_opts(env_id, opts))
 
 

@@ -221,7 +221,7 @@ def canonical_env_id(env_id: str) -> str:
         return ENV_ALIASES[env_id]
     if env_id in gym.registry or "/" in env_id or ":" in env_id:
         return env_id
-    from optexp.envs.atari import resolve_alias
+    from optexp.envs.atari_ids import resolve_alias
 
     return resolve_alias(env_id) or env_id
 
@@ -237,7 +237,7 @@ def check_env_id(env_id: str) -> str:
         return ENV_ALIASES[env_id]
     if env_id in gym.registry:
         return env_id
-    from optexp.envs.atari import resolve_alias  # ALE/<Game>-v5 and short game names
+    from optexp.envs.atari_ids import resolve_alias  # ALE/<Game>-v5 and short game names
 
     atari = resolve_alias(env_id)
     if atari is not None:
