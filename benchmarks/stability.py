@@ -51,7 +51,7 @@ def main() -> None:
     print("| task | setting | seed | after the peak |")
     print("|---|---|---|---|")
     for task, cap in CAP.items():
-        for tag in ("optexp-base5k", "optexp-fix5k", "optexp-base", "optexp-fix"):
+        for tag in ("optexp-base5k", "optexp-fix5k", "optexp-rs5k", "optexp-base", "optexp-fix"):
             for d in sorted((OUT / task).glob(f"{tag}-s*")):
                 if d.name.rsplit("-s", 1)[0] == tag and d.is_dir():
                     print(f"| {task} | {tag} | {d.name.rsplit('-s', 1)[1]} | {one(d, cap)} |")
