@@ -155,6 +155,19 @@ class _ThesisStep:
     the sum of the terms, each reported in ``info`` under its key.
     """
 
+    def _init_impact(self, weight: float, clip: float | None, form: str) -> None:
+        """The contact term's weight, clip and form (``impact_form``), once the model exists."""
+        self.impact_cost_weight = weight
+        self.impact_clip = _check_clip(clip)
+        self.impact_form = form
+        self._impact_excess = _excess_over(self.model, form, clip)
+
+    def _impact(self, forces: np.ndarray) -> float:
+        """The contact term of ``forces [bodies, 3]`` (N): −w‖f_impact‖² (sec. 4.6.2's table)."""
+        return impact_penalty(
+            forces, self.impact_cost_weight, self.impact_clip, self._impact_excess
+        )
+
     model: mujoco.MjModel
     data: mujoco.MjData
     frame_skip: int
@@ -301,10 +314,7 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):  # type: ignore[misc]
         self.effort_units = effort_units
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
-        self.impact_cost_weight = impact_cost_weight
-        self.impact_clip = _check_clip(impact_clip)
-        self.impact_form = impact_form
-        self._impact_excess = _excess_over(self.model, impact_form, impact_clip)
+        self._init_impact(impact_cost_weight, impact_clip, impact_form)
         self.alive_bonus = alive_bonus
         self._feet = np.array([self.model.body(name).id for name in self.FEET])
 
@@ -319,9 +329,7 @@ class ThesisWalker2d(_ThesisStep, Walker2dEnv):  # type: ignore[misc]
             "reward_forward": v_fwd,
             "reward_ctrl": -self.thesis_ctrl_cost_weight * float(u @ u),
             "reward_alive": 0.0 if terminated else self.alive_bonus,
-            "reward_impact": impact_penalty(
-                f, self.impact_cost_weight, self.impact_clip, self._impact_excess
-            ),
+            "reward_impact": self._impact(f),
         }
 
 
@@ -373,10 +381,7 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):  # type: ignore[misc]
         self.effort_units = effort_units
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
-        self.impact_cost_weight = impact_cost_weight
-        self.impact_clip = _check_clip(impact_clip)
-        self.impact_form = impact_form
-        self._impact_excess = _excess_over(self.model, impact_form, impact_clip)
+        self._init_impact(impact_cost_weight, impact_clip, impact_form)
         self.alive_bonus = alive_bonus
         self.min_com_height = min_com_height
 
@@ -390,9 +395,7 @@ class ThesisHumanoid(_Thesis3D, HumanoidEnv):  # type: ignore[misc]
         return {  # sec. 4.6.2 table, 3D biped locomotion
             "reward_forward": v_fwd,
             "reward_ctrl": -self.thesis_ctrl_cost_weight * float(u @ u),
-            "reward_impact": impact_penalty(
-                f, self.impact_cost_weight, self.impact_clip, self._impact_excess
-            ),
+            "reward_impact": self._impact(f),
             "reward_alive": self.alive_bonus,
         }
 
@@ -431,10 +434,7 @@ class ThesisAnt(_Thesis3D, AntEnv):  # type: ignore[misc]
         self.effort_units = effort_units
         super().__init__(**kwargs)
         self.thesis_ctrl_cost_weight = ctrl_cost_weight
-        self.impact_cost_weight = impact_cost_weight
-        self.impact_clip = _check_clip(impact_clip)
-        self.impact_form = impact_form
-        self._impact_excess = _excess_over(self.model, impact_form, impact_clip)
+        self._init_impact(impact_cost_weight, impact_clip, impact_form)
         self.alive_bonus = alive_bonus
         self.min_com_height = min_com_height
 
@@ -455,9 +455,7 @@ class ThesisAnt(_Thesis3D, AntEnv):  # type: ignore[misc]
         return {  # sec. 4.6.2 table, quadruped locomotion
             "reward_forward": v_fwd,
             "reward_ctrl": -self.thesis_ctrl_cost_weight * float(u @ u),
-            "reward_impact": impact_penalty(
-                f, self.impact_cost_weight, self.impact_clip, self._impact_excess
-            ),
+            "reward_impact": self._impact(f),
             "reward_alive": self.alive_bonus,
         }
 
