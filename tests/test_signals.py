@@ -23,8 +23,10 @@ from optexp.run.logger import is_timing, read_progress
 
 TESTS = Path(__file__).parent
 ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS.parent / "src"), str(TESTS)])}
-ITERS = 6
-FLAGS = ["--steps-per-iter", "200", "--num-envs", "2", "--no-progress"]
+ITERS = 10
+STEPS = 1000  # ~0.1 s an iteration here: the stop lands while iterations remain, on a quiet
+# machine too (at 200 steps and 6 iterations a run could finish between two polls)
+FLAGS = ["--steps-per-iter", str(STEPS), "--num-envs", "2", "--no-progress"]
 
 
 def _strip(rows):
@@ -53,7 +55,7 @@ def _wait_for_checkpoints(d: Path, n: int, proc: subprocess.Popen) -> None:
 def reference(tmp_path_factory) -> list[dict]:
     d = tmp_path_factory.mktemp("ref") / "run"
     return _strip(
-        optexp.train(out=str(d), iters=ITERS, steps_per_iter=200, num_envs=2, progress=False).rows
+        optexp.train(out=str(d), iters=ITERS, steps_per_iter=STEPS, num_envs=2, progress=False).rows
     )
 
 
