@@ -24,8 +24,7 @@ from optexp.run.logger import is_timing, read_progress
 TESTS = Path(__file__).parent
 ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS.parent / "src"), str(TESTS)])}
 ITERS = 10
-STEPS = 1000  # ~0.1 s an iteration here: the stop lands while iterations remain, on a quiet
-# machine too (at 200 steps and 6 iterations a run could finish between two polls)
+STEPS = 1000  # ~0.1 s an iteration here: the stop lands while iterations remain
 FLAGS = ["--steps-per-iter", str(STEPS), "--num-envs", "2", "--no-progress"]
 
 
@@ -33,7 +32,16 @@ def _strip(rows):
     return [{k: v for k, v in r.items() if not is_timing(k)} for r in rows]
 
 
-def _start(d: Path, *extra: str, stdout=subprocess.DEVNULL) -> subprocess.Popen:
+def _as_from_a_terminal(ignore: tuple[int, ...] = ()) -> None:
+    """The child's signal dispositions as a terminal job's, whatever the test runner inherited
+    (under ``nohup`` SIGHUP arrives ignored, and a run keeps an ignored signal ignored)."""
+    for sig in signals.SIGNALS:
+        signal.signal(sig, signal.SIG_IGN if sig in ignore else signal.SIG_DFL)
+
+
+def _start(
+    d: Path, *extra: str, stdout=subprocess.DEVNULL, ignore: tuple[int, ...] = ()
+) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "optexp.cli", "train", "--out", str(d), *FLAGS, *extra]
     return subprocess.Popen(
         cmd,
@@ -41,7 +49,7 @@ def _start(d: Path, *extra: str, stdout=subprocess.DEVNULL) -> subprocess.Popen:
         stdout=stdout,
         text=True,
         env=ENV,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        preexec_fn=lambda: _as_from_a_terminal(ignore),
     )
 
 
@@ -154,3 +162,14 @@ def test_an_ignored_signal_stays_ignored():
         assert got == (signal.SIG_IGN, signals._handler), got
     finally:
         signal.signal(signal.SIGHUP, old)
+
+
+def test_a_run_started_under_nohup_ignores_sighup(tmp_path):
+    """``nohup optexp train``: SIGHUP arrives ignored and stays ignored, so the run finishes."""
+    d = tmp_path / "run"
+    proc = _start(d, "--iters", "4", "--checkpoint-every", "1", ignore=(signal.SIGHUP,))
+    _wait_for_checkpoints(d, 1, proc)
+    proc.send_signal(signal.SIGHUP)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert load_latest(d).state["next_iter"] == 4
