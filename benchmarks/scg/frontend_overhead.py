@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from typing import Any
 
 import torch
 from torch import nn
@@ -29,16 +30,10 @@ from torch.distributions import Categorical
 from optexp import scg
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--n", type=int, default=1024)
-    ap.add_argument("--rounds", type=int, default=30)
-    ap.add_argument("--steps", type=int, default=20, help="steps per variant per round")
-    ap.add_argument("--threads", type=int, default=1)
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+def problem(n: int) -> tuple[nn.Module, list[nn.Parameter], torch.Tensor, torch.Tensor, Any]:
+    """The benchmark's REINFORCE problem (seeded): a 8-32-4 tanh policy over ``n`` contexts
+    ``u [n, 8]``, cost ``table[a]·(1 + u₀)``, and its hand-written one-step surrogate."""
     torch.manual_seed(0)
-    n = args.n
     net = nn.Sequential(nn.Linear(8, 32), nn.Tanh(), nn.Linear(32, 4))
     params = list(net.parameters())
     table = torch.tensor([1.0, -0.5, 2.0, 0.3])
@@ -51,6 +46,20 @@ def main() -> None:
         a = dist.sample()
         c = table[a] * (1.0 + u[:, 0])
         ((dist.log_prob(a) * c).mean() + c.mean()).backward()  # Eq. (44), one step
+
+    return net, params, table, u, hand
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--n", type=int, default=1024)
+    ap.add_argument("--rounds", type=int, default=30)
+    ap.add_argument("--steps", type=int, default=20, help="steps per variant per round")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    n = args.n
+    net, params, table, u, hand = problem(n)
 
     g = scg.Graph()
     ui = g.input("u", u, batched=True)

@@ -20,13 +20,16 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 from torch.distributions import Categorical
 
 from optexp import scg
+
+sys.path.insert(0, str(Path(__file__).parent))
+from frontend_overhead import problem
 
 
 def main() -> None:
@@ -38,20 +41,8 @@ def main() -> None:
     sys.path.insert(0, args.old)
     old = importlib.import_module("scg_old")
     torch.set_num_threads(1)
-    torch.manual_seed(0)
     n = args.n
-    net = nn.Sequential(nn.Linear(8, 32), nn.Tanh(), nn.Linear(32, 4))
-    params = list(net.parameters())
-    table = torch.tensor([1.0, -0.5, 2.0, 0.3])
-    u = torch.randn(n, 8)
-
-    def hand() -> None:
-        for p in params:
-            p.grad = None
-        dist = Categorical(logits=net(u))
-        a = dist.sample()
-        c = table[a] * (1.0 + u[:, 0])
-        ((dist.log_prob(a) * c).mean() + c.mean()).backward()  # Eq. (44), one step
+    net, params, table, u, hand = problem(n)
 
     def traced(lib: Any) -> Callable[[], None]:
         def step() -> None:
