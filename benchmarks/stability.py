@@ -51,10 +51,11 @@ def main() -> None:
     print("| task | setting | seed | after the peak |")
     print("|---|---|---|---|")
     for task, cap in CAP.items():
-        for tag in ("optexp-base5k", "optexp-fix5k", "optexp-rs5k", "optexp-base", "optexp-fix"):
-            for d in sorted((OUT / task).glob(f"{tag}-s*")):
-                if d.name.rsplit("-s", 1)[0] == tag and d.is_dir():
-                    print(f"| {task} | {tag} | {d.name.rsplit('-s', 1)[1]} | {one(d, cap)} |")
+        runs = [d for d in (OUT / task).glob("optexp-*-s*") if d.is_dir()]
+        tags = sorted({d.name.rsplit("-s", 1)[0] for d in runs})
+        for tag in tags:
+            for d in sorted(x for x in runs if x.name.rsplit("-s", 1)[0] == tag):
+                print(f"| {task} | {tag} | {d.name.rsplit('-s', 1)[1]} | {one(d, cap)} |")
 
 
 if __name__ == "__main__":

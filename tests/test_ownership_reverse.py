@@ -29,7 +29,7 @@ OUTPUT_KEYS = {
 }  # fmt: skip
 # keys whose effect shows from the second iteration on (a schedule's slope; a normalizer the
 # population methods freeze while a population is evaluated)
-TWO_ITERS = {"cem_extra_decay_iters", "cem_extra_decay_steps", "normalize_obs"}
+TWO_ITERS = {"cem_extra_decay_iters", "cem_extra_decay_steps", "normalize_obs", "obs_norm_preserve"}
 # keys read only when the line search backtracks: a trust region far too large makes it
 CONTEXT = {"backtrack_ratio": {"max_kl": 5.0}, "max_backtracks": {"max_kl": 5.0}}
 # a value per key that changes one small iteration (the defaults' neighbours may not)
@@ -39,6 +39,7 @@ EFFECTIVE = {
     "backtrack_ratio": 0.3,
     "max_backtracks": 1,
     "obs_clip": 0.1,
+    "obs_norm_preserve": True,
     "cg_damping": 10.0,
     "cg_iters": 1,
     "fvp_subsample": 1.0,

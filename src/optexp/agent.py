@@ -48,8 +48,7 @@ class ActingNetwork(nn.Module):
         self.policy = policy
         self.normalize = isinstance(normalizer, RunningNormalizer)
         if isinstance(normalizer, RunningNormalizer):
-            mean = normalizer.mean
-            inv_std = 1.0 / np.sqrt(normalizer.var + normalizer.eps)
+            mean, inv_std = normalizer.stats()  # the acting statistics
             self.register_buffer("obs_mean", torch.from_numpy(np.asarray(mean, np.float64)))
             self.register_buffer("obs_inv_std", torch.from_numpy(np.asarray(inv_std, np.float64)))
             self.clip = float(normalizer.clip)

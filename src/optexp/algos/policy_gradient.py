@@ -22,8 +22,10 @@ from torch import nn
 from optexp.algos.base import IterationStats, PolicyGradientCounters
 from optexp.algos.problem import PolicyGradientProblem
 from optexp.algos.steps import PolicyStepStats, StepRule
-from optexp.core.normalization import Normalizer
+from optexp.core.normalization import Normalizer, RunningNormalizer
 from optexp.data import EpisodeStats
+from optexp.errors import ConfigError
+from optexp.models.reparam import input_layer, sync_preserving
 from optexp.models.values import ValueFitStats, ValueFitter, ValueFunction
 from optexp.options import Flag, option
 from optexp.sampling.protocol import SampleSource, check_source
@@ -56,6 +58,7 @@ class PolicyGradientAlgorithm:
         damping: float = 0.1,
         fvp_subsample: float = 1.0,
         normalize_advantages: bool = True,
+        obs_norm_preserve: bool = False,
         seed: int = 0,
     ) -> None:
         self.policy = policy
@@ -68,6 +71,17 @@ class PolicyGradientAlgorithm:
         self.damping = damping
         self.fvp_subsample = fvp_subsample
         self.normalize_advantages = normalize_advantages
+        self.obs_norm_preserve = obs_norm_preserve and isinstance(
+            self.source.normalizer, RunningNormalizer
+        )
+        if self.obs_norm_preserve:
+            nets = [policy] if vf is None else [policy, vf]
+            bad = [type(n).__name__ for n in nets if input_layer(n) is None]
+            if bad:
+                raise ConfigError(
+                    f"obs_norm_preserve needs the mlp torso: {', '.join(bad)} does not read the "
+                    "normalized observation through a linear layer; use --no-obs-norm-preserve"
+                )
         self.generator = torch.Generator().manual_seed(seed)
         # run totals for progress.csv: rejected steps and CG stops at pᵀAp ≤ 0
         self.rejected_total = 0
@@ -106,6 +120,12 @@ class PolicyGradientAlgorithm:
         if self.fitter is not None and sample.value_obs is not None:
             assert sample.value_targets is not None
             vstats = self.fitter.fit(sample.value_obs, sample.value_targets)  # φ_i+1 after θ_i+1
+        if self.obs_norm_preserve:
+            # the next batch normalizes by the statistics of every observation so far; π_θi+1
+            # and V_φi+1 stay the same functions of the raw observation (models/reparam.py)
+            norm = self.source.normalizer
+            assert isinstance(norm, RunningNormalizer)
+            sync_preserving(norm, [self.policy] if self.vf is None else [self.policy, self.vf])
         t3 = time.perf_counter()
         return IterationStats(
             env_steps=sample.env_steps,
@@ -155,11 +175,20 @@ class PolicyGradientAlgorithm:
 
 @dataclass(kw_only=True)
 class PolicyGradientOptions:
-    """What every policy-gradient step reads of the batch's scores."""
+    """What every policy-gradient step reads of the batch's scores, and how its observation
+    normalizer may move."""
 
     normalize_advantages: bool = option(
         "standardize advantages per batch (a deviation from Eq. 35: centering changes the "
         "direction)",
         check=Flag(),
         default=True,
+    )
+    obs_norm_preserve: bool = option(
+        "move the observation statistics once an iteration, after the "
+        "policy step and the value fit, and rewrite the policy's and value function's input "
+        "layers so that neither changes its function (the trust region then bounds every "
+        "change of the policy; optexp.models.reparam)",
+        check=Flag(),
+        default=False,
     )

@@ -14,6 +14,12 @@ class RunningNormalizer:
     Every strong published TRPO result uses this (ANCHORS.md); it is part of the policy, so it is
     saved in checkpoints and applied at evaluation. Statistics are kept as float64 sums (two
     reductions per update, cheap enough to run on every vector step).
+
+    Until the first :meth:`sync` the statistics that normalize (the *acting* ones) are the
+    running ones, updated on every call of :meth:`update`. After it they are frozen at the
+    running ones of that moment and change only at the next :meth:`sync`, which the
+    policy-gradient loop calls once an iteration (:func:`optexp.models.reparam.sync_preserving`), so
+    that a change of statistics never changes the policy (``obs_norm_preserve``).
     """
 
     def __init__(
@@ -25,47 +31,90 @@ class RunningNormalizer:
         self.clip = clip
         self.eps = eps
         self._cache: tuple[np.ndarray, np.ndarray] | None = None
+        # the acting statistics once frozen by sync(): (sum, sumsq, count); None: the running ones
+        self._frozen: tuple[np.ndarray, np.ndarray, float] | None = None
 
     @property
     def mean(self) -> np.ndarray:
-        return self.sum / max(self.count, 1.0)
+        """The running mean ``[*shape]`` (not necessarily the acting one: :meth:`stats`)."""
+        return _moments(self.sum, self.sumsq, self.count)[0]
 
     @property
     def var(self) -> np.ndarray:
-        if self.count < 2:
-            return np.ones_like(self.sum)
-        m = self.sum / self.count
-        return np.maximum(self.sumsq / self.count - m * m, 0.0)
+        """The running variance ``[*shape]`` (1 before two rows were seen)."""
+        return _moments(self.sum, self.sumsq, self.count)[1]
 
     def update(self, x: np.ndarray) -> None:
         """Fold a batch ``[B, D]`` into the running statistics."""
         self.sum += x.sum(0)
         self.sumsq += np.einsum("bd,bd->d", x, x) if x.ndim == 2 else (x * x).sum(0)
         self.count += x.shape[0]
+        if self._frozen is None:
+            self._cache = None
+
+    def stats(self) -> tuple[np.ndarray, np.ndarray]:
+        """The acting statistics ``(mean, 1/sqrt(var + eps))``, float64 ``[*shape]`` each."""
+        if self._cache is None:
+            if self._frozen is None:
+                mean, var = self.mean, self.var
+            else:
+                mean, var = _moments(*self._frozen)
+            self._cache = (mean, 1.0 / np.sqrt(var + self.eps))
+        return self._cache
+
+    def sync(self) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """Freeze the acting statistics at the running ones; returns ``(old, new)`` acting
+        statistics, each ``(mean, inv_std)``."""
+        old = self.stats()
+        self._frozen = (self.sum.copy(), self.sumsq.copy(), self.count)
         self._cache = None
+        return old, self.stats()
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        """``[B, D] -> [B, D]`` float32, standardized and clipped to ±clip."""
-        if self._cache is None:
-            self._cache = (self.mean, 1.0 / np.sqrt(self.var + self.eps))
-        mean, inv_std = self._cache
+        """``[B, D] -> [B, D]`` float32, standardized by the acting statistics, clipped."""
+        mean, inv_std = self.stats()
         z = (x - mean) * inv_std
         return np.clip(z, -self.clip, self.clip, out=z).astype(np.float32)
 
     def state_dict(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "sum": self.sum.copy(),
             "sumsq": self.sumsq.copy(),
             "count": self.count,
             "clip": self.clip,
         }
+        if self._frozen is not None:
+            out["frozen"] = {
+                "sum": self._frozen[0].copy(),
+                "sumsq": self._frozen[1].copy(),
+                "count": self._frozen[2],
+            }
+        return out
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
         self.sum = np.array(s["sum"], dtype=np.float64)
         self.sumsq = np.array(s["sumsq"], dtype=np.float64)
         self.count = float(s["count"])
         self.clip = float(s["clip"])
+        f = s.get("frozen")
+        self._frozen = (
+            None
+            if f is None
+            else (
+                np.array(f["sum"], dtype=np.float64),
+                np.array(f["sumsq"], dtype=np.float64),
+                float(f["count"]),
+            )
+        )
         self._cache = None
+
+
+def _moments(total: np.ndarray, sumsq: np.ndarray, count: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(mean, var)`` of sums as :attr:`RunningNormalizer.mean` and ``var`` compute them."""
+    mean = total / max(count, 1.0)
+    if count < 2:
+        return mean, np.ones_like(total)
+    return mean, np.maximum(sumsq / count - mean * mean, 0.0)
 
 
 class Identity:

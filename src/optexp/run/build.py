@@ -114,6 +114,7 @@ def build_algorithm(cfg: Any, env: VecEnv) -> tuple[Any, int | None]:
         damping=cfg.cg_damping,
         fvp_subsample=cfg.fvp_subsample,
         normalize_advantages=cfg.normalize_advantages,
+        obs_norm_preserve=cfg.obs_norm_preserve,
         seed=cfg.seed + 1,
     )
     return algo, spec.max_steps(cfg, source)

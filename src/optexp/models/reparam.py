@@ -1,0 +1,72 @@
+"""Changing the observation statistics without changing the networks' functions.
+
+A network on normalized observations computes ``f(W z + b)`` with ``z = (x − μ) ⊙ s`` (``s`` the
+inverse standard deviation). When the statistics move to ``(μ', s')`` the same function of the
+raw observation ``x`` is ``f(W' z' + b')`` with
+
+    W' = W diag(s / s'),    b' = b + W (s ⊙ (μ' − μ))
+
+(exact wherever neither ``z`` nor ``z'`` is clipped). TRPO's trust region bounds the change of
+π between iterations on the batch's normalized observations; a normalizer that moves under the
+policy changes π outside it. At the maximum return of InvertedPendulum-v5 the running std of the
+cart position halves over 45 iterations while the policy steps are ≈ δ/100, and the sampled
+policy starts to fall (docs/tuning.md, "Stability after the peak").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from optexp.core.normalization import RunningNormalizer
+
+Stats = tuple[np.ndarray, np.ndarray]  # (mean, inv_std), float64 [*obs_shape]
+
+
+def input_layer(net: nn.Module) -> nn.Linear | None:
+    """The linear layer that reads the flattened normalized observation of an optexp policy or
+    value function on the ``mlp`` torso; None for any other network (a CNN, a user's module)."""
+    if not getattr(net, "flatten", False):
+        return None
+    for name in ("mean_net", "logits_net", "net"):
+        seq = getattr(net, name, None)
+        if isinstance(seq, nn.Sequential) and len(seq) > 0:
+            first = seq[0]
+            return first if isinstance(first, nn.Linear) else None
+    return None
+
+
+@torch.no_grad()
+def preserve_function(layer: nn.Linear, old: Stats, new: Stats) -> None:
+    """Rewrite ``layer`` (``[H, D]`` weight, ``[H]`` bias) in place so that its output on the
+    observations normalized by ``new`` equals the old output on those normalized by ``old``."""
+    mu0, s0 = (np.asarray(a, np.float64).reshape(-1) for a in old)
+    mu1, s1 = (np.asarray(a, np.float64).reshape(-1) for a in new)
+    w = layer.weight.double()
+    if w.shape[1] != mu0.size:
+        raise ValueError(f"input layer reads {w.shape[1]} features, the normalizer has {mu0.size}")
+    shift = torch.from_numpy(s0 * (mu1 - mu0))
+    if layer.bias is None:
+        if bool(shift.abs().max() > 0):
+            raise ValueError("an input layer without a bias cannot absorb a change of mean")
+    else:
+        layer.bias.copy_(layer.bias.double() + w @ shift)  # b' = b + W (s ⊙ (μ' − μ))
+    layer.weight.copy_(w * torch.from_numpy(s0 / s1))  # W' = W diag(s / s')
+
+
+def sync_preserving(norm: RunningNormalizer, nets: list[nn.Module]) -> None:
+    """Switch ``norm``'s acting statistics to its running ones and rewrite each net's input
+    layer so that none of them changes its function (:func:`preserve_function`)."""
+    layers = [input_layer(n) for n in nets]
+    missing = [type(n).__name__ for n, lay in zip(nets, layers, strict=True) if lay is None]
+    if missing:
+        raise ValueError(
+            f"obs_norm_preserve needs networks on the mlp torso; {', '.join(missing)} has none"
+        )
+    old, new = norm.sync()
+    if all(np.array_equal(a, b) for a, b in zip(old, new, strict=True)):
+        return
+    for lay in layers:
+        assert lay is not None
+        preserve_function(lay, old, new)

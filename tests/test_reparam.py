@@ -1,0 +1,177 @@
+"""The observation statistics move without moving the policy (``obs_norm_preserve``, issue #24).
+
+A running normalizer that changes under a fixed policy changes π(a|s) outside TRPO's trust
+region; at InvertedPendulum-v5's maximum the cart position's std halved over 45 iterations and
+the sampled policy began to fall. With ``obs_norm_preserve`` the statistics switch once an
+iteration and the input layers absorb the switch (``optexp.models.reparam``).
+"""
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import optexp
+from optexp.agent import ActingNetwork
+from optexp.config import make_config
+from optexp.core.normalization import RunningNormalizer
+from optexp.models.policies import GaussianPolicy
+from optexp.models.reparam import input_layer, preserve_function, sync_preserving
+from optexp.models.values import ValueFunction
+from optexp.run.build import build
+from optexp.run.logger import is_timing
+
+
+def _stats(rng, d):
+    return rng.normal(size=d), np.exp(rng.normal(size=d))  # (mean, inv_std)
+
+
+def test_preserve_function_is_exact_against_the_direct_computation():
+    """W'z' + b' = Wz + b for z = (x − μ)s, z' = (x − μ')s', in float64 (no clipping)."""
+    rng = np.random.default_rng(0)
+    lay = nn.Linear(5, 7).double()
+    old, new = _stats(rng, 5), _stats(rng, 5)
+    x = rng.normal(size=(32, 5))
+    z0 = torch.from_numpy((x - old[0]) * old[1])
+    z1 = torch.from_numpy((x - new[0]) * new[1])
+    with torch.no_grad():
+        before = lay(z0)
+        preserve_function(lay, old, new)
+        after = lay(z1)
+    torch.testing.assert_close(after, before, rtol=1e-12, atol=1e-12)
+    assert not torch.allclose(lay(z0), before)  # the layer did change
+
+
+def _raw_function(norm: RunningNormalizer, pol: nn.Module, vf: nn.Module, x: np.ndarray):
+    with torch.no_grad():
+        z = torch.from_numpy(norm(x))
+        d = pol(z)
+        return d.mean.clone(), d.log_std.clone(), vf(z).clone()
+
+
+def test_sync_keeps_the_policy_and_value_function_of_the_raw_observation():
+    """A tanh-MLP Gaussian policy and value function: the mean, σ and V of raw observations are
+    unchanged (float32 rounding only) across a sync that moves the statistics by a lot."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(1)
+    pol, vf = (
+        GaussianPolicy(obs_dim=4, act_dim=2, hidden=(16, 16)),
+        ValueFunction(4, hidden=(16, 16)),
+    )
+    with torch.no_grad():  # an output layer at the 0.01 init would hide a wrong input layer
+        pol.mean_net[-1].weight.mul_(100.0)
+    norm = RunningNormalizer(4)
+    norm.update(rng.normal(0.0, 1.0, size=(500, 4)))
+    norm.sync()
+    x = rng.normal(0.5, 1.5, size=(64, 4))
+    before = _raw_function(norm, pol, vf, x)
+    norm.update(rng.normal(2.0, 3.0, size=(1000, 4)))  # mean → ≈1.3, std ≈ 2.7
+    torch.testing.assert_close(_raw_function(norm, pol, vf, x), before)  # frozen until sync
+    sync_preserving(norm, [pol, vf])
+    m, s = norm.stats()
+    assert np.all(np.abs(m - 1.33) < 0.3) and np.all(np.abs(1 / s - 2.7) < 0.5)
+    after = _raw_function(norm, pol, vf, x)
+    for a, b in zip(after, before, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    # the same sync without rewriting the layers changes the function by far more than that
+    pol2, vf2 = (
+        GaussianPolicy(obs_dim=4, act_dim=2, hidden=(16, 16)),
+        ValueFunction(4, hidden=(16, 16)),
+    )
+    pol2.load_state_dict(pol.state_dict())
+    vf2.load_state_dict(vf.state_dict())
+    norm.update(rng.normal(-3.0, 0.5, size=(3000, 4)))
+    moved = _raw_function(norm, pol2, vf2, x)
+    norm.sync()
+    assert (_raw_function(norm, pol2, vf2, x)[0] - moved[0]).abs().max() > 1e-2
+
+
+def test_the_normalizer_follows_until_the_first_sync_and_its_state_round_trips():
+    rng = np.random.default_rng(2)
+    norm = RunningNormalizer(3)
+    x = rng.normal(size=(4, 3))
+    norm.update(rng.normal(size=(50, 3)))
+    first = norm(x)
+    norm.update(rng.normal(3.0, 2.0, size=(50, 3)))
+    assert not np.allclose(norm(x), first)  # before any sync: the running statistics
+    norm.sync()
+    synced = norm(x)
+    norm.update(rng.normal(-5.0, 9.0, size=(50, 3)))
+    np.testing.assert_array_equal(norm(x), synced)  # frozen
+    other = RunningNormalizer(3)
+    other.load_state_dict(norm.state_dict())
+    np.testing.assert_array_equal(other(x), synced)
+    np.testing.assert_array_equal(other.mean, norm.mean)  # the running sums travel too
+    old = norm.state_dict()
+    del old["frozen"]  # a checkpoint from before the option: the running statistics act
+    other.load_state_dict(old)
+    direct = ((x - norm.mean) / np.sqrt(norm.var + norm.eps)).astype(np.float32)
+    np.testing.assert_array_equal(other(x), direct)
+
+
+def test_a_network_without_an_mlp_input_layer_is_refused():
+    conv = nn.Sequential(nn.Conv2d(1, 2, 3))
+    assert input_layer(conv) is None
+    norm = RunningNormalizer(4)
+    with pytest.raises(ValueError, match="mlp torso; Sequential has none"):
+        sync_preserving(norm, [conv])
+
+
+def _frozen_policy_iterations(preserve: bool, n: int = 4):
+    """Iterations of default cart-pole TRPO whose policy step is undone each time; the acting
+    network's mean action on fixed raw observations after each iteration."""
+    cfg = make_config({"obs_norm_preserve": preserve, "num_envs": 4, "steps_per_iter": 400})
+    c = build(cfg)
+    algo = c.algo
+    step = algo.rule.step
+
+    def undone(problem):
+        saved = [p.detach().clone() for p in algo.policy.parameters()]
+        st = step(problem)
+        with torch.no_grad():
+            for p, s in zip(algo.policy.parameters(), saved, strict=True):
+                p.copy_(s)
+        return st
+
+    algo.rule.step = undone
+    d = c.env.single_observation_space.shape[0]
+    out, means = [], []
+    try:
+        for i in range(n):
+            algo.iteration()
+            if i == 0:  # raw observations well inside the clip (±10 normalized)
+                m, s = algo.normalizer.stats()
+                x = m + np.random.default_rng(3).normal(0.0, 1.0, size=(16, d)) / s
+            net = ActingNetwork(
+                policy=algo.policy,
+                normalizer=algo.normalizer,
+                action_space=c.env.single_action_space,
+            )
+            with torch.no_grad():
+                out.append(algo.policy(net.normalized(torch.from_numpy(x))).mean.clone())
+            means.append(algo.normalizer.stats()[0].copy())
+    finally:
+        c.env.close()
+    return out, means
+
+
+@pytest.mark.parametrize("preserve", [True, False])
+def test_without_a_policy_step_the_policy_stays_put_only_when_preserved(preserve):
+    """The statistics move between iterations in both cases; with the option the policy of
+    the raw observation does not (to float32 rounding), without it it moves."""
+    out, means = _frozen_policy_iterations(preserve)
+    assert np.abs(means[-1] - means[0]).max() > 1e-3  # the statistics did move
+    drift = max(float((o - out[0]).abs().max()) for o in out[1:])
+    if preserve:
+        assert drift < 1e-5, drift
+    else:
+        assert drift > 1e-4, drift
+
+
+def test_resume_is_bit_for_bit_with_the_option(tmp_path):
+    kw = {"progress": False, "num_envs": 4, "steps_per_iter": 800, "obs_norm_preserve": True}
+    full = optexp.train(out=str(tmp_path / "full"), iters=3, **kw)
+    optexp.train(out=str(tmp_path / "part"), iters=1, **kw)
+    resumed = optexp.train(resume=tmp_path / "part", iters=3, progress=False)
+    strip = lambda rows: [{k: v for k, v in r.items() if not is_timing(k)} for r in rows]
+    assert strip(resumed.rows) == strip(full.rows)
