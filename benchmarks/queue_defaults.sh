@@ -33,6 +33,11 @@ T4="$D0 vf_batch_size=99999"
 # T5: T2 + T4 (σ₀ e^-0.5 and the full-batch critic), added after the first screens: σ₀ helped
 # Ant-v5, the critic Hopper-v5 and Walker2d-v5 (docs/tuning.md).
 T5="$D0 log_std_init=-0.5 vf_batch_size=99999"
+# T6: T2 with obs_norm_preserve (the observation statistics move once an iteration and the
+# input layers absorb the move, models/reparam.py); D0P: D0 with it. Added 2026-12-17 after the
+# normalizer was found to move the policy at InvertedPendulum-v5's maximum (docs/tuning.md).
+T6="$T2 obs_norm_preserve=true"
+D0P="$D0 obs_norm_preserve=true"
 horizon() {  # the one per-task preset the issue allows: Swimmer's γ (and its λ)
   [ "$1" = Swimmer-v5 ] && echo "gamma=0.9999 lam=0.99"
 }
@@ -53,6 +58,12 @@ for s in 100 101; do
 done
 for s in 100 101; do
   for env in $DEV; do cells+=("-t5s $env $s 300000 $T5 $(horizon $env)"); done
+done
+for s in 100 101; do
+  for env in $DEV; do
+    cells+=("-d0ps $env $s 300000 $D0P $(horizon $env)")
+    cells+=("-t6s $env $s 300000 $T6 $(horizon $env)")
+  done
 done
 # evidence: 1M steps, fresh seeds 0-4, for the candidates in EVIDENCE (the screens' winner; set
 # it once they are summarized: EVIDENCE="t1 d0" runs -t1 and -d0 cells), none by default.
@@ -81,7 +92,10 @@ for c in "${cells[@]}"; do
   if [ "$tag" = sb3 ]; then dir="benchmarks/out/$env/sb3-s$seed"; else
     dir="benchmarks/out/$env/optexp$tag-s$seed"; fi
   [ -f "$dir/final.json" ] && continue
+  # a cell another live queue holds (its pid in the lock) is left to it
+  [ -f "$dir.lock" ] && kill -0 "$(cat "$dir.lock")" 2>/dev/null && continue
   mkdir -p "benchmarks/out/$env"
+  echo $$ > "$dir.lock"
   echo "$(date +%T) start $tag $env seed $seed $steps steps"
   if [ "$tag" = sb3 ]; then
     $B --lib sb3 --env "$env" --seed "$seed" --steps "$steps" > "$dir.log" 2>&1 || echo "failed: $dir"
@@ -89,5 +103,6 @@ for c in "${cells[@]}"; do
     $B --lib optexp --env "$env" --seed "$seed" --steps "$steps" --tag="$tag" --set "$@" \
       > "$dir.log" 2>&1 || echo "failed: $dir"
   fi
+  rm -f "$dir.lock"
   echo "$(date +%T) done  $tag $env seed $seed"
 done

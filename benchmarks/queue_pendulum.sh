@@ -19,6 +19,26 @@ for env in InvertedPendulum-v5 InvertedDoublePendulum-v5; do
   for s in 1 2 3 4 5; do cells+=("-fix $env $s 1000000 adv_scale_floor=0.02"); done
   for s in 1 2 3 4 5; do cells+=("-base $env $s 1000000 adv_scale_floor=0"); done
 done
+# 2026-12-17, after the batch-wise reward scale (d374c83): "-rs5k" as "-fix5k" on the new code;
+# "-pr5k" with obs_norm_preserve as well (the normalizer no longer moves the policy,
+# docs/tuning.md "The second cause"); InvertedPendulum-v5 on seeds 1-15 (6-15 added to tell
+# the two apart), InvertedDoublePendulum-v5 on 1-5. Then the default batch (2,048) for 1M
+# steps, every 10th checkpoint kept for benchmarks/cap_drift.py.
+P=obs_norm_preserve=true
+K="keep_checkpoints=1000 checkpoint_every=10"
+for s in 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15; do
+  cells+=("-pr5k InvertedPendulum-v5 $s 300000 $BIG $P")
+  cells+=("-rs5k InvertedPendulum-v5 $s 300000 $BIG")
+done
+for s in 1 2 3 4 5; do
+  cells+=("-pr5k InvertedDoublePendulum-v5 $s 300000 $BIG $P")
+  cells+=("-rs5k InvertedDoublePendulum-v5 $s 300000 $BIG")
+done
+for s in 1 2 3 4 5; do
+  cells+=("-pr InvertedPendulum-v5 $s 1000000 $P $K")
+  cells+=("-pr InvertedDoublePendulum-v5 $s 1000000 $P $K")
+  cells+=("-rs InvertedPendulum-v5 $s 1000000 $K")
+done
 i=0
 for c in "${cells[@]}"; do
   i=$((i + 1))
