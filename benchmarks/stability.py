@@ -2,7 +2,8 @@
 run of benchmarks/queue_pendulum.sh, the first iteration whose training return reaches the
 task's maximum, the lowest return after it and how many later iterations fell below 95% of it.
 
-    python benchmarks/stability.py
+    python benchmarks/stability.py                  # the tags of queue_pendulum.sh
+    python benchmarks/stability.py --tags t6s d0s   # any others (e.g. the #24 screens)
 
 The maximum: 1000 on InvertedPendulum-v5 (reward 1 a step, 1,000-step limit); 9,300 on
 InvertedDoublePendulum-v5 (reward ≈ 9.35 a step when balanced: 10 minus distance and velocity
@@ -47,14 +48,23 @@ def _after(r: list[float], first: int, cap: float) -> str:
     )
 
 
+TAGS = ("base5k", "fix5k", "rs5k", "pr5k", "base", "fix", "rs", "pr")
+
+
 def main() -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description="stability after the peak (issue #24)")
+    ap.add_argument("--tags", nargs="+", default=list(TAGS), help="run tags without optexp-")
+    want = {f"optexp-{t}" for t in ap.parse_args().tags}
     print("| task | setting | seed | after the peak |")
     print("|---|---|---|---|")
     for task, cap in CAP.items():
         runs = [d for d in (OUT / task).glob("optexp-*-s*") if d.is_dir()]
-        tags = sorted({d.name.rsplit("-s", 1)[0] for d in runs})
+        tags = sorted({d.name.rsplit("-s", 1)[0] for d in runs} & want)
         for tag in tags:
-            for d in sorted(x for x in runs if x.name.rsplit("-s", 1)[0] == tag):
+            of_tag = [x for x in runs if x.name.rsplit("-s", 1)[0] == tag]
+            for d in sorted(of_tag, key=lambda x: int(x.name.rsplit("-s", 1)[1])):
                 print(f"| {task} | {tag} | {d.name.rsplit('-s', 1)[1]} | {one(d, cap)} |")
 
 
