@@ -38,6 +38,10 @@ T5="$D0 log_std_init=-0.5 vf_batch_size=99999"
 # normalizer was found to move the policy at InvertedPendulum-v5's maximum (docs/tuning.md).
 T6="$T2 obs_norm_preserve=true"
 D0P="$D0 obs_norm_preserve=true"
+# T7: T6 with λ 0.9. At 1M steps T2's Ant-v5 (λ 0.95) gave 1854 on seed 0, against 3452 ± 130
+# for Ant's λ 0.8 preset over 21 seeds (docs/tuning.md): λ is the one Ant change that lifted the
+# mean policy; 0.9 is the screened compromise (Ant 2963 ± 118 over 10 seeds under the old preset).
+T7="$T6 lam=0.9"
 horizon() {  # the one per-task preset the issue allows: Swimmer's γ (and its λ)
   [ "$1" = Swimmer-v5 ] && echo "gamma=0.9999 lam=0.99"
 }
@@ -63,6 +67,7 @@ for s in 100 101; do
   for env in $DEV; do
     cells+=("-d0ps $env $s 300000 $D0P $(horizon $env)")
     cells+=("-t6s $env $s 300000 $T6 $(horizon $env)")
+    cells+=("-t7s $env $s 300000 $T7 $(horizon $env)")
   done
 done
 # evidence: 1M steps, fresh seeds 0-4, for the candidates in EVIDENCE (the screens' winner; set
