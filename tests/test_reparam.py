@@ -175,3 +175,58 @@ def test_resume_is_bit_for_bit_with_the_option(tmp_path):
     resumed = optexp.train(resume=tmp_path / "part", iters=3, progress=False)
     strip = lambda rows: [{k: v for k, v in r.items() if not is_timing(k)} for r in rows]
     assert strip(resumed.rows) == strip(full.rows)
+
+
+def test_each_iteration_keeps_what_the_step_and_the_fit_made_of_the_batch():
+    """After an iteration, π and V of the batch's raw observations are those the policy step
+    and the value fit left on the batch's normalized ones: the sync comes after both and
+    rewrites both networks (a sync before the fit, or one that skips V, fails this)."""
+    cfg = make_config({"obs_norm_preserve": True, "num_envs": 4, "steps_per_iter": 400})
+    c = build(cfg)
+    algo = c.algo
+    norm = algo.normalizer
+    collect, step, fit = algo.source.collect, algo.rule.step, algo.fitter.fit
+    seen: dict = {}
+
+    def collect_(policy):
+        sample = collect(policy)
+        seen["stats"] = tuple(a.copy() for a in norm.stats())  # what the batch acted with
+        seen["obs"] = sample.batch.obs
+        return sample
+
+    def step_(problem):
+        st = step(problem)
+        with torch.no_grad():
+            seen["pi"] = algo.policy(seen["obs"]).mean.clone()
+        return st
+
+    def fit_(obs, targets):
+        st = fit(obs, targets)
+        with torch.no_grad():
+            seen["v"] = algo.vf(obs).clone()
+        return st
+
+    algo.source.collect, algo.rule.step, algo.fitter.fit = collect_, step_, fit_
+    moved = 0.0
+    try:
+        algo.iteration()  # the first sync freezes the statistics; from here on they switch
+        for _ in range(3):
+            algo.iteration()
+            mu, s = seen["stats"]
+            z0 = seen["obs"].double().numpy()
+            raw = z0 / s + mu
+            z1 = norm(raw)
+            keep = torch.from_numpy(
+                (np.abs(z0) < norm.clip - 1e-3).all(1) & (np.abs(z1) < norm.clip - 1e-3).all(1)
+            )
+            m1, s1 = norm.stats()
+            moved = max(moved, float(np.abs(m1 - mu).max()), float(np.abs(np.log(s1 / s)).max()))
+            with torch.no_grad():
+                pi = algo.policy(torch.from_numpy(z1)).mean
+                v = algo.vf(torch.from_numpy(z1))
+            torch.testing.assert_close(pi[keep], seen["pi"][keep], rtol=1e-4, atol=1e-5)
+            scale = float(seen["v"].abs().max()) + 1.0
+            torch.testing.assert_close(v[keep], seen["v"][keep], rtol=1e-5, atol=1e-5 * scale)
+    finally:
+        c.env.close()
+    assert moved > 1e-2, moved  # the statistics did move under the check
