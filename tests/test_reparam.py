@@ -230,3 +230,29 @@ def test_each_iteration_keeps_what_the_step_and_the_fit_made_of_the_batch():
     finally:
         c.env.close()
     assert moved > 1e-2, moved  # the statistics did move under the check
+
+
+def test_a_feature_that_was_constant_is_not_blown_up():
+    """A contact force is 0 until the first contact: its frozen 1/std is 1/√eps = 10⁴ and every
+    nonzero value it takes is clipped. When it starts to vary its column is left as it is (a
+    rewrite by s/s' ≈ 7000 saturated 98% of a 64-unit layer); the other columns are rewritten."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    pol = GaussianPolicy(obs_dim=4, act_dim=2, hidden=(64, 64))
+    norm = RunningNormalizer(4)
+    a = rng.normal(size=(2000, 4))
+    a[:, 3] = 0.0
+    norm.update(a)
+    sync_preserving(norm, [pol])
+    assert norm.stats()[1][3] > 1e3  # the constant feature's frozen 1/std
+    norm.update(rng.normal(size=(2000, 4)))
+    (m0, s0), (m1, s1) = norm.stats(), (norm.mean, 1.0 / np.sqrt(norm.var + norm.eps))
+    lay = pol.mean_net[0]
+    w0, b0 = lay.weight.detach().double().clone(), lay.bias.detach().double().clone()
+    sync_preserving(norm, [pol])
+    w1 = lay.weight.detach().double()
+    torch.testing.assert_close(w1[:, 3], w0[:, 3])  # left as it was
+    torch.testing.assert_close(w1[:, :3], w0[:, :3] * torch.from_numpy(s0[:3] / s1[:3]))
+    shift = torch.from_numpy(s0[:3] * (m1[:3] - m0[:3]))
+    torch.testing.assert_close(lay.bias.detach().double(), b0 + w0[:, :3] @ shift)
+    assert preserve_function(nn.Linear(4, 2), (m0, s0), (m1, s1)).tolist() == [3]

@@ -6,7 +6,8 @@ raw observation ``x`` is ``f(W' z' + b')`` with
 
     W' = W diag(s / s'),    b' = b + W (s ⊙ (μ' − μ))
 
-(exact wherever neither ``z`` nor ``z'`` is clipped). TRPO's trust region bounds the change of
+(exact wherever neither ``z`` nor ``z'`` is clipped; see :func:`preserve_function` for a
+feature that was constant). TRPO's trust region bounds the change of
 π between iterations on the batch's normalized observations; a normalizer that moves under the
 policy changes π outside it. At the maximum return of InvertedPendulum-v5 the running std of the
 cart position halves over 45 iterations while the policy steps are ≈ δ/100, and the sampled
@@ -38,21 +39,32 @@ def input_layer(net: nn.Module) -> nn.Linear | None:
 
 
 @torch.no_grad()
-def preserve_function(layer: nn.Linear, old: Stats, new: Stats) -> None:
+def preserve_function(layer: nn.Linear, old: Stats, new: Stats, clip: float = 10.0) -> np.ndarray:
     """Rewrite ``layer`` (``[H, D]`` weight, ``[H]`` bias) in place so that its output on the
-    observations normalized by ``new`` equals the old output on those normalized by ``old``."""
+    observations normalized by ``new`` equals the old output on those normalized by ``old``.
+
+    Exact where neither normalization clips. A feature whose std grew by more than ``clip``×
+    (one that was constant, such as a contact force before any contact: its old 1/std was
+    1/√eps) had nearly every nonzero value clipped to ±clip by the old statistics, a response
+    no rewrite of a linear layer can keep, and scaling its column by s/s' (up to 10⁴) would only
+    blow the layer up. Such columns are left as they are. Returns their indices ``[k]``.
+    """
     mu0, s0 = (np.asarray(a, np.float64).reshape(-1) for a in old)
     mu1, s1 = (np.asarray(a, np.float64).reshape(-1) for a in new)
     w = layer.weight.double()
     if w.shape[1] != mu0.size:
         raise ValueError(f"input layer reads {w.shape[1]} features, the normalizer has {mu0.size}")
-    shift = torch.from_numpy(s0 * (mu1 - mu0))
+    ratio, delta = s0 / s1, s0 * (mu1 - mu0)
+    left = np.flatnonzero(ratio > clip)  # std' / std > clip
+    ratio[left], delta[left] = 1.0, 0.0
+    shift = torch.from_numpy(delta)
     if layer.bias is None:
         if bool(shift.abs().max() > 0):
             raise ValueError("an input layer without a bias cannot absorb a change of mean")
     else:
         layer.bias.copy_(layer.bias.double() + w @ shift)  # b' = b + W (s ⊙ (μ' − μ))
-    layer.weight.copy_(w * torch.from_numpy(s0 / s1))  # W' = W diag(s / s')
+    layer.weight.copy_(w * torch.from_numpy(ratio))  # W' = W diag(s / s')
+    return left
 
 
 def sync_preserving(norm: RunningNormalizer, nets: list[nn.Module]) -> None:
@@ -69,4 +81,4 @@ def sync_preserving(norm: RunningNormalizer, nets: list[nn.Module]) -> None:
         return
     for lay in layers:
         assert lay is not None
-        preserve_function(lay, old, new)
+        preserve_function(lay, old, new, clip=norm.clip)
