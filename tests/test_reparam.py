@@ -6,6 +6,7 @@ the sampled policy began to fall. With ``obs_norm_preserve`` the statistics swit
 iteration and the input layers absorb the switch (``optexp.models.reparam``).
 """
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -256,3 +257,16 @@ def test_a_feature_that_was_constant_is_not_blown_up():
     shift = torch.from_numpy(s0[:3] * (m1[:3] - m0[:3]))
     torch.testing.assert_close(lay.bias.detach().double(), b0 + w0[:, :3] @ shift)
     assert preserve_function(nn.Linear(4, 2), (m0, s0), (m1, s1)).tolist() == [3]
+
+
+def test_the_acting_network_normalizes_with_the_acting_statistics():
+    """Between a sync and the next, evaluation and export normalize as the sampler does."""
+    rng = np.random.default_rng(4)
+    norm = RunningNormalizer(3)
+    norm.update(rng.normal(size=(100, 3)))
+    norm.sync()
+    norm.update(rng.normal(4.0, 3.0, size=(100, 3)))  # running ≠ acting now
+    pol = GaussianPolicy(obs_dim=3, act_dim=1, hidden=(8,))
+    net = ActingNetwork(policy=pol, normalizer=norm, action_space=gym.spaces.Box(-1.0, 1.0, (1,)))
+    x = rng.normal(size=(16, 3))
+    np.testing.assert_array_equal(net.normalized(torch.from_numpy(x)).numpy(), norm(x))
