@@ -4,6 +4,7 @@ task's maximum, the lowest return after it and how many later iterations fell be
 
     python benchmarks/stability.py                  # the tags of queue_pendulum.sh
     python benchmarks/stability.py --tags t6s d0s   # any others (e.g. the #24 screens)
+    python benchmarks/stability.py --tags sb3 pr    # SB3-contrib (trpo_returns.py --lib sb3)
 
 The maximum: 1000 on InvertedPendulum-v5 (reward 1 a step, 1,000-step limit); 9,300 on
 InvertedDoublePendulum-v5 (reward ≈ 9.35 a step when balanced: 10 minus distance and velocity
@@ -24,6 +25,8 @@ CAP = {"InvertedPendulum-v5": 1000.0, "InvertedDoublePendulum-v5": 9300.0}
 def one(d: Path, cap: float) -> str:
     done = (d / "final.json").is_file()
     curve = d / "curve.csv" if done else d / "run" / "progress.csv"  # a run still going
+    if not curve.is_file():  # an SB3 run writes its curve at the end only
+        return "(running)"
     with curve.open() as f:
         r = [float(x["return_mean"] or "nan") for x in csv.DictReader(f)]
     first = next((i for i, v in enumerate(r) if v >= cap), None)
@@ -48,7 +51,7 @@ def _after(r: list[float], first: int, cap: float) -> str:
     )
 
 
-TAGS = ("base5k", "fix5k", "rs5k", "pr5k", "base", "fix", "rs", "pr")
+TAGS = ("base5k", "fix5k", "rs5k", "pr5k", "base", "fix", "rs", "pr", "sb3")
 
 
 def main() -> None:
@@ -56,11 +59,11 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description="stability after the peak (issue #24)")
     ap.add_argument("--tags", nargs="+", default=list(TAGS), help="run tags without optexp-")
-    want = {f"optexp-{t}" for t in ap.parse_args().tags}
+    want = {t if t == "sb3" else f"optexp-{t}" for t in ap.parse_args().tags}
     print("| task | setting | seed | after the peak |")
     print("|---|---|---|---|")
     for task, cap in CAP.items():
-        runs = [d for d in (OUT / task).glob("optexp-*-s*") if d.is_dir()]
+        runs = [d for g in ("optexp-*-s*", "sb3-s*") for d in (OUT / task).glob(g) if d.is_dir()]
         tags = sorted({d.name.rsplit("-s", 1)[0] for d in runs} & want)
         for tag in tags:
             of_tag = [x for x in runs if x.name.rsplit("-s", 1)[0] == tag]
