@@ -39,6 +39,12 @@ for s in 1 2 3 4 5; do
   cells+=("-pr InvertedDoublePendulum-v5 $s 1000000 $P $K")
   cells+=("-rs InvertedPendulum-v5 $s 1000000 $K")
 done
+# SB3-contrib's TRPO with its defaults (2,048-step rollouts on one env) on the same tasks: the
+# issue's "SB3-contrib stays at 1000", on the statistic of the optexp rows (the mean of the
+# episodes that end in each batch); python benchmarks/stability.py --tags sb3 pr
+for s in 1 2 3 4 5; do
+  for env in InvertedPendulum-v5 InvertedDoublePendulum-v5; do cells+=("sb3 $env $s 1000000"); done
+done
 i=0
 for c in "${cells[@]}"; do
   i=$((i + 1))
@@ -47,10 +53,20 @@ for c in "${cells[@]}"; do
   set -- $c
   tag=$1; env=$2; seed=$3; steps=$4; shift 4
   dir="benchmarks/out/$env/optexp$tag-s$seed"
+  [ "$tag" = sb3 ] && dir="benchmarks/out/$env/sb3-s$seed"
   [ -f "$dir/final.json" ] && continue
+  # a cell another live queue holds (its pid in the lock) is left to it
+  [ -f "$dir.lock" ] && kill -0 "$(cat "$dir.lock")" 2>/dev/null && continue
   mkdir -p "benchmarks/out/$env"
+  echo $$ > "$dir.lock"
   echo "$(date +%T) start $tag $env seed $seed"
-  $B --env "$env" --seed "$seed" --steps "$steps" --tag="$tag" --set "$@" > "$dir.log" 2>&1 \
-    || echo "failed: $dir"
+  if [ "$tag" = sb3 ]; then
+    python benchmarks/trpo_returns.py run --lib sb3 --env "$env" --seed "$seed" --steps "$steps" \
+      > "$dir.log" 2>&1 || echo "failed: $dir"
+  else
+    $B --env "$env" --seed "$seed" --steps "$steps" --tag="$tag" --set "$@" > "$dir.log" 2>&1 \
+      || echo "failed: $dir"
+  fi
+  rm -f "$dir.lock"
   echo "$(date +%T) done  $tag $env seed $seed"
 done
