@@ -39,6 +39,12 @@ for s in 1 2 3 4 5; do
   cells+=("-pr InvertedDoublePendulum-v5 $s 1000000 $P $K")
   cells+=("-rs InvertedPendulum-v5 $s 1000000 $K")
 done
+# "-prb": -pr with the mean kept inside the action box (bound_mean, added 2026-12-17 after
+# InvertedDoublePendulum's policy pushed at −3.4 against the bound ±1 and fell from some resets)
+for s in 1 2 3 4 5; do
+  cells+=("-prb InvertedDoublePendulum-v5 $s 1000000 $P bound_mean=true $K")
+  cells+=("-prb InvertedPendulum-v5 $s 1000000 $P bound_mean=true $K")
+done
 # SB3-contrib's TRPO with its defaults (2,048-step rollouts on one env) on the same tasks: the
 # issue's "SB3-contrib stays at 1000", on the statistic of the optexp rows (the mean of the
 # episodes that end in each batch); python benchmarks/stability.py --tags sb3 pr

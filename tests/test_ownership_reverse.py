@@ -40,6 +40,7 @@ EFFECTIVE = {
     "max_backtracks": 1,
     "obs_clip": 0.1,
     "obs_norm_preserve": True,
+    "bound_mean": True,
     "cg_damping": 10.0,
     "cg_iters": 1,
     "fvp_subsample": 1.0,

@@ -38,9 +38,12 @@ def make_actor(
     normalize_obs: bool = True,
     obs_clip: float = 10.0,
     torso: str = "mlp",
+    bound_mean: bool = False,
 ) -> tuple[nn.Module, Normalizer]:
     """The policy network for the spaces and its observation normalizer (Identity when off)."""
-    policy = make_policy(observation_space, action_space, hidden, log_std_init, torso=torso)
+    policy = make_policy(
+        observation_space, action_space, hidden, log_std_init, torso=torso, bound_mean=bound_mean
+    )
     shape = tuple(int(d) for d in (observation_space.shape or ()))
     normalizer: Normalizer = (
         RunningNormalizer(shape if len(shape) != 1 else shape[0], clip=obs_clip)
@@ -62,6 +65,7 @@ def actor_from_config(cfg: object, env: object) -> tuple[nn.Module, Normalizer]:
         normalize_obs=cfg.normalize_obs,  # type: ignore[attr-defined]
         obs_clip=cfg.obs_clip,  # type: ignore[attr-defined]
         torso=getattr(cfg, "policy_torso", "mlp"),
+        bound_mean=getattr(cfg, "bound_mean", False),
     )
 
 
@@ -85,4 +89,11 @@ class PolicyOptions:
         "clip normalized observations to ±obs_clip",
         check=Real(lo=0.0, hi=1e6, lo_open=True),
         default=10.0,
+    )
+    bound_mean: bool = option(
+        "Box actions: keep the Gaussian's mean inside the action box, c + h·tanh(net(s)) (a "
+        "deviation from the thesis's linear output; the draws are clipped by the environment as "
+        "before)",
+        check=Flag(),
+        default=False,
     )

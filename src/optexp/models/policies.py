@@ -24,7 +24,14 @@ class GaussianPolicy(nn.Module):
     """π(a|s) = N(NeuralNet(s), diag(exp(r))²) with a state-independent log std r (sec. 3.13).
 
     ``hidden=()`` gives the linear policy the thesis uses for cart-pole (sec. 4.6.2).
+    ``mean_bounds=(low, high)`` (each ``[act_dim]``, finite) keeps the mean inside the action
+    box: mean = c + h·tanh(NeuralNet(s)), c = (high + low)/2, h = (high − low)/2 (a deviation
+    from the thesis's linear output; ``--bound-mean``). The draws are not squashed: the
+    environment clips them as before, and the log-likelihood stays the Gaussian's.
     """
+
+    mean_center: torch.Tensor
+    mean_half: torch.Tensor
 
     def __init__(
         self,
@@ -35,15 +42,31 @@ class GaussianPolicy(nn.Module):
         log_std: float = 0.0,
         torso: str = "mlp",
         obs_shape: tuple[int, ...] | None = None,
+        mean_bounds: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         super().__init__()
         self.flatten = torso == "mlp"
         self.mean_net = head(torso, obs_shape or (obs_dim,), hidden, act_dim, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std)))
+        self.bounded = mean_bounds is not None
+        if mean_bounds is not None:
+            low, high = (np.asarray(b, np.float64).reshape(-1) for b in mean_bounds)
+            if low.shape != (act_dim,) or high.shape != (act_dim,):
+                raise ValueError(f"mean bounds must have {act_dim} entries each")
+            if not (np.isfinite(low).all() and np.isfinite(high).all() and (high > low).all()):
+                raise ValueError(
+                    f"mean bounds must be finite with high > low, got low={low.tolist()}, "
+                    f"high={high.tolist()}"
+                )
+            self.register_buffer("mean_center", torch.tensor((high + low) / 2, dtype=torch.float32))
+            self.register_buffer("mean_half", torch.tensor((high - low) / 2, dtype=torch.float32))
 
     def forward(self, obs: Obs) -> DiagGaussian:
         """``obs [B, *obs_shape]`` -> a distribution with mean ``[B, act_dim]``."""
-        return DiagGaussian(self.mean_net(_prep(obs, self.flatten)), self.log_std)
+        out = self.mean_net(_prep(obs, self.flatten))
+        if self.bounded:
+            out = torch.addcmul(self.mean_center, self.mean_half, torch.tanh(out))  # c + h·tanh(·)
+        return DiagGaussian(out, self.log_std)
 
 
 class CategoricalPolicy(nn.Module):
@@ -97,9 +120,10 @@ def make_policy(
     hidden: Sequence[int] = (64, 64),
     log_std: float = 0.0,
     torso: str = "mlp",
+    bound_mean: bool = False,
 ) -> nn.Module:
     """Pick the policy class that matches a Gymnasium action space (``torso``: a name in
-    :mod:`optexp.models.torsos`)."""
+    :mod:`optexp.models.torsos`; ``bound_mean``: a Box policy's mean kept inside the box)."""
     if not isinstance(observation_space, gym.spaces.Box) or not observation_space.shape:
         raise ValueError(
             f"observation space {observation_space} is not supported: use a Box (of any shape; "
@@ -109,6 +133,15 @@ def make_policy(
     obs_shape = tuple(int(d) for d in observation_space.shape)
     if isinstance(action_space, gym.spaces.Box):
         act_dim = int(np.prod(action_space.shape))
+        bounds = None
+        if bound_mean:
+            low, high = action_space.low.reshape(-1), action_space.high.reshape(-1)
+            if not (np.isfinite(low).all() and np.isfinite(high).all()):
+                raise ValueError(
+                    f"bound_mean needs a bounded action space, got {action_space}: use "
+                    "--no-bound-mean"
+                )
+            bounds = (low, high)
         return GaussianPolicy(
             obs_dim=obs_dim,
             act_dim=act_dim,
@@ -116,6 +149,7 @@ def make_policy(
             log_std=log_std,
             torso=torso,
             obs_shape=obs_shape,
+            mean_bounds=bounds,
         )
     if isinstance(action_space, gym.spaces.Discrete):
         return CategoricalPolicy(

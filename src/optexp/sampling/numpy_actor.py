@@ -49,10 +49,18 @@ def _layers(seq: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray, bool]] | N
 class NumpyActor:
     """Samples actions and their log-probabilities for ``obs [N, obs_dim]`` in numpy."""
 
-    def __init__(self, *, layers, kind: str, log_std: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        layers,
+        kind: str,
+        log_std: np.ndarray | None = None,
+        mean_bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
         self.layers = layers
         self.kind = kind
         self.log_std = log_std
+        self.mean_bounds = mean_bounds  # (center, half) of GaussianPolicy's bounded mean
         if log_std is not None:
             self.std = np.exp(log_std)
             self.logp_const = -log_std.sum() - 0.5 * log_std.size * LOG_2PI
@@ -63,7 +71,17 @@ class NumpyActor:
         if isinstance(policy, GaussianPolicy):
             layers = _layers(policy.mean_net)
             log_std = policy.log_std.detach().numpy().astype(np.float64)
-            return None if layers is None else cls(layers=layers, kind="gaussian", log_std=log_std)
+            bounds = (
+                (
+                    policy.mean_center.numpy().astype(np.float64),
+                    policy.mean_half.numpy().astype(np.float64),
+                )
+                if policy.bounded
+                else None
+            )
+            if layers is None:
+                return None
+            return cls(layers=layers, kind="gaussian", log_std=log_std, mean_bounds=bounds)
         if isinstance(policy, CategoricalPolicy):
             layers = _layers(policy.logits_net)
             return None if layers is None else cls(layers=layers, kind="categorical")
@@ -93,6 +111,9 @@ class NumpyActor:
     def act_with(self, obs: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`act` with the draws given (``noise`` from :meth:`noise`, ``[N, ·]``)."""
         out = self._net(obs)
+        if self.kind == "gaussian" and self.mean_bounds is not None:
+            center, half = self.mean_bounds
+            out = center + half * np.tanh(out)  # GaussianPolicy's c + h·tanh(·)
         if self.kind == "gaussian":
             z = noise
             a = out + z * self.std

@@ -114,8 +114,8 @@ def fused_analytic_fvp(policy: nn.Module, obs: Obs, damping: float = 0.1) -> FVP
     """
     name = f"{type(policy).__module__}.{type(policy).__qualname__}"
     attr = _FUSED_POLICIES.get(name)
-    if attr is None or not getattr(policy, "flatten", False):
-        return None
+    if attr is None or not getattr(policy, "flatten", False) or getattr(policy, "bounded", False):
+        return None  # (a bounded mean's tanh is not in the passes below: autograd's FVP)
     layers = tanh_mlp_layers(getattr(policy, attr))
     if layers is None:
         return None
