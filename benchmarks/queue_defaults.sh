@@ -42,6 +42,9 @@ D0P="$D0 obs_norm_preserve=true"
 # for Ant's λ 0.8 preset over 21 seeds (docs/tuning.md): λ is the one Ant change that lifted the
 # mean policy; 0.9 is the screened compromise (Ant 2963 ± 118 over 10 seeds under the old preset).
 T7="$T6 lam=0.9"
+# T8: T2 with λ 0.9, without obs_norm_preserve (T6 fell behind T2 on Hopper-v5 at 1M: 1064, 740
+# against 3356, 3540; docs/tuning.md)
+T8="$T2 lam=0.9"
 horizon() {  # the one per-task preset the issue allows: Swimmer's γ (and its λ)
   [ "$1" = Swimmer-v5 ] && echo "gamma=0.9999 lam=0.99"
 }
@@ -68,6 +71,7 @@ for s in 100 101; do
     cells+=("-d0ps $env $s 300000 $D0P $(horizon $env)")
     cells+=("-t6s $env $s 300000 $T6 $(horizon $env)")
     cells+=("-t7s $env $s 300000 $T7 $(horizon $env)")
+    cells+=("-t8s $env $s 300000 $T8 $(horizon $env)")
   done
 done
 # evidence: 1M steps, fresh seeds 0-4, for the candidates in EVIDENCE (the screens' winner; set
