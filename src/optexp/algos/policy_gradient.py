@@ -74,9 +74,10 @@ class PolicyGradientAlgorithm:
         self.obs_norm_preserve = obs_norm_preserve and isinstance(
             self.source.normalizer, RunningNormalizer
         )
+        # the networks whose input layers absorb a move of the observation statistics
+        self._preserved: list[nn.Module] = [policy] if vf is None else [policy, vf]
         if self.obs_norm_preserve:
-            nets = [policy] if vf is None else [policy, vf]
-            bad = [type(n).__name__ for n in nets if input_layer(n) is None]
+            bad = [type(n).__name__ for n in self._preserved if input_layer(n) is None]
             if bad:
                 raise ConfigError(
                     f"obs_norm_preserve needs the mlp torso: {', '.join(bad)} does not read the "
@@ -125,7 +126,7 @@ class PolicyGradientAlgorithm:
             # and V_φi+1 stay the same functions of the raw observation (models/reparam.py)
             norm = self.source.normalizer
             assert isinstance(norm, RunningNormalizer)
-            sync_preserving(norm, [self.policy] if self.vf is None else [self.policy, self.vf])
+            sync_preserving(norm, self._preserved)
         t3 = time.perf_counter()
         return IterationStats(
             env_steps=sample.env_steps,
