@@ -7,6 +7,8 @@
 #   PYTHONPATH=<a snapshot of src>: keep the code fixed while the worktree changes
 #   EVIDENCE="t1 d0": also the 1M-step cells of those candidates (seeds 0-4)
 #   SB3=1: then SB3-contrib's defaults on Reacher, Pusher and InvertedDoublePendulum (seeds 0-4)
+#   ONLY="-t9 -t8": only the cells with those tags; TASKS="Hopper-v5 Ant-v5": only those tasks
+#   SCREENS=0: leave out the 300k screen cells (run only the evidence and SB3 cells)
 #
 # Screens (tags ending in "s") run 300k steps on the tuning seeds 100-101: they only eliminate
 # candidates. Evidence is 1M steps on seeds 0-4, which no screen used.
@@ -14,7 +16,7 @@ set -u
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 B="python benchmarks/trpo_returns.py run"
-DEV="Hopper-v5 Walker2d-v5 Swimmer-v5 Ant-v5 Reacher-v5 Pusher-v5 InvertedDoublePendulum-v5"
+DEV="${TASKS:-Hopper-v5 Walker2d-v5 Swimmer-v5 Ant-v5 Reacher-v5 Pusher-v5 InvertedDoublePendulum-v5}"
 # D0: the shared MuJoCo default of config.py (_MUJOCO) on 2026-12-17, spelled out so that the
 # Hopper-v5 and Ant-v5 presets do not apply; Swimmer keeps its horizon preset (γ 0.9999, λ 0.99).
 D0="policy_hidden=64,64 vf_hidden=64,64 steps_per_iter=2048 num_envs=8 gamma=0.99 lam=0.95
@@ -45,11 +47,19 @@ T7="$T6 lam=0.9"
 # T8: T2 with λ 0.9, without obs_norm_preserve (T6 fell behind T2 on Hopper-v5 at 1M: 1064, 740
 # against 3356, 3540; docs/tuning.md)
 T8="$T2 lam=0.9"
+# T9: T2 with obs_norm_preserve=true obs_norm_absorb=floor: the input layers absorb a move of
+# the observation statistics only in the share 1 − √(δ'/δ) that the information floor took from
+# the trust region (batches at a task's maximum), so learning batches see the plain running
+# normalizer (T6's full absorption saturated 40-46% of Hopper's first-layer units at 1M,
+# against 1-3% for T2; docs/tuning.md). T10: the same on T8 (λ 0.9).
+T9="$T2 obs_norm_preserve=true obs_norm_absorb=floor"
+T10="$T8 obs_norm_preserve=true obs_norm_absorb=floor"
 horizon() {  # the one per-task preset the issue allows: Swimmer's γ (and its λ)
   [ "$1" = Swimmer-v5 ] && echo "gamma=0.9999 lam=0.99"
 }
 cells=()
 for s in 100 101; do
+  [ "${SCREENS:-1}" = 0 ] && break
   for env in $DEV; do
     cells+=("-d0s $env $s 300000 $D0 $(horizon $env)")
     cells+=("-t1s $env $s 300000 $T1 $(horizon $env)")
@@ -58,15 +68,19 @@ for s in 100 101; do
 done
 # T2 before T4: D0 led the first seeds everywhere but Ant-v5, where σ₀ = 1 stalls it
 for s in 100 101; do
+  [ "${SCREENS:-1}" = 0 ] && break
   for env in $DEV; do cells+=("-t2s $env $s 300000 $T2 $(horizon $env)"); done
 done
 for s in 100 101; do
+  [ "${SCREENS:-1}" = 0 ] && break
   for env in $DEV; do cells+=("-t4s $env $s 300000 $T4 $(horizon $env)"); done
 done
 for s in 100 101; do
+  [ "${SCREENS:-1}" = 0 ] && break
   for env in $DEV; do cells+=("-t5s $env $s 300000 $T5 $(horizon $env)"); done
 done
 for s in 100 101; do
+  [ "${SCREENS:-1}" = 0 ] && break
   for env in $DEV; do
     cells+=("-d0ps $env $s 300000 $D0P $(horizon $env)")
     cells+=("-t6s $env $s 300000 $T6 $(horizon $env)")
@@ -98,6 +112,8 @@ for c in "${cells[@]}"; do
   # shellcheck disable=SC2086
   set -- $c
   tag=$1; env=$2; seed=$3; steps=$4; shift 4
+  # ONLY="-t9 -pf": run just the cells with those tags
+  [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $tag "* ]] && continue
   if [ "$tag" = sb3 ]; then dir="benchmarks/out/$env/sb3-s$seed"; else
     dir="benchmarks/out/$env/optexp$tag-s$seed"; fi
   [ -f "$dir/final.json" ] && continue

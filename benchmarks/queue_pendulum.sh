@@ -45,6 +45,18 @@ for s in 1 2 3 4 5; do
   cells+=("-prb InvertedDoublePendulum-v5 $s 1000000 $P bound_mean=true $K")
   cells+=("-prb InvertedPendulum-v5 $s 1000000 $P bound_mean=true $K")
 done
+# "-pf": -pr with obs_norm_absorb=floor (absorb only the share of a move that the information
+# floor took from the trust region: all of it at the maximum, none on batches with full
+# information; added 2026-12-17 after full absorption saturated Hopper-v5's first layer).
+# ONLY="-pf -pf5k" runs just these.
+F="$P obs_norm_absorb=floor"
+for s in 1 2 3 4 5; do
+  cells+=("-pf InvertedPendulum-v5 $s 1000000 $F $K")
+  cells+=("-pf InvertedDoublePendulum-v5 $s 1000000 $F $K")
+done
+for s in 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15; do
+  cells+=("-pf5k InvertedPendulum-v5 $s 300000 $BIG $F")
+done
 # SB3-contrib's TRPO with its defaults (2,048-step rollouts on one env) on the same tasks: the
 # issue's "SB3-contrib stays at 1000", on the statistic of the optexp rows (the mean of the
 # episodes that end in each batch); python benchmarks/stability.py --tags sb3 pr
@@ -58,6 +70,8 @@ for c in "${cells[@]}"; do
   # shellcheck disable=SC2086
   set -- $c
   tag=$1; env=$2; seed=$3; steps=$4; shift 4
+  # ONLY="-t9 -pf": run just the cells with those tags
+  [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $tag "* ]] && continue
   dir="benchmarks/out/$env/optexp$tag-s$seed"
   [ "$tag" = sb3 ] && dir="benchmarks/out/$env/sb3-s$seed"
   [ -f "$dir/final.json" ] && continue

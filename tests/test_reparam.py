@@ -17,7 +17,13 @@ from optexp.agent import ActingNetwork
 from optexp.config import make_config
 from optexp.core.normalization import RunningNormalizer
 from optexp.models.policies import GaussianPolicy
-from optexp.models.reparam import input_layer, preserve_function, sync_preserving
+from optexp.models.reparam import (
+    absorbed_fraction,
+    input_layer,
+    move_kl,
+    preserve_function,
+    sync_preserving,
+)
 from optexp.models.values import ValueFunction
 from optexp.run.build import build
 from optexp.run.logger import is_timing
@@ -270,3 +276,93 @@ def test_the_acting_network_normalizes_with_the_acting_statistics():
     net = ActingNetwork(policy=pol, normalizer=norm, action_space=gym.spaces.Box(-1.0, 1.0, (1,)))
     x = rng.normal(size=(16, 3))
     np.testing.assert_array_equal(net.normalized(torch.from_numpy(x)).numpy(), norm(x))
+
+
+# ---- obs_norm_absorb=floor: absorb only the share of the move the information floor removed
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.3, 1.0])
+def test_partial_absorption_is_the_convex_combination_of_the_two_outputs(fraction):
+    """W(α)z' + b(α) = (1 − α)(Wz' + b) + α(Wz + b) on every raw observation (float64)."""
+    rng = np.random.default_rng(4)
+    lay = nn.Linear(5, 7).double()
+    old, new = _stats(rng, 5), _stats(rng, 5)
+    x = rng.normal(size=(32, 5))
+    z0 = torch.from_numpy((x - old[0]) * old[1])
+    z1 = torch.from_numpy((x - new[0]) * new[1])
+    with torch.no_grad():
+        kept, moved = lay(z0), lay(z1)
+        preserve_function(lay, old, new, fraction=fraction)
+        after = lay(z1)
+    torch.testing.assert_close(after, (1 - fraction) * moved + fraction * kept, rtol=0, atol=1e-12)
+
+
+def test_absorbed_fraction_closed_form():
+    assert absorbed_fraction(0.01, 0.01) == 0.0  # full information: the move is left alone
+    assert absorbed_fraction(0.0025, 0.01) == pytest.approx(0.5)  # √(1/4)
+    assert absorbed_fraction(0.0, 0.01) == 1.0  # no information: all absorbed
+    assert absorbed_fraction(float("nan"), 0.01) == 1.0
+    assert absorbed_fraction(0.02, 0.01) == 0.0  # never negative
+    with pytest.raises(ValueError, match="max_kl"):
+        absorbed_fraction(0.01, 0.0)
+
+
+def _linear_policy_and_stats(seed: int):
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    pol = GaussianPolicy(obs_dim=3, act_dim=2, hidden=())  # mean = W z + b: linear in z
+    with torch.no_grad():
+        pol.mean_net[0].weight.normal_()
+        pol.log_std.fill_(-0.7)
+    old, new = _stats(rng, 3), _stats(rng, 3)
+    x = old[0] + rng.normal(size=(64, 3)) / old[1]  # inside the clip under both
+    z0 = torch.from_numpy((x - old[0]) * old[1]).float()
+    return pol, old, new, x, z0
+
+
+def test_move_kl_against_the_closed_form_gaussian_kl():
+    """KL of the unabsorbed move, against ½ Σ Δm²/σ² computed from the raw observations; and,
+    the mean being linear, the share α leaves (1 − α)² of it: with α = 1 − √(δ'/δ) the move's
+    KL shrinks by exactly δ'/δ, as the trust region does."""
+    pol, old, new, x, z0 = _linear_policy_and_stats(5)
+    lay = pol.mean_net[0]
+    w = lay.weight.detach().double().numpy()
+    b = lay.bias.detach().double().numpy()
+    m0 = ((x - old[0]) * old[1]) @ w.T + b
+    m1 = ((x - new[0]) * new[1]) @ w.T + b
+    sigma2 = np.exp(-1.4)
+    exact = float((0.5 * ((m1 - m0) ** 2).sum(1) / sigma2).mean())
+    with torch.no_grad():
+        before = pol(z0)
+    assert move_kl(pol, before, z0, old, new, clip=100.0) == pytest.approx(exact, rel=1e-4)
+    fraction = absorbed_fraction(0.0016, 0.01)  # δ'/δ = 0.16
+    preserve_function(lay, old, new, clip=100.0, fraction=fraction)
+    got = move_kl(pol, before, z0, old, new, clip=100.0)
+    assert got == pytest.approx(0.16 * exact, rel=1e-4)
+
+
+def test_floor_absorption_needs_a_trust_region_with_a_floor():
+    from optexp.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="obs_norm_absorb=floor"):
+        build(make_config({"obs_norm_preserve": True, "obs_norm_absorb": "floor",
+                           "adv_scale_floor": 0.0}))  # fmt: skip
+    with pytest.raises(ConfigError, match="--obs-norm-absorb 'floor' has no effect"):
+        make_config({"obs_norm_absorb": "floor"})  # without obs_norm_preserve
+
+
+@pytest.mark.parametrize("absorb", ["all", "floor"])
+def test_the_move_is_logged_and_absorbed_as_the_floor_says(absorb):
+    """progress.csv's obs_norm_absorbed is 1 − √(δ'/δ) of the iteration's kl_limit (1 with
+    all) and kl_obs_norm the KL the move left: ≈ 0 when all is absorbed, > 0 on batches with
+    full information under floor."""
+    kw = {"progress": False, "num_envs": 4, "steps_per_iter": 400, "obs_norm_preserve": True}
+    res = optexp.train(iters=3, obs_norm_absorb=absorb, **kw)
+    for row in res.rows:
+        want = 1.0 if absorb == "all" else absorbed_fraction(row["kl_limit"], 0.01)
+        assert row["obs_norm_absorbed"] == pytest.approx(want, abs=1e-12)
+        if want == 1.0:
+            assert row["kl_obs_norm"] < 1e-9
+    if absorb == "floor":
+        assert min(r["obs_norm_absorbed"] for r in res.rows) < 0.5  # the batches had information
+        assert max(r["kl_obs_norm"] for r in res.rows) > 1e-6

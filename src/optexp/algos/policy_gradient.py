@@ -21,14 +21,29 @@ from torch import nn
 
 from optexp.algos.base import IterationStats, PolicyGradientCounters
 from optexp.algos.problem import PolicyGradientProblem
-from optexp.algos.steps import PolicyStepStats, StepRule
+from optexp.algos.steps import PolicyStepStats, StepRule, TrustRegionRule
 from optexp.core.normalization import Normalizer, RunningNormalizer
-from optexp.data import EpisodeStats
+from optexp.data import EpisodeStats, stat
 from optexp.errors import ConfigError
-from optexp.models.reparam import input_layer, sync_preserving
+from optexp.models.reparam import absorbed_fraction, input_layer, move_kl, sync_preserving
 from optexp.models.values import ValueFitStats, ValueFitter, ValueFunction
 from optexp.options import Flag, option
 from optexp.sampling.protocol import SampleSource, check_source
+
+
+@dataclass(frozen=True, kw_only=True)
+class NormalizerMoveStats:
+    """What a move of the observation statistics did to the policy (``obs_norm_preserve``)."""
+
+    obs_norm_absorbed: float = stat(
+        "share α of this iteration's move of the observation statistics that the input layers "
+        "absorbed (1 with obs_norm_absorb=all)"
+    )
+    kl_obs_norm: float = stat(
+        "mean KL(π before ‖ π after) on the batch's first states from the move of the "
+        "observation statistics alone, after the absorbed share (0 when all is absorbed); "
+        "it comes on top of the step's kl"
+    )
 
 
 class PolicyGradientAlgorithm:
@@ -38,6 +53,8 @@ class PolicyGradientAlgorithm:
     """
 
     name: ClassVar[str] = "policy_gradient"
+    # the batch states (the first ones) on which kl_obs_norm measures a move of the statistics
+    MOVE_STATES: ClassVar[int] = 4096
     # whether the step rule reads the trust region's divergence (--kl); the fixed-step rules
     # (npg, vpg) do not, and their problem keeps the mean KL whatever --kl says
     uses_kl: ClassVar[bool] = True
@@ -59,6 +76,7 @@ class PolicyGradientAlgorithm:
         fvp_subsample: float = 1.0,
         normalize_advantages: bool = True,
         obs_norm_preserve: bool = False,
+        obs_norm_absorb: str = "all",
         seed: int = 0,
     ) -> None:
         self.policy = policy
@@ -83,6 +101,16 @@ class PolicyGradientAlgorithm:
                     f"obs_norm_preserve needs the mlp torso: {', '.join(bad)} does not read the "
                     "normalized observation through a linear layer; use --no-obs-norm-preserve"
                 )
+        if obs_norm_absorb not in ("all", "floor"):
+            raise ConfigError(f"unknown obs_norm_absorb {obs_norm_absorb!r}: use one of all, floor")
+        floorless = not isinstance(rule, TrustRegionRule) or not rule.adv_scale_floor > 0.0
+        if obs_norm_absorb == "floor" and self.obs_norm_preserve and floorless:
+            raise ConfigError(
+                "obs_norm_absorb=floor scales the absorbed move by the trust region the "
+                "information floor leaves (δ'/δ): it needs --algo trpo with adv_scale_floor "
+                "> 0; use obs_norm_absorb=all"
+            )
+        self.obs_norm_absorb = obs_norm_absorb
         self.generator = torch.Generator().manual_seed(seed)
         # run totals for progress.csv: rejected steps and CG stops at pᵀAp ≤ 0
         self.rejected_total = 0
@@ -93,7 +121,8 @@ class PolicyGradientAlgorithm:
         """progress.csv's columns: the episodes, the step rule's record, the run totals and the
         value fit (empty cells where no value function is fitted)."""
         rule_stats = getattr(self.rule, "stats_type", PolicyStepStats)
-        return (EpisodeStats, rule_stats, PolicyGradientCounters, ValueFitStats)
+        out = (EpisodeStats, rule_stats, PolicyGradientCounters, ValueFitStats)
+        return (*out, NormalizerMoveStats) if self.obs_norm_preserve else out
 
     @classmethod
     def make_rule(cls, cfg: Any, policy: nn.Module) -> StepRule:
@@ -121,12 +150,28 @@ class PolicyGradientAlgorithm:
         if self.fitter is not None and sample.value_obs is not None:
             assert sample.value_targets is not None
             vstats = self.fitter.fit(sample.value_obs, sample.value_targets)  # φ_i+1 after θ_i+1
+        extra: dict[str, float] = {}
         if self.obs_norm_preserve:
             # the next batch normalizes by the statistics of every observation so far; π_θi+1
-            # and V_φi+1 stay the same functions of the raw observation (models/reparam.py)
+            # and V_φi+1 stay the same functions of the raw observation (models/reparam.py),
+            # or with obs_norm_absorb=floor change by the share the information floor allows
             norm = self.source.normalizer
             assert isinstance(norm, RunningNormalizer)
-            sync_preserving(norm, self._preserved)
+            fraction = 1.0
+            if self.obs_norm_absorb == "floor":
+                assert isinstance(self.rule, TrustRegionRule)
+                fraction = absorbed_fraction(pstats.kl_limit, self.rule.max_kl)
+            obs = sample.batch.obs
+            assert isinstance(obs, torch.Tensor)
+            with torch.no_grad():
+                before = self.policy(obs[: self.MOVE_STATES])
+            old, new = sync_preserving(norm, self._preserved, fraction)
+            extra = {
+                "obs_norm_absorbed": fraction,
+                "kl_obs_norm": move_kl(
+                    self.policy, before, obs[: self.MOVE_STATES], old, new, norm.clip
+                ),
+            }
         t3 = time.perf_counter()
         return IterationStats(
             env_steps=sample.env_steps,
@@ -140,6 +185,7 @@ class PolicyGradientAlgorithm:
                 rejected_steps_total=self.rejected_total,
                 cg_nonpositive_total=self.nonpositive_total,
             ),
+            extra=extra,
         )
 
     @property

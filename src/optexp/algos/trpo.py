@@ -27,9 +27,12 @@ class TrustRegionOptions:
 
     @staticmethod
     def unread_keys(cfg: object) -> tuple[str, ...]:
-        """The floor needs the sampler's running return scale: single path only."""
+        """The floor needs the sampler's running return scale: single path only; the share of a
+        move of the observation statistics it sets needs ``obs_norm_preserve``."""
         if getattr(cfg, "sampling", "single_path") != "single_path":
-            return ("adv_scale_floor",)  # the vine's scores are Q-values: no return scale
+            return ("adv_scale_floor", "obs_norm_absorb")  # the vine's scores are Q-values
+        if not getattr(cfg, "obs_norm_preserve", False):
+            return ("obs_norm_absorb",)
         return ()
 
     max_kl: float = option(
@@ -54,6 +57,14 @@ class TrustRegionOptions:
         "maximum) barely moves the policy; 0 = off",
         check=Real(lo=0.0, hi=10.0),
         default=0.02,
+    )
+    obs_norm_absorb: str = option(
+        "with obs_norm_preserve, how much of each move of the statistics the input layers "
+        "absorb: all, or floor = the share 1 − √(δ'/δ) that the information floor "
+        "(adv_scale_floor) took from the trust region (a batch with full information lets "
+        "the statistics move the policy, one without any does not)",
+        check=Choice(options=("all", "floor")),
+        default="all",
     )
 
 

@@ -265,6 +265,8 @@ def unowned_message(cfg: Any, name: str, value: Any, default: Any) -> str:
     hint = f"; it is read by --algo {' / '.join(readers)}" if readers else ""
     if name in ("workers", "ray_address") and getattr(cfg, "backend", "local") == "local":
         hint = "; it is read with --backend ray"
+    if name == "obs_norm_absorb" and not getattr(cfg, "obs_norm_preserve", False):
+        hint = "; it is read with --obs-norm-preserve (single path)"
     return (
         f"{flag} {value!r} has no effect with {ctx}: no selected component reads it (it "
         f"belongs to {owner}){hint}; leave it at {default!r}"

@@ -115,6 +115,7 @@ def build_algorithm(cfg: Any, env: VecEnv) -> tuple[Any, int | None]:
         fvp_subsample=cfg.fvp_subsample,
         normalize_advantages=cfg.normalize_advantages,
         obs_norm_preserve=cfg.obs_norm_preserve,
+        obs_norm_absorb=cfg.obs_norm_absorb if cls.uses_kl else "all",
         seed=cfg.seed + 1,
     )
     return algo, spec.max_steps(cfg, source)
