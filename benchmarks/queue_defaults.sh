@@ -54,6 +54,10 @@ T8="$T2 lam=0.9"
 # against 1-3% for T2; docs/tuning.md). T10: the same on T8 (λ 0.9).
 T9="$T2 obs_norm_preserve=true obs_norm_absorb=floor"
 T10="$T8 obs_norm_preserve=true obs_norm_absorb=floor"
+# T11: T10 with Ant's σ₀ (log σ₀ −1): at 1M T8 (σ₀ e^-0.5, λ 0.9) gave Ant-v5 2230 on seed 0,
+# where λ 0.9 with σ₀ e⁻¹ (-a19, 10 seeds, the old preset) gave 2963 ± 118 and SB3-contrib's
+# defaults 2421 ± 158; the goal needs Ant ahead of SB3 by two standard errors.
+T11="$D0 log_std_init=-1.0 lam=0.9 obs_norm_preserve=true obs_norm_absorb=floor"
 horizon() {  # the one per-task preset the issue allows: Swimmer's γ (and its λ)
   [ "$1" = Swimmer-v5 ] && echo "gamma=0.9999 lam=0.99"
 }
