@@ -33,7 +33,7 @@ def saturation(run: Path, steps: int, seed: int) -> str:
     cps = list_checkpoints(run)
     if not cps:
         raise SystemExit(f"{run}: no checkpoints")
-    st = read_checkpoint(cps[-1])["components"]
+    st = read_checkpoint(cps[0])["components"]  # newest first
     pol, norm = actor_from_config(cfg, probe)
     pol.load_state_dict(st["policy"])
     norm.load_state_dict(st["sampler"]["normalizer"])
@@ -54,7 +54,7 @@ def saturation(run: Path, steps: int, seed: int) -> str:
         pre = lay(net.normalized(torch.from_numpy(np.array(seen))).float()).abs()
         w = lay.weight
     return (
-        f"| {run} | {cps[-1].stem} | {pre.mean():.2f} | {pre.quantile(0.95):.2f} | "
+        f"| {run} | {cps[0].stem} | {pre.mean():.2f} | {pre.quantile(0.95):.2f} | "
         f"{(pre > 2).float().mean():.3f} | {w.norm():.1f} | {w.norm(dim=0).max():.2f} |"
     )
 

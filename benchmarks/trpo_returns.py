@@ -9,8 +9,12 @@ Run one (library, env, seed) per call, so runs can go in parallel or on other ma
 Each run writes ``benchmarks/out/<env>/<lib>-s<seed>/`` with ``curve.csv`` (env_steps,
 return_mean of the episodes that ended in each iteration/rollout, wall_time) and ``final.json``
 (the mean training return over the last 10% of steps, and 10-episode evaluations with sampled and
-with mean actions). SB3-contrib runs with its defaults (1 env, n_steps 2048, 64-64 tanh, CG 15,
-10 critic epochs), as measured in ANCHORS.md; optexp runs with its preset for the task.
+with mean actions), and ``eval100.json``: 100 episodes per mode on other reset seeds, with the
+share of episodes that ended before the time limit (10 episodes hid a 28% fall rate of a mean
+action on InvertedDoublePendulum-v5: 9355 from 10, 7533 from 100). SB3's model is kept as
+``model.zip`` so that it can be evaluated again. SB3-contrib runs with its defaults (1 env,
+n_steps 2048, 64-64 tanh, CG 15, 10 critic epochs), as measured in ANCHORS.md; optexp runs with
+its preset for the task.
 """
 
 from __future__ import annotations
@@ -66,6 +70,17 @@ def run_optexp(env: str, steps: int, seed: int, out: Path, extra: dict) -> None:
         "env_steps": rows[-1][0],
     }
     (out / "final.json").write_text(json.dumps(final, indent=2))
+    write_eval100(out, evaluate(run_dir, episodes=EVAL_EPISODES, seed=seed + EVAL_SEED))
+
+
+# the wide evaluation: episodes per mode, and the reset seeds' offset (apart from the 10-episode
+# evaluations' seeds: optexp's seed + 1,000,003, SB3's 10,000 + 100·seed)
+EVAL_EPISODES, EVAL_SEED = 100, 5_000_000
+
+
+def write_eval100(out: Path, ev: dict) -> None:
+    """``eval100.json`` from ``{mode: {"return_mean", "return_std", "length_mean", "falls"}}``."""
+    (out / "eval100.json").write_text(json.dumps({"episodes": EVAL_EPISODES, **ev}, indent=2))
 
 
 def run_sb3(env: str, steps: int, seed: int, out: Path, zoo: bool = False) -> None:
@@ -121,13 +136,16 @@ def run_sb3(env: str, steps: int, seed: int, out: Path, zoo: bool = False) -> No
     _write_curve(out / "curve.csv", rows)
     if venv is not None:
         venv.training = False
-    evals = {}
-    for mode, det in (("stochastic", False), ("deterministic", True)):
+    model.save(out / "model.zip")
+    if venv is not None:
+        venv.save(str(out / "vecnormalize.pkl"))
+
+    def episodes(det: bool, seeds: range) -> tuple[list[float], list[bool]]:
         e = gym.make(env)
-        rets = []
-        for k in range(10):
-            o, _ = e.reset(seed=10_000 + seed * 100 + k)
-            done, ret = False, 0.0
+        rets, fell = [], []
+        for k in seeds:
+            o, _ = e.reset(seed=k)
+            done, ret, term = False, 0.0, False
             while not done:
                 obs_in = venv.normalize_obs(o) if venv is not None else o
                 a, _ = model.predict(obs_in, deterministic=det)
@@ -135,7 +153,20 @@ def run_sb3(env: str, steps: int, seed: int, out: Path, zoo: bool = False) -> No
                 ret += float(r)
                 done = term or trunc
             rets.append(ret)
-        evals[mode] = float(np.mean(rets))
+            fell.append(bool(term))
+        return rets, fell
+
+    evals, wide = {}, {}
+    for mode, det in (("stochastic", False), ("deterministic", True)):
+        first = 10_000 + seed * 100
+        evals[mode] = float(np.mean(episodes(det, range(first, first + 10))[0]))
+        start = seed + EVAL_SEED
+        rets, fell = episodes(det, range(start, start + EVAL_EPISODES))
+        wide[mode] = {
+            "return_mean": float(np.mean(rets)),
+            "return_std": float(np.std(rets)),
+            "falls": int(sum(fell)),
+        }
     final = {
         "train_return_last10pct": _tail_mean(rows),
         "eval_stochastic": evals["stochastic"],
@@ -144,6 +175,7 @@ def run_sb3(env: str, steps: int, seed: int, out: Path, zoo: bool = False) -> No
         "env_steps": rows[-1][0],
     }
     (out / "final.json").write_text(json.dumps(final, indent=2))
+    write_eval100(out, wide)
 
 
 def summary(plot: str | None) -> None:

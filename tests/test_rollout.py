@@ -77,6 +77,9 @@ def test_returns_lengths_and_steps_by_enumeration(gamma):
     # every copy is acted for at every step (masked ones too), with that step's observations
     assert [t for t, _ in calls] == [0, 1, 2, 3, 4]
     assert calls[1][1] == [1.0, 0.0, 1.0, 1.0]  # copy 1 was reset after its one-step episode
+    # the ends by termination, not the truncated ones (evaluate()'s "falls"); the copy reset
+    # after its truncated one-step episode terminates later, unseen
+    assert out.terminated.tolist() == [True, False, True, False]
 
 
 def test_inactive_copies_and_a_step_limit():
@@ -93,6 +96,7 @@ def test_inactive_copies_and_a_step_limit():
     assert out.lengths.tolist() == [3, 0, 3] and out.steps == 6
     assert out.returns.tolist() == [6.0, 0.0, 6.0]
     assert out.alive.tolist() == [True, False, True]  # stopped by max_steps, not by the ends
+    assert not out.terminated.any()  # copy 1's terminal step came while it was inactive
     assert [a.tolist() for a in rec] == [[True, False, True]] * 3
     with pytest.raises(ValueError, match=r"active must have shape \(3,\)"):
         run_episodes(env, env.reset(), lambda t, o: np.zeros(3), active=np.ones(2, bool))

@@ -277,11 +277,15 @@ def _evaluate(args: argparse.Namespace) -> None:
     from rich.table import Table
 
     table = Table(title=f"{args.run_dir}: {args.episodes} episodes per mode")
-    for col in ("mode", "return mean", "return std", "length mean"):
+    for col in ("mode", "return mean", "return std", "length mean", "ended by termination"):
         table.add_column(col, justify="right")
     for mode, r in res.items():
         table.add_row(
-            mode, f"{r['return_mean']:.1f}", f"{r['return_std']:.1f}", f"{r['length_mean']:.1f}"
+            mode,
+            f"{r['return_mean']:.1f}",
+            f"{r['return_std']:.1f}",
+            f"{r['length_mean']:.1f}",
+            f"{r['falls']:.0f}",
         )
     Console().print(table)
     if args.video is not None:

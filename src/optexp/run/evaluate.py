@@ -38,8 +38,9 @@ def evaluate(
     1110 stochastic for the same policy), so both are reported by default.
 
     Returns:
-        ``{mode: {"return_mean", "return_std", "length_mean", "episodes"}}`` (undiscounted,
-        raw environment rewards); also written to ``eval.json`` in the run folder.
+        ``{mode: {"return_mean", "return_std", "length_mean", "episodes", "falls"}}``
+        (undiscounted, raw environment rewards; ``falls``: the episodes that ended by
+        termination, not by the time limit); also written to ``eval.json`` in the run folder.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= 10**6:
         raise ConfigError(f"episodes must be an integer in [1, 1,000,000], got {episodes!r}")
@@ -52,7 +53,7 @@ def evaluate(
     gen = torch.Generator().manual_seed(seed)
     out: dict[str, dict[str, float]] = {}
     for mode in modes:
-        returns, lengths = [], []
+        returns, lengths, falls = [], [], 0
         remaining = episodes
         round_seed = seed
         while remaining > 0:
@@ -74,12 +75,14 @@ def evaluate(
                 env.close()
             returns += done.returns.tolist()
             lengths += done.lengths.tolist()
+            falls += int(done.terminated.sum())
             remaining -= n
         out[mode] = {
             "return_mean": float(np.mean(returns)),
             "return_std": float(np.std(returns)),
             "length_mean": float(np.mean(lengths)),
             "episodes": float(len(returns)),
+            "falls": float(falls),
         }
     atomic_write_bytes(Path(run_dir) / "eval.json", json.dumps(out, indent=2).encode())
     return out

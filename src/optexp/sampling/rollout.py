@@ -31,6 +31,8 @@ class Rollout:
         lengths: ``[N]`` int64 steps of each episode.
         steps: environment steps of the active episodes (Σ lengths).
         alive: ``[N]`` bool, the episodes still running when ``max_steps`` stopped the loop.
+        terminated: ``[N]`` bool, the episodes that ended by termination (a fall, a terminal
+            state), not by the time limit.
         obs: ``[N, ...]`` the observations after the last step (reset ones where an episode
             ended).
     """
@@ -40,6 +42,7 @@ class Rollout:
     steps: int
     alive: np.ndarray
     obs: np.ndarray
+    terminated: np.ndarray
 
 
 def run_episodes(
@@ -81,6 +84,7 @@ def run_episodes(
         raise ValueError(f"active must have shape ({n},), got {alive.shape}")
     ret = np.zeros(n)
     length = np.zeros(n, dtype=np.int64)
+    terminated = np.zeros(n, dtype=bool)
     steps = 0
     disc = 1.0
     t = 0
@@ -93,8 +97,11 @@ def run_episodes(
         ret += disc * r * alive
         steps += int(alive.sum())
         length += alive
+        terminated |= alive & res.terminated
         alive &= ~(res.terminated | res.truncated)
         disc *= gamma
         obs = res.obs
         t += 1
-    return Rollout(returns=ret, lengths=length, steps=steps, alive=alive, obs=obs)
+    return Rollout(
+        returns=ret, lengths=length, steps=steps, alive=alive, obs=obs, terminated=terminated
+    )

@@ -1,0 +1,40 @@
+"""Evaluate finished optexp cells of benchmarks/out again with 100 episodes per mode.
+
+    python benchmarks/reevaluate.py --task InvertedDoublePendulum-v5 --tags optexp-t2 optexp-d0
+
+Writes ``eval100.json`` beside each cell's ``final.json`` (as ``trpo_returns.py`` now does for
+new runs; the same reset seeds: the run's seed + 5,000,000 on), skipping cells that have one.
+The 10-episode evaluations of ``final.json`` can hide a policy's falls: a mean action that fell
+from 28% of InvertedDoublePendulum-v5's reset states scored 9355 on 10 episodes, 7533 on 100.
+SB3 cells are evaluated by ``trpo_returns.py`` only (their model is kept from now on).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from table_1m import OUT
+from trpo_returns import EVAL_EPISODES, EVAL_SEED, write_eval100
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--tags", nargs="+", required=True, metavar="TAG")
+    args = ap.parse_args()
+    from optexp.run.evaluate import evaluate
+
+    for tag in args.tags:
+        for d in sorted((OUT / args.task).glob(f"{tag}-s*")):
+            head, seed = d.name.rsplit("-s", 1)
+            if head != tag or not (d / "final.json").is_file() or (d / "eval100.json").exists():
+                continue
+            ev = evaluate(d / "run", episodes=EVAL_EPISODES, seed=int(seed) + EVAL_SEED)
+            write_eval100(d, ev)
+            print(d.name, json.dumps({m: round(v["return_mean"]) for m, v in ev.items()}),
+                  "falls", {m: int(v["falls"]) for m, v in ev.items()})  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
