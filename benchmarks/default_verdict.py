@@ -2,6 +2,7 @@
 
     python benchmarks/default_verdict.py --tag optexp-t8
     python benchmarks/default_verdict.py --tag optexp-t8 --seeds 0 1 2 3 4
+    python benchmarks/default_verdict.py --tag optexp-t8 --episodes 100
 
 For each development task: the candidate's mean-action evaluation at 1M steps (every seed,
 mean ± standard error), and against it
@@ -22,10 +23,11 @@ not be passed (the screens ran on seeds 100-101; the evidence cells use 0-4).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import statistics
 
-from table_1m import _finals
+from table_1m import OUT, _finals
 
 DEV = (
     "Hopper-v5", "Walker2d-v5", "Swimmer-v5", "Ant-v5", "Reacher-v5", "Pusher-v5",
@@ -67,8 +69,22 @@ def compare(a: tuple[float, float], b: tuple[float, float]) -> str:
     return f"{word} ({z:+.1f} se)"
 
 
-def _evals(task: str, tags: list[str], seeds: set[int] | None) -> list[tuple[int, float]]:
-    return [(s, f["eval_deterministic"]) for s, f in _finals(task, tags, seeds)]
+def _evals(
+    task: str, tags: list[str], seeds: set[int] | None, wide: bool
+) -> list[tuple[int, float]]:
+    """(seed, mean-action return) per finished cell: final.json's 10 episodes, or with
+    ``wide`` eval100.json's 100 (cells without one left out)."""
+    out = []
+    for s, f in _finals(task, tags, seeds):
+        if wide:
+            wide = [OUT / task / f"{t}-s{s}" / "eval100.json" for t in tags]
+            found = [json.loads(p.read_text()) for p in wide if p.is_file()]
+            if not found:
+                continue  # no 100-episode evaluation for this cell (yet)
+            out.append((s, float(found[0]["deterministic"]["return_mean"])))
+        else:
+            out.append((s, f["eval_deterministic"]))
+    return out
 
 
 def _fmt(m: tuple[float, float]) -> str:
@@ -81,7 +97,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--tag", required=True, help="the candidate's run tag, e.g. optexp-t8")
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    ap.add_argument(
+        "--episodes",
+        type=int,
+        choices=(10, 100),
+        default=10,
+        help="the mean-action evaluation: final.json's 10 episodes or eval100.json's 100 "
+        "(reevaluate.py; cells without one are left out)",
+    )
     args = ap.parse_args()
+    wide = args.episodes == 100
     seeds = set(args.seeds)
     print(
         f"| task | {args.tag}: every seed | mean ± s.e. | SB3-contrib defaults (same script) "
@@ -89,7 +114,7 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|")
     for task in DEV:
-        ours = _evals(task, [args.tag], seeds)
+        ours = _evals(task, [args.tag], seeds, wide)
         if not ours:
             print(f"| {task} | not run | | | | | | | |")
             continue
@@ -97,7 +122,7 @@ def main() -> None:
         each = ", ".join(f"{s}: {v:.0f}" for s, v in ours)
         if len(ours) < 5:
             each += f" (**{len(ours)} seeds**)"
-        sb3 = _evals(task, ["sb3"], seeds)
+        sb3 = _evals(task, ["sb3"], seeds, wide)
         if sb3:
             ms = mean_se([v for _, v in sb3])
             at_max = task in MAXIMUM and ms[0] >= 0.99 * MAXIMUM[task]
@@ -112,7 +137,7 @@ def main() -> None:
         else:
             pub_cell, vs_pub = "none", ""
         if task in PRESET:
-            pre = _evals(task, PRESET[task], None)
+            pre = _evals(task, PRESET[task], None, wide)
             mp = mean_se([v for _, v in pre])
             pre_cell, vs_pre = f"{_fmt(mp)} ({len(pre)})", compare(m, mp)
         else:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from table_1m import OUT
 from trpo_returns import EVAL_EPISODES, EVAL_SEED, write_eval100
@@ -22,11 +23,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--task", required=True)
     ap.add_argument("--tags", nargs="+", required=True, metavar="TAG")
+    ap.add_argument("--out", type=Path, default=OUT, help="the cells' folder (another worktree's)")
     args = ap.parse_args()
     from optexp.run.evaluate import evaluate
 
     for tag in args.tags:
-        for d in sorted((OUT / args.task).glob(f"{tag}-s*")):
+        for d in sorted((args.out / args.task).glob(f"{tag}-s*")):
             head, seed = d.name.rsplit("-s", 1)
             if head != tag or not (d / "final.json").is_file() or (d / "eval100.json").exists():
                 continue
