@@ -3,7 +3,8 @@
     python benchmarks/reevaluate.py --task InvertedDoublePendulum-v5 --tags optexp-t2 optexp-d0
 
 Writes ``eval100.json`` beside each cell's ``final.json`` (as ``trpo_returns.py`` now does for
-new runs; the same reset seeds: the run's seed + 5,000,000 on), skipping cells that have one.
+new runs, on the same reset seeds: 5,000,000 + 1,000 · the run's seed on), skipping cells that
+have one (``--again``: replacing it).
 The 10-episode evaluations of ``final.json`` can hide a policy's falls: a mean action that fell
 from 28% of InvertedDoublePendulum-v5's reset states scored 9355 on 10 episodes, 7533 on 100.
 SB3 cells are evaluated by ``trpo_returns.py`` only (their model is kept from now on).
@@ -16,7 +17,7 @@ import json
 from pathlib import Path
 
 from table_1m import OUT
-from trpo_returns import EVAL_EPISODES, EVAL_SEED, write_eval100
+from trpo_returns import EVAL_EPISODES, wide_seed, write_eval100
 
 
 def main() -> None:
@@ -24,15 +25,20 @@ def main() -> None:
     ap.add_argument("--task", required=True)
     ap.add_argument("--tags", nargs="+", required=True, metavar="TAG")
     ap.add_argument("--out", type=Path, default=OUT, help="the cells' folder (another worktree's)")
+    ap.add_argument("--again", action="store_true", help="replace existing eval100.json files")
     args = ap.parse_args()
     from optexp.run.evaluate import evaluate
 
     for tag in args.tags:
         for d in sorted((args.out / args.task).glob(f"{tag}-s*")):
             head, seed = d.name.rsplit("-s", 1)
-            if head != tag or not (d / "final.json").is_file() or (d / "eval100.json").exists():
+            if (
+                head != tag
+                or not (d / "final.json").is_file()
+                or ((d / "eval100.json").exists() and not args.again)
+            ):
                 continue
-            ev = evaluate(d / "run", episodes=EVAL_EPISODES, seed=int(seed) + EVAL_SEED)
+            ev = evaluate(d / "run", episodes=EVAL_EPISODES, seed=wide_seed(int(seed)))
             write_eval100(d, ev)
             print(d.name, json.dumps({m: round(v["return_mean"]) for m, v in ev.items()}),
                   "falls", {m: int(v["falls"]) for m, v in ev.items()})  # fmt: skip

@@ -70,12 +70,17 @@ def run_optexp(env: str, steps: int, seed: int, out: Path, extra: dict) -> None:
         "env_steps": rows[-1][0],
     }
     (out / "final.json").write_text(json.dumps(final, indent=2))
-    write_eval100(out, evaluate(run_dir, episodes=EVAL_EPISODES, seed=seed + EVAL_SEED))
+    write_eval100(out, evaluate(run_dir, episodes=EVAL_EPISODES, seed=wide_seed(seed)))
 
 
-# the wide evaluation: episodes per mode, and the reset seeds' offset (apart from the 10-episode
-# evaluations' seeds: optexp's seed + 1,000,003, SB3's 10,000 + 100·seed)
-EVAL_EPISODES, EVAL_SEED = 100, 5_000_000
+# the wide evaluation: episodes per mode on starts 5,000,000 + 1,000·seed on (disjoint across
+# run seeds, and from the 10-episode evaluations': optexp's eval_seed, SB3's 10,000 + 100·seed)
+EVAL_EPISODES = 100
+
+
+def wide_seed(seed: int) -> int:
+    """The first reset seed of a cell's 100-episode evaluation."""
+    return 5_000_000 + 1_000 * seed
 
 
 def write_eval100(out: Path, ev: dict) -> None:
@@ -160,7 +165,7 @@ def run_sb3(env: str, steps: int, seed: int, out: Path, zoo: bool = False) -> No
     for mode, det in (("stochastic", False), ("deterministic", True)):
         first = 10_000 + seed * 100
         evals[mode] = float(np.mean(episodes(det, range(first, first + 10))[0]))
-        start = seed + EVAL_SEED
+        start = wide_seed(seed)
         rets, fell = episodes(det, range(start, start + EVAL_EPISODES))
         wide[mode] = {
             "return_mean": float(np.mean(rets)),

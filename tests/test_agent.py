@@ -198,3 +198,20 @@ def test_plot_over_seeds_draws_mean_band(tmp_path, capsys):
     np.testing.assert_allclose((lo + hi) / 2, y.mean(0))
     np.testing.assert_allclose((hi - lo) / 2, y.std(0, ddof=1) / math.sqrt(3))
     assert (tmp_path / "seeds.png").stat().st_size > 1000
+
+
+def test_each_run_seed_is_evaluated_on_its_own_starts(discrete_run):
+    """Runs with different seeds start their evaluation episodes from disjoint reset seeds (the
+    old ``seed + 1,000,003`` gave runs 0 and 1 nine of the same ten starts), and evaluate()'s
+    default is that seed; falls + time-limit ends = episodes."""
+    from optexp.run.evaluate import eval_seed, evaluate
+
+    starts = [range(eval_seed(s), eval_seed(s) + 100_000) for s in range(64)]
+    for a, b in zip(starts, starts[1:], strict=False):
+        assert a.stop <= b.start
+    default = evaluate(discrete_run, episodes=3, modes=("deterministic",))
+    explicit = evaluate(discrete_run, episodes=3, modes=("deterministic",), seed=eval_seed(0))
+    other = evaluate(discrete_run, episodes=3, modes=("deterministic",), seed=eval_seed(1))
+    assert default == explicit
+    assert default != other  # the start states matter to an untrained CartPole policy
+    assert 0 <= default["deterministic"]["falls"] <= 3

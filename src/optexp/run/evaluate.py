@@ -26,6 +26,15 @@ from optexp.sampling.rollout import run_episodes
 VIDEO_SUFFIXES = (".mp4", ".gif")
 
 
+def eval_seed(run_seed: int) -> int:
+    """The first reset seed of a run's default evaluation: episode ``i`` starts from
+    ``eval_seed + i``. Runs with different seeds get disjoint start states (up to 10⁵ episodes
+    each): ``run_seed + 1,000,003`` made runs 0 and 1 share 9 of their 10 starts, so every
+    seed of a setting was scored on nearly the same starts (InvertedDoublePendulum-v5: 0 falls
+    in those 10 where 100 others showed 23%)."""
+    return (1_000_003 + 100_000 * run_seed) % (2**31 - 2**20)
+
+
 def evaluate(
     run_dir: str | Path,
     episodes: int = 10,
@@ -34,6 +43,7 @@ def evaluate(
 ) -> dict[str, dict[str, float]]:
     """Run ``episodes`` full episodes per mode with the run's newest good checkpoint.
 
+    ``seed`` (default :func:`eval_seed` of the run's seed) is the first episode's reset seed.
     Published numbers mix the two modes (ANCHORS.md: SB3's Hopper gives 2400 deterministic and
     1110 stochastic for the same policy), so both are reported by default.
 
@@ -48,7 +58,8 @@ def evaluate(
         raise ConfigError(f"seed must be an integer in [0, 2147483647], got {seed!r}")
     agent = load(run_dir)
     cfg = agent.config
-    seed = cfg.seed + 1_000_003 if seed is None else seed
+    if seed is None:
+        seed = eval_seed(cfg.seed)
     net = agent.net
     gen = torch.Generator().manual_seed(seed)
     out: dict[str, dict[str, float]] = {}
