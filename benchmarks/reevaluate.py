@@ -38,6 +38,9 @@ def main() -> None:
                 or ((d / "eval100.json").exists() and not args.again)
             ):
                 continue
+            if not (d / "run").is_dir():
+                print(d.name, "has no run folder here (another worktree's cell?): skipped")
+                continue
             ev = evaluate(d / "run", episodes=EVAL_EPISODES, seed=wide_seed(int(seed)))
             write_eval100(d, ev)
             print(d.name, json.dumps({m: round(v["return_mean"]) for m, v in ev.items()}),
