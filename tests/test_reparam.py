@@ -33,14 +33,21 @@ def _stats(rng, d):
     return rng.normal(size=d), np.exp(rng.normal(size=d))  # (mean, inv_std)
 
 
-def test_preserve_function_is_exact_against_the_direct_computation():
-    """W'z' + b' = Wz + b for z = (x − μ)s, z' = (x − μ')s', in float64 (no clipping)."""
-    rng = np.random.default_rng(0)
+def _layer_and_inputs(seed: int):
+    """A float64 5 → 7 layer, two random statistics and 32 raw observations normalized by
+    each: (layer, old, new, z_old [32, 5], z_new [32, 5])."""
+    rng = np.random.default_rng(seed)
     lay = nn.Linear(5, 7).double()
     old, new = _stats(rng, 5), _stats(rng, 5)
     x = rng.normal(size=(32, 5))
     z0 = torch.from_numpy((x - old[0]) * old[1])
     z1 = torch.from_numpy((x - new[0]) * new[1])
+    return lay, old, new, z0, z1
+
+
+def test_preserve_function_is_exact_against_the_direct_computation():
+    """W'z' + b' = Wz + b for z = (x − μ)s, z' = (x − μ')s', in float64 (no clipping)."""
+    lay, old, new, z0, z1 = _layer_and_inputs(0)
     with torch.no_grad():
         before = lay(z0)
         preserve_function(lay, old, new)
@@ -284,12 +291,7 @@ def test_the_acting_network_normalizes_with_the_acting_statistics():
 @pytest.mark.parametrize("fraction", [0.0, 0.3, 1.0])
 def test_partial_absorption_is_the_convex_combination_of_the_two_outputs(fraction):
     """W(α)z' + b(α) = (1 − α)(Wz' + b) + α(Wz + b) on every raw observation (float64)."""
-    rng = np.random.default_rng(4)
-    lay = nn.Linear(5, 7).double()
-    old, new = _stats(rng, 5), _stats(rng, 5)
-    x = rng.normal(size=(32, 5))
-    z0 = torch.from_numpy((x - old[0]) * old[1])
-    z1 = torch.from_numpy((x - new[0]) * new[1])
+    lay, old, new, z0, z1 = _layer_and_inputs(4)
     with torch.no_grad():
         kept, moved = lay(z0), lay(z1)
         preserve_function(lay, old, new, fraction=fraction)
