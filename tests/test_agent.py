@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 
@@ -207,7 +208,7 @@ def test_each_run_seed_is_evaluated_on_its_own_starts(discrete_run):
     from optexp.run.evaluate import eval_seed, evaluate
 
     starts = [range(eval_seed(s), eval_seed(s) + 100_000) for s in range(64)]
-    for a, b in zip(starts, starts[1:], strict=False):
+    for a, b in itertools.pairwise(starts):
         assert a.stop <= b.start
     default = evaluate(discrete_run, episodes=3, modes=("deterministic",))
     explicit = evaluate(discrete_run, episodes=3, modes=("deterministic",), seed=eval_seed(0))
