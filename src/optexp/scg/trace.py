@@ -72,6 +72,7 @@ from .errors import (
     TraceError,
 )
 from .gradcheck import check_support, reaches
+from .params import install, release
 from .record import Sample, StochasticRecord, own_log_prob
 from .tracked import (
     CURRENT,
@@ -80,10 +81,8 @@ from .tracked import (
     _wrap_new,
     check_sink,
     collect,
-    install,
     plain,
     provenance,
-    release,
 )
 
 __all__ = ["Tracer", "cost", "provenance", "sample", "trace"]

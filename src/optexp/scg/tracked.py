@@ -30,16 +30,14 @@ where they leave (:func:`check_escape`), as are in-place writes that would lose 
 change a recorded sample or cost.
 
 Parameters (plain tensors) are not dispatched to ``__torch_function__``; while a trace is active
-:func:`install` wraps the few ways a parameter's value leaves autograd: ``Tensor.detach``,
-``.item()``, ``.tolist()``, ``.numpy()``, ``float()``, ``int()`` of a tensor that requires grad,
-and ``Distribution.sample()`` of a distribution with such parameters.
+the wrappers of :mod:`optexp.scg.params` catch the few ways a parameter's value leaves autograd
+(``Tensor.detach``, ``.item()``, ``.tolist()``, ``.numpy()``, ``float()``, ``int()`` of a tensor
+that requires grad, and ``Distribution.sample()`` of a distribution with such parameters).
 """
 
 from __future__ import annotations
 
-import functools
 import sys
-import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
@@ -61,9 +59,7 @@ __all__ = [
     "Tracked",
     "check_sink",
     "collect",
-    "install",
     "provenance",
-    "release",
     "wrap",
 ]
 
@@ -146,7 +142,7 @@ ESCAPES = frozenset(
 _SPECIAL = ESCAPES | {"dim", "size", "__setitem__", "__deepcopy__"}
 _NOT_WRITES = frozenset({"requires_grad_", "share_memory_", "retain_grad", "record_stream"})
 _WRAPPER_MODULES = frozenset({"torch.overrides", "torch._tensor", "torch.utils._device"})
-_OWN_MODULES = frozenset({"optexp.scg.tracked"})
+_OWN_MODULES = frozenset({"optexp.scg.tracked", "optexp.scg.params"})
 
 
 def _storage_key(t: Tensor) -> int:
@@ -587,105 +583,6 @@ def _check_sink(what: str, tensors: list[Tensor]) -> None:
                     " on an unblocked path), and reaches it by no differentiable path; make the"
                     " step a sample (score function) or differentiable"
                 )
-
-
-# ---------------------------------------------------------------- parameters (plain tensors)
-_PATCH_LOCK = threading.Lock()
-_INSTALLED = False
-_TENSOR_ESCAPES = ("item", "tolist", "numpy", "__float__", "__int__")
-_ORIG_DETACH = Tensor.detach
-_ORIG_DIST_INIT = Distribution.__init__
-_NO_SHAPE = torch.Size()
-
-
-def _active() -> TraceState | None:
-    st = CURRENT.get()
-    return None if st is None or st.suspended else st
-
-
-def _patched_detach(self: Tensor) -> Tensor:
-    out = _ORIG_DETACH(self)
-    if isinstance(self, Tracked) or not self.requires_grad or _active() is None:
-        return out
-    return _wrap_new(
-        out, _EMPTY, (Hazard(kind="detached", op="Tensor.detach", targets=(self,)),), _EMPTY
-    )
-
-
-_patched_detach.__name__ = "detach"  # the name __torch_function__ sees for tracked values
-
-
-def _escape(name: str) -> Any:
-    orig = getattr(Tensor, name)
-
-    def escape(self: Tensor, *args: Any, **kwargs: Any) -> Any:
-        if (
-            self.requires_grad
-            and not isinstance(self, Tracked)
-            and _active() is not None
-            and not called_from_torch(2)
-        ):
-            raise TraceError(
-                f"Tensor.{name.strip('_')}() of a tensor of shape {list(self.shape)} that"
-                " requires grad, inside a trace: a cost or distribution built from the number"
-                " would miss its gradient; use the tensor itself (t * x**2, not t.item() * x**2)"
-                " or move the call out of the trace"
-            )
-        return orig(self, *args, **kwargs)
-
-    escape.__name__ = name
-    return escape
-
-
-def _unrecorded_sample(dist: Distribution, sample_shape: Any = _NO_SHAPE) -> Tensor:
-    out = type(dist).sample(dist, sample_shape)
-    if _active() is None:
-        return out
-    op = f"{type(dist).__name__}.sample()"
-    prov, haz, pool = collect(out, CURRENT.get())
-    return wrap(
-        plain(out), prov, (Hazard(kind="detached", op=op + " outside scg.sample"), *haz), pool
-    )
-
-
-def _patched_dist_init(self: Distribution, *args: Any, **kwargs: Any) -> None:
-    _ORIG_DIST_INIT(self, *args, **kwargs)
-    st = _active()
-    if st is None:
-        return
-    for v in vars(self).values():
-        if isinstance(v, Tensor) and v.requires_grad:
-            # dist.sample() outside scg.sample would cut the gradient of these parameters
-            self.sample = functools.partial(_unrecorded_sample, self)  # type: ignore[method-assign]
-            st.patched.append(self)  # the cycle dist -> sample -> dist is cut at the trace's end
-            return
-
-
-def release(st: TraceState) -> None:
-    """At the end of a trace: give the patched distributions their own ``sample`` back."""
-    for d in st.patched:
-        d.__dict__.pop("sample", None)
-    st.patched.clear()
-
-
-def install() -> None:
-    """Route parameters' ways out of autograd through the checks above (once per process).
-
-    Installed by the first ``scg.trace()`` and left in place: patching ``torch.Tensor`` on every
-    trace costs more than the trace (changing dunder slots of a class with many subclasses).
-    Outside a trace each wrapper costs one context-variable lookup and changes nothing.
-    """
-    global _INSTALLED
-    if _INSTALLED:
-        return
-    with _PATCH_LOCK:
-        if _INSTALLED:
-            return
-        Tensor.detach = _patched_detach  # type: ignore[assignment]
-        for name in _TENSOR_ESCAPES:
-            setattr(Tensor, name, _escape(name))
-        Distribution.__init__ = _patched_dist_init  # type: ignore[method-assign]
-        _INSTALLED = True
 
 
 @contextmanager
