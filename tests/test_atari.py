@@ -637,7 +637,7 @@ def test_vine_on_atari_branches_in_the_trunk(tmp_path):
     """Vine on Pong: branches run in the trunk's own emulators (no second env), the trunk
     continues where it was, and q is uniform over the factored actions."""
     from optexp.config import make_config
-    from optexp.envs.atari import AtariCloneVecEnv
+    from optexp.envs.atari_clone import AtariCloneVecEnv
     from optexp.run.trainer import build
 
     cfg = make_config(

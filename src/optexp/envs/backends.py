@@ -32,6 +32,7 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "optexp.envs.make",
     "optexp.envs.mujoco_batch",
     "optexp.envs.atari",
+    "optexp.envs.atari_clone",
 )
 
 

@@ -15,8 +15,8 @@ One iteration:
 3. Q̂(s_n, a_{n,k}) = Σ_{t<H} γ^t r_t along the rollout (to its end if it ends sooner).
 
 Emulators whose states restore only into the instance they came from (Atari,
-:class:`~optexp.envs.atari.AtariCloneVecEnv`) branch inside the trunk: each trunk emulator runs
-the K branches of its own rollout-set states, all trunks in lockstep, and then returns to the
+:class:`~optexp.envs.atari_clone.AtariCloneVecEnv`) branch inside the trunk: each trunk emulator
+runs the K branches of its own rollout-set states, all trunks in lockstep, and then returns to the
 trunk's state (``branch_env=None``).
 
 The batch is an :class:`~optexp.data.UpdateBatch` with the self-normalized importance
