@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 import os
 
@@ -201,18 +200,36 @@ def test_plot_over_seeds_draws_mean_band(tmp_path, capsys):
     assert (tmp_path / "seeds.png").stat().st_size > 1000
 
 
-def test_each_run_seed_is_evaluated_on_its_own_starts(discrete_run):
-    """Runs with different seeds start their evaluation episodes from disjoint reset seeds (the
-    old ``seed + 1,000,003`` gave runs 0 and 1 nine of the same ten starts), and evaluate()'s
-    default is that seed; falls + time-limit ends = episodes."""
-    from optexp.run.evaluate import eval_seed, evaluate
+def test_each_run_seed_is_evaluated_on_its_own_starts(tmp_path):
+    """Runs with different seeds (below DISJOINT_SEEDS) start their evaluation episodes from
+    disjoint reset seeds (the old ``seed + 1,000,003`` gave runs 0 and 1 nine of the same ten
+    starts), and evaluate()'s default is that seed (a run of seed 3, where the old rule
+    differs)."""
+    from optexp.run.evaluate import DISJOINT_SEEDS, eval_seed, evaluate
 
-    starts = [range(eval_seed(s), eval_seed(s) + 100_000) for s in range(64)]
-    for a, b in itertools.pairwise(starts):
-        assert a.stop <= b.start
-    default = evaluate(discrete_run, episodes=3, modes=("deterministic",))
-    explicit = evaluate(discrete_run, episodes=3, modes=("deterministic",), seed=eval_seed(0))
-    other = evaluate(discrete_run, episodes=3, modes=("deterministic",), seed=eval_seed(1))
-    assert default == explicit
-    assert default != other  # the start states matter to an untrained CartPole policy
-    assert 0 <= default["deterministic"]["falls"] <= 3
+    first = np.array([eval_seed(s) for s in range(DISJOINT_SEEDS)], dtype=np.int64)
+    assert (np.diff(first) >= 100_000).all() and first[-1] + 100_000 < 2**31
+    run = tmp_path / "s3"
+    optexp.train(
+        env="CartPole-v1", out=str(run), iters=1, seed=3, policy_hidden=(8,), vf_hidden=(8,),
+        **SMALL,
+    )  # fmt: skip
+    one = ("deterministic",)
+    default = evaluate(run, episodes=3, modes=one)
+    assert default == evaluate(run, episodes=3, modes=one, seed=eval_seed(3))
+    assert default != evaluate(run, episodes=3, modes=one, seed=3 + 1_000_003)
+
+
+def test_evaluate_counts_the_episodes_that_end_by_termination(discrete_run, tmp_path):
+    """falls = episodes that ended by termination: every one for an untrained CartPole policy
+    (it falls long before the 500-step limit), none on a cart-pole cut at 5 steps."""
+    from optexp.run.evaluate import evaluate
+
+    ev = evaluate(discrete_run, episodes=4)
+    for mode in ("stochastic", "deterministic"):
+        assert ev[mode]["falls"] == 4.0 and ev[mode]["length_mean"] < 500
+    short = tmp_path / "short"
+    optexp.train(out=str(short), iters=1, env_kwargs={"max_steps": 5}, **SMALL)
+    ev = evaluate(short, episodes=4)
+    for mode in ("stochastic", "deterministic"):
+        assert ev[mode]["falls"] == 0.0 and ev[mode]["length_mean"] == 5.0

@@ -6,6 +6,8 @@ the sampled policy began to fall. With ``obs_norm_preserve`` the statistics swit
 iteration and the input layers absorb the switch (``optexp.models.reparam``).
 """
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -23,6 +25,7 @@ from optexp.models.reparam import (
     move_kl,
     preserve_function,
     sync_preserving,
+    unclipped,
 )
 from optexp.models.values import ValueFunction
 from optexp.run.build import build
@@ -270,6 +273,14 @@ def test_a_feature_that_was_constant_is_not_blown_up():
     shift = torch.from_numpy(s0[:3] * (m1[:3] - m0[:3]))
     torch.testing.assert_close(lay.bias.detach().double(), b0 + w0[:, :3] @ shift)
     assert preserve_function(nn.Linear(4, 2), (m0, s0), (m1, s1)).tolist() == [3]
+    # absorbing a share (obs_norm_absorb=floor) leaves that column alone too, and blends the rest
+    part = nn.Linear(4, 2).double()
+    wp, bp = part.weight.detach().clone(), part.bias.detach().clone()
+    assert preserve_function(part, (m0, s0), (m1, s1), fraction=0.3).tolist() == [3]
+    torch.testing.assert_close(part.weight.detach()[:, 3], wp[:, 3])
+    blend = torch.from_numpy(0.7 + 0.3 * s0[:3] / s1[:3])
+    torch.testing.assert_close(part.weight.detach()[:, :3], wp[:, :3] * blend)
+    torch.testing.assert_close(part.bias.detach(), bp + 0.3 * (wp[:, :3] @ shift))
 
 
 def test_the_acting_network_normalizes_with_the_acting_statistics():
@@ -353,18 +364,38 @@ def test_floor_absorption_needs_a_trust_region_with_a_floor():
         make_config({"obs_norm_absorb": "floor"})  # without obs_norm_preserve
 
 
-@pytest.mark.parametrize("absorb", ["all", "floor"])
-def test_the_move_is_logged_and_absorbed_as_the_floor_says(absorb):
+@pytest.mark.parametrize(("absorb", "floor"), [("all", 0.02), ("floor", 0.02), ("floor", 1.0)])
+def test_the_move_is_logged_and_absorbed_as_the_floor_says(absorb, floor):
     """progress.csv's obs_norm_absorbed is 1 − √(δ'/δ) of the iteration's kl_limit (1 with
-    all) and kl_obs_norm the KL the move left: ≈ 0 when all is absorbed, > 0 on batches with
-    full information under floor."""
+    all) and kl_obs_norm the KL the move left: ≈ 0 when all is absorbed, > 0 where a share is
+    left (a floor of 1 makes these batches look half uninformed, 0.5 < α < 0.7: the share must
+    reach the layers, not only the log)."""
     kw = {"progress": False, "num_envs": 4, "steps_per_iter": 400, "obs_norm_preserve": True}
-    res = optexp.train(iters=3, obs_norm_absorb=absorb, **kw)
+    res = optexp.train(iters=4, obs_norm_absorb=absorb, adv_scale_floor=floor, **kw)
     for row in res.rows:
         want = 1.0 if absorb == "all" else absorbed_fraction(row["kl_limit"], 0.01)
         assert row["obs_norm_absorbed"] == pytest.approx(want, abs=1e-12)
         if want == 1.0:
             assert row["kl_obs_norm"] < 1e-9
-    if absorb == "floor":
-        assert min(r["obs_norm_absorbed"] for r in res.rows) < 0.5  # the batches had information
-        assert max(r["kl_obs_norm"] for r in res.rows) > 1e-6
+    later = res.rows[1:]  # the first sync moves nothing (the statistics followed the batch)
+    if absorb == "floor" and floor == 0.02:
+        assert max(r["obs_norm_absorbed"] for r in later) == 0.0  # batches with information
+        assert min(r["kl_obs_norm"] for r in later) > 1e-7
+    if floor == 1.0:
+        assert all(0.3 < r["obs_norm_absorbed"] < 0.9 for r in later)
+        assert min(r["kl_obs_norm"] for r in later) > 1e-8  # ≈ 0 if all were absorbed
+
+
+def test_the_move_is_measured_on_unclipped_states_only():
+    """A clipped row's raw observation cannot be recovered (z/s + μ): move_kl refuses it, and
+    unclipped() keeps the rows without a feature at ±clip; no rows → NaN, not 0."""
+    pol, old, new, _, z0 = _linear_policy_and_stats(5)
+    z = z0.clone()
+    z[3, 1] = 10.0  # at the clip
+    rows = unclipped(z, clip=10.0)
+    assert rows.shape[0] == z.shape[0] - 1 and not bool((rows == 10.0).any())
+    with torch.no_grad():
+        before = pol(z)
+    with pytest.raises(ValueError, match="unclipped rows"):
+        move_kl(pol, before, z, old, new, clip=10.0)
+    assert math.isnan(move_kl(pol, None, z[:0], old, new, clip=10.0))

@@ -25,7 +25,13 @@ from optexp.algos.steps import PolicyStepStats, StepRule, TrustRegionRule
 from optexp.core.normalization import Normalizer, RunningNormalizer
 from optexp.data import EpisodeStats, stat
 from optexp.errors import ConfigError
-from optexp.models.reparam import absorbed_fraction, input_layer, move_kl, sync_preserving
+from optexp.models.reparam import (
+    absorbed_fraction,
+    input_layer,
+    move_kl,
+    sync_preserving,
+    unclipped,
+)
 from optexp.models.values import ValueFitStats, ValueFitter, ValueFunction
 from optexp.options import Flag, option
 from optexp.sampling.protocol import SampleSource, check_source
@@ -40,9 +46,9 @@ class NormalizerMoveStats:
         "absorbed (1 with obs_norm_absorb=all)"
     )
     kl_obs_norm: float = stat(
-        "mean KL(π before ‖ π after) on the batch's first states from the move of the "
-        "observation statistics alone, after the absorbed share (0 when all is absorbed); "
-        "it comes on top of the step's kl"
+        "mean KL(π before ‖ π after) on the batch's first 4,096 states (those without a "
+        "clipped feature; NaN if none) from the move of the observation statistics alone, "
+        "after the absorbed share (0 when all is absorbed); it comes on top of the step's kl"
     )
 
 
@@ -163,14 +169,13 @@ class PolicyGradientAlgorithm:
                 fraction = absorbed_fraction(pstats.kl_limit, self.rule.max_kl)
             obs = sample.batch.obs
             assert isinstance(obs, torch.Tensor)
+            states = unclipped(obs[: self.MOVE_STATES], norm.clip)
             with torch.no_grad():
-                before = self.policy(obs[: self.MOVE_STATES])
+                before = self.policy(states) if states.shape[0] else None
             old, new = sync_preserving(norm, self._preserved, fraction)
             extra = {
                 "obs_norm_absorbed": fraction,
-                "kl_obs_norm": move_kl(
-                    self.policy, before, obs[: self.MOVE_STATES], old, new, norm.clip
-                ),
+                "kl_obs_norm": move_kl(self.policy, before, states, old, new, norm.clip),
             }
         t3 = time.perf_counter()
         return IterationStats(

@@ -116,6 +116,12 @@ def absorbed_fraction(kl_limit: float, max_kl: float) -> float:
     return 1.0 - math.sqrt(min(kl_limit / max_kl, 1.0))
 
 
+def unclipped(z: torch.Tensor, clip: float) -> torch.Tensor:
+    """The rows of ``z`` ``[B, D]`` (normalized observations) with no feature at the clip
+    ``±clip``: the ones whose raw observation ``z/s + μ`` can be recovered (:func:`move_kl`)."""
+    return z[(z.reshape(z.shape[0], -1).abs() < clip).all(1)]
+
+
 @torch.no_grad()
 def move_kl(
     policy: nn.Module, before: Any, z_old: torch.Tensor, old: Stats, new: Stats, clip: float
@@ -124,11 +130,16 @@ def move_kl(
     what a move of the statistics to ``new`` did to the policy's distribution on them.
 
     ``before`` is the policy's distribution on ``z_old`` before the move (and before any
-    rewrite of its input layer); each raw observation is recovered as ``z/s + μ`` (exact where
-    ``z`` was not clipped) and normalized again by ``new``.
+    rewrite of its input layer); each raw observation is recovered as ``z/s + μ`` and
+    normalized again by ``new``. That is exact only where ``z`` was not clipped, so ``z_old``
+    must hold unclipped rows only (:func:`unclipped`; a clipped row is refused: its recovered
+    observation is wrong and the KL would be a plausible wrong number, e.g. 0 for a feature at
+    30σ whose true KL was 391). No rows: NaN (not measured).
     """
     if z_old.shape[0] == 0:
-        return 0.0
+        return math.nan
+    if bool((z_old.abs() >= clip).any()):
+        raise ValueError("move_kl needs unclipped rows (optexp.models.reparam.unclipped)")
     mu0, s0 = (torch.from_numpy(np.asarray(a, np.float64).reshape(-1)) for a in old)
     mu1, s1 = (torch.from_numpy(np.asarray(a, np.float64).reshape(-1)) for a in new)
     x = z_old.reshape(z_old.shape[0], -1).double() / s0 + mu0

@@ -28,11 +28,17 @@ VIDEO_SUFFIXES = (".mp4", ".gif")
 
 def eval_seed(run_seed: int) -> int:
     """The first reset seed of a run's default evaluation: episode ``i`` starts from
-    ``eval_seed + i``. Runs with different seeds get disjoint start states (up to 10⁵ episodes
-    each): ``run_seed + 1,000,003`` made runs 0 and 1 share 9 of their 10 starts, so every
-    seed of a setting was scored on nearly the same starts (InvertedDoublePendulum-v5: 0 falls
-    in those 10 where 100 others showed 23%)."""
-    return (1_000_003 + 100_000 * run_seed) % (2**31 - 2**20)
+    ``eval_seed + i``. Runs with different seeds below :data:`DISJOINT_SEEDS` get disjoint
+    start states (up to 10⁵ episodes each); larger run seeds wrap around the 31-bit seed range
+    and may share starts with a smaller one. (``run_seed + 1,000,003`` made runs 0 and 1 share
+    9 of their 10 starts, so every seed of a setting was scored on nearly the same starts:
+    InvertedDoublePendulum-v5, 0 falls in those 10 where 100 others showed 23%.)"""
+    return (1_000_003 + 100_000 * run_seed) % _SEED_SPACE
+
+
+# the reset seeds evaluate() draws from, and the run seeds whose evaluations never overlap
+_SEED_SPACE = 2**31 - 2**20
+DISJOINT_SEEDS = (_SEED_SPACE - 1_000_003) // 100_000
 
 
 def evaluate(
