@@ -20,13 +20,36 @@ from table_1m import OUT
 from trpo_returns import EVAL_EPISODES, wide_seed, write_eval100
 
 
+def summary(out: Path, task: str, tags: list[str]) -> None:
+    """One row per tag: every seed's 100-episode mean-action return (falls in brackets)."""
+    print(f"| {task} | seeds: mean action over 100 episodes (falls) |")
+    print("|---|---|")
+    for tag in tags:
+        cells = []
+        for d in sorted((out / task).glob(f"{tag}-s*"), key=lambda p: p.name):
+            head, seed = d.name.rsplit("-s", 1)
+            f = d / "eval100.json"
+            if head == tag and f.is_file():
+                det = json.loads(f.read_text())["deterministic"]
+                falls = det.get("falls")
+                more = "" if falls is None else f" ({falls:.0f})"
+                cells.append((int(seed), f"{seed}: {det['return_mean']:.0f}{more}"))
+        print(f"| {tag} | {', '.join(c for _, c in sorted(cells)) or 'none'} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--task", required=True)
     ap.add_argument("--tags", nargs="+", required=True, metavar="TAG")
     ap.add_argument("--out", type=Path, default=OUT, help="the cells' folder (another worktree's)")
     ap.add_argument("--again", action="store_true", help="replace existing eval100.json files")
+    ap.add_argument(
+        "--summary", action="store_true", help="only print the cells' eval100.json as a table"
+    )
     args = ap.parse_args()
+    if args.summary:
+        summary(args.out, args.task, args.tags)
+        return
     from optexp.run.evaluate import evaluate
 
     for tag in args.tags:
