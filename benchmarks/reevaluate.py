@@ -6,7 +6,7 @@ Writes ``eval100.json`` beside each cell's ``final.json`` (as ``trpo_returns.py`
 new runs, on the same reset seeds: 5,000,000 + 1,000 · the run's seed on), skipping cells that
 have one (``--again``: replacing it).
 The 10-episode evaluations of ``final.json`` can hide a policy's falls: a mean action that fell
-from 28% of InvertedDoublePendulum-v5's reset states scored 9355 on 10 episodes, 7533 on 100.
+from 23% of InvertedDoublePendulum-v5's reset states scored 9355 on 10 episodes, 7243 on 100.
 SB3 cells are evaluated by ``trpo_returns.py`` only (their model is kept from now on).
 """
 

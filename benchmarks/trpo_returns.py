@@ -10,8 +10,8 @@ Each run writes ``benchmarks/out/<env>/<lib>-s<seed>/`` with ``curve.csv`` (env_
 return_mean of the episodes that ended in each iteration/rollout, wall_time) and ``final.json``
 (the mean training return over the last 10% of steps, and 10-episode evaluations with sampled and
 with mean actions), and ``eval100.json``: 100 episodes per mode on other reset seeds, with the
-share of episodes that ended before the time limit (10 episodes hid a 28% fall rate of a mean
-action on InvertedDoublePendulum-v5: 9355 from 10, 7533 from 100). SB3's model is kept as
+share of episodes that ended before the time limit (10 episodes hid a 23% fall rate of a mean
+action on InvertedDoublePendulum-v5: 9355 from 10, 7243 from 100). SB3's model is kept as
 ``model.zip`` so that it can be evaluated again. SB3-contrib runs with its defaults (1 env,
 n_steps 2048, 64-64 tanh, CG 15, 10 critic epochs), as measured in ANCHORS.md; optexp runs with
 its preset for the task.
