@@ -14,7 +14,10 @@ optexp.scg trains with ``--ours fast`` (default: ``benchmarks/scg/sbn_fast.py``,
 estimator with faster model code) or ``--ours example`` (``examples/nvil.py``); the timing part
 reports both, and without baselines the hand-written floor. ``--libs ours`` runs the equal-time
 part for optexp.scg only; ``--lr`` and ``--schedule cosine`` set Adam's step size (both
-libraries); ``--clock cpu`` times CPU instead of wall time.
+libraries); ``--clock cpu`` times CPU instead of wall time. ``--weight-decay W`` adds Adam's L2
+term to both libraries (``--adamw``: AdamW's decoupled decay); ``--validation`` trains on 3,000
+of the training digits and scores the other 1,000, for choosing such settings without the
+held-out digits (BENCHMARKS.md: AdamW 0.05 was chosen so).
 
 Run: ``python benchmarks/scg/nvil_vs_pyro.py --seconds 120``
 Writes ``benchmarks/scg/nvil_vs_pyro.json`` and ``benchmarks/scg/nvil_vs_pyro.png``.
@@ -49,13 +52,27 @@ OURS = {"fast": FastNVILTrainer, "example": NVILTrainer}
 class PyroNVIL:
     """The same SBN trained by Pyro's SVI with TraceGraph_ELBO."""
 
-    def __init__(self, model: SBN, use_baselines: bool, lr: float = 3e-4) -> None:
+    def __init__(
+        self,
+        model: SBN,
+        use_baselines: bool,
+        lr: float = 3e-4,
+        weight_decay: float = 0.0,
+        decoupled: bool = False,
+    ) -> None:
         pyro.clear_param_store()
         self.sbn = model
         self.bnet = BaselineMLP(784) if use_baselines else None
         self.use_b = use_baselines
         self.elbo = TraceGraph_ELBO()
-        self.svi = SVI(self.model, self.guide, pyro.optim.Adam({"lr": lr}), loss=self.elbo)
+        self.svi = SVI(
+            self.model,
+            self.guide,
+            (pyro.optim.AdamW if decoupled else pyro.optim.Adam)(
+                {"lr": lr, "weight_decay": weight_decay}
+            ),
+            loss=self.elbo,
+        )
 
     def model(self, x: Tensor) -> None:
         pyro.module("sbn", self.sbn)
@@ -212,16 +229,31 @@ def equal_time(
     ours: str = "fast",
     lr: float = 3e-4,
     schedule: str = "constant",
+    weight_decay: float = 0.0,
+    decoupled: bool = False,
 ) -> dict[str, list[tuple[float, int, float]]]:
     """Held-out ELBO against training time; the libraries alternate in 5-second slices.
 
     ``schedule="cosine"``: Adam's step size follows ``lr · (1 + cos(π t / seconds)) / 2`` in the
     library's own training time ``t`` (the budget is wall-clock, so the schedule is too).
+    ``weight_decay``: Adam's L2 term ``wd·θ`` added to every parameter's gradient, in both
+    libraries (a Gaussian prior on the weights; against overfitting the 4,000 training digits);
+    ``decoupled``: AdamW's ``θ ← θ − lr·wd·θ`` instead.
     """
     runs = {}
     for name in libs:
         model = fresh(train_x)
-        lib = OURS[ours](model, use_b, lr=lr) if name == "ours" else PyroNVIL(model, use_b, lr=lr)
+        if name == "ours":
+            lib = OURS[ours](model, use_b, lr=lr)
+            if decoupled:  # the same parameters, fused like the trainer's Adam
+                params = [p for g in lib.opt.param_groups for p in g["params"]]
+                fused = bool(lib.opt.defaults.get("fused"))
+                lib.opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=fused)
+            else:
+                for g in lib.opt.param_groups:
+                    g["weight_decay"] = weight_decay
+        else:
+            lib = PyroNVIL(model, use_b, lr=lr, weight_decay=weight_decay, decoupled=decoupled)
         runs[name] = {
             "model": model,
             "lib": lib,
@@ -270,6 +302,15 @@ def main() -> None:
     ap.add_argument("--libs", default="ours,pyro", help="equal-time runs: ours,pyro or ours")
     ap.add_argument("--ours", default="fast", choices=sorted(OURS), help="optexp.scg trainer")
     ap.add_argument("--lr", type=float, default=3e-4, help="Adam step size (both libraries)")
+    ap.add_argument(
+        "--weight-decay", type=float, default=0.0, help="Adam's L2 term (both libraries)"
+    )
+    ap.add_argument(
+        "--validation",
+        action="store_true",
+        help="train on 3,000 of the training digits, score the other 1,000 (not the held-out)",
+    )
+    ap.add_argument("--adamw", action="store_true", help="decoupled weight decay (AdamW)")
     ap.add_argument("--clock", default="wall", choices=("wall", "cpu"), help="timing clock")
     ap.add_argument("--schedule", default="constant", choices=("constant", "cosine"))
     ap.add_argument("--replot", action="store_true", help="only redraw the PNG from the JSON")
@@ -285,7 +326,7 @@ def main() -> None:
         return
     torch.set_num_threads(args.threads)
     skip = set(args.skip.split(","))
-    train_x, test_x = load_digits()
+    train_x, test_x = load_digits(validation=args.validation)
     res: dict[str, object] = {
         "pyro_version": pyro.__version__,
         "torch": torch.__version__,
@@ -295,6 +336,9 @@ def main() -> None:
         "lr": args.lr,
         "clock": args.clock,
         "schedule": args.schedule,
+        "weight_decay": args.weight_decay,
+        "adamw": args.adamw,
+        "validation": args.validation,
     }
     if "timing" not in skip:
         for use_b in (False, True):
@@ -307,7 +351,14 @@ def main() -> None:
         print(f"gradient variance of V: {v}", flush=True)
     if "time" not in skip:
         libs = tuple(args.libs.split(","))
-        kw = {"libs": libs, "ours": args.ours, "lr": args.lr, "schedule": args.schedule}
+        kw = {
+            "libs": libs,
+            "ours": args.ours,
+            "lr": args.lr,
+            "schedule": args.schedule,
+            "weight_decay": args.weight_decay,
+            "decoupled": args.adamw,
+        }
         res["equal_time_baselines"] = equal_time(train_x, test_x, True, args.seconds, 10.0, **kw)
         res["load_average_after_baselines"] = os.getloadavg()
         if args.seconds_no_baseline > 0:

@@ -20,7 +20,13 @@ sys.path.insert(0, os.path.join(HERE, "..", "..", "benchmarks", "scg"))
 sys.path.insert(0, os.path.join(HERE, "..", "..", "examples"))
 
 from nvil import SBN, BaselineMLP, build_graph  # noqa: E402
-from sbn_fast import FastNVILTrainer, HandFastNVIL, UniformBernoulli, build_fast_graph  # noqa: E402
+from sbn_fast import (  # noqa: E402
+    FastNVILTrainer,
+    HandFastNVIL,
+    UniformBernoulli,
+    build_fast_graph,
+    log_bernoulli,
+)
 
 
 def _grads(model: SBN, nets: list[BaselineMLP] | None, graph, fixed) -> tuple[float, list]:  # type: ignore[no-untyped-def]
@@ -67,6 +73,23 @@ def test_uniform_bernoulli_draws_bernoulli() -> None:
     v = torch.tensor([1.0, 0.0, 1.0])
     ref = torch.distributions.Bernoulli(logits=lg).log_prob(v)
     torch.testing.assert_close(UniformBernoulli(logits=lg).log_prob(v), ref)
+
+
+def test_log_bernoulli_value_and_gradient_against_closed_form() -> None:
+    """Σ_j v_j l_j − log(1 + e^{l_j}), its gradient v − σ(l) and second derivative, float64."""
+    torch.manual_seed(2)
+    lg = (3 * torch.randn(5, 7, dtype=torch.float64)).requires_grad_()
+    v = (torch.rand(5, 7, dtype=torch.float64) < 0.4).double()
+    out = log_bernoulli(lg, v)
+    ref = (v * lg - torch.log1p(torch.exp(lg))).sum(-1)
+    torch.testing.assert_close(out, ref)
+    w = torch.randn(5, dtype=torch.float64)
+    (g,) = torch.autograd.grad((out * w).sum(), lg)
+    torch.testing.assert_close(g, (v - torch.sigmoid(lg)) * w[:, None])
+    (g1,) = torch.autograd.grad(log_bernoulli(lg, v).sum(), lg, create_graph=True)
+    (h,) = torch.autograd.grad((g1 * w[:, None]).sum(), lg)  # ∂²/∂l²: −σ(l)(1 − σ(l))
+    sig = torch.sigmoid(lg)
+    torch.testing.assert_close(h, -sig * (1 - sig) * w[:, None])
 
 
 @pytest.mark.parametrize("sizes", [(784, 200), (784, 200, 200)])
