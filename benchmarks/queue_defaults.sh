@@ -58,6 +58,21 @@ T10="$T8 obs_norm_preserve=true obs_norm_absorb=floor"
 # where λ 0.9 with σ₀ e⁻¹ (-a19, 10 seeds, the old preset) gave 2963 ± 118 and SB3-contrib's
 # defaults 2421 ± 158; the goal needs Ant ahead of SB3 by two standard errors.
 T11="$D0 log_std_init=-1.0 lam=0.9 obs_norm_preserve=true obs_norm_absorb=floor"
+# T12: T8 with SB3-contrib's trust region in the thesis's units. SB3-contrib's TRPO builds its
+# Gaussian as torch's Normal without Independent, so its KL (the line search's test and the
+# Hessian that CG inverts) is the *mean over action dimensions*: target_kl 0.01 and damping 0.1
+# are δ = 0.01·|A| and damping 0.1·|A| on the summed KL of Eq. (14) (Ant-v5: 0.08 and 0.8).
+# With those two alone optexp learns Ant-v5 from σ₀ = 1 as SB3-contrib does (docs/tuning.md).
+T12="$T8"
+klscale() {  # max_kl and cg_damping × the task's action dimension (T12's cells only)
+  local d
+  case "$1" in
+    Hopper-v5) d=3 ;; Walker2d-v5) d=6 ;; Swimmer-v5) d=2 ;; Ant-v5) d=8 ;; Reacher-v5) d=2 ;;
+    Pusher-v5) d=7 ;; InvertedDoublePendulum-v5) d=1 ;;
+    *) echo "max_kl=no-action-size-for-$1"; return ;;  # the run refuses the value, loudly
+  esac
+  echo "max_kl=$(python3 -c "print(0.01 * $d)") cg_damping=$(python3 -c "print(0.1 * $d)")"
+}
 horizon() {  # the one per-task preset the issue allows: Swimmer's γ (and its λ)
   [ "$1" = Swimmer-v5 ] && echo "gamma=0.9999 lam=0.99"
 }
@@ -92,13 +107,19 @@ for s in 100 101; do
     cells+=("-t8s $env $s 300000 $T8 $(horizon $env)")
   done
 done
+for s in 100 101; do
+  [ "${SCREENS:-1}" = 0 ] && break
+  for env in $DEV; do cells+=("-t12s $env $s 300000 $T12 $(klscale $env) $(horizon $env)"); done
+done
 # evidence: 1M steps, fresh seeds 0-4, for the candidates in EVIDENCE (the screens' winner; set
 # it once they are summarized: EVIDENCE="t1 d0" runs -t1 and -d0 cells), none by default.
 for s in 0 1 2 3 4; do
   for env in $DEV; do
     for tag in ${EVIDENCE:-}; do
       var=$(echo "$tag" | tr a-z A-Z)
-      cells+=("-$tag $env $s 1000000 ${!var} $(horizon $env)")
+      extra=""
+      [ "$tag" = t12 ] && extra=$(klscale "$env")
+      cells+=("-$tag $env $s 1000000 ${!var} $extra $(horizon $env)")
     done
   done
 done
