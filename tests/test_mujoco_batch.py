@@ -23,6 +23,7 @@ CASES = [
     ("Swimmer-v5", {"max_episode_steps": 25}, 80),
     ("HalfCheetah-v5", {"max_episode_steps": 25}, 80),
     ("Ant-v5", {"max_episode_steps": 25}, 60),
+    ("Ant-v5", {}, 400),  # no time limit in reach: every end is a fall (the healthy-z test)
     ("Humanoid-v5", {}, 60),
     ("HumanoidStandup-v5", {"max_episode_steps": 20}, 50),
     ("InvertedPendulum-v5", {}, 60),
