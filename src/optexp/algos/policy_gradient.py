@@ -134,6 +134,12 @@ class PolicyGradientAlgorithm:
     def make_rule(cls, cfg: Any, policy: nn.Module) -> StepRule:
         raise NotImplementedError
 
+    @classmethod
+    def damping_for(cls, cfg: Any, policy: nn.Module) -> float:
+        """The damping added to the Fisher matrix (``cg_damping``; TRPO scales it with
+        ``kl_units``)."""
+        return float(cfg.cg_damping)
+
     def iteration(self) -> IterationStats:
         t0 = time.perf_counter()
         sample = self.source.collect(self.policy)

@@ -16,6 +16,7 @@ from optexp.algos.base import register
 from optexp.algos.policy_gradient import PolicyGradientAlgorithm, PolicyGradientOptions
 from optexp.algos.problem import FisherOptions, surrogate_loss
 from optexp.algos.steps import StepRule, TrustRegionRule
+from optexp.models.policies import action_factors
 from optexp.options import Choice, Int, Real, option
 
 __all__ = ["TRPO", "surrogate_loss"]
@@ -58,6 +59,14 @@ class TrustRegionOptions:
         check=Real(lo=0.0, hi=10.0),
         default=0.02,
     )
+    kl_units: str = option(
+        "sum: δ and cg_damping bound the KL of the whole action distribution (Eq. 14, the "
+        "thesis); per_factor: the KL divided by the number of action dimensions or factors "
+        "|A|, Stable-Baselines3-contrib's convention (its target_kl and cg_damping are δ·|A| "
+        "and damping·|A| in the thesis's units): both are multiplied by |A|",
+        check=Choice(options=("sum", "per_factor")),
+        default="sum",
+    )
     obs_norm_absorb: str = option(
         "with obs_norm_preserve, how much of each move of the statistics the input layers "
         "absorb: all, or floor = the share 1 − √(δ'/δ) that the information floor "
@@ -74,10 +83,20 @@ class TRPO(PolicyGradientAlgorithm):
 
     options = (PolicyGradientOptions, FisherOptions, TrustRegionOptions)
 
+    @staticmethod
+    def kl_scale(cfg: Any, policy: nn.Module) -> float:
+        """1, or |A| under ``kl_units=per_factor``: KL/|A| ≤ δ is KL ≤ δ·|A|, and CG on
+        F/|A| + λI takes the direction of F + λ|A|·I with the same step (Eq. 14's units)."""
+        return float(action_factors(policy)) if cfg.kl_units == "per_factor" else 1.0
+
+    @classmethod
+    def damping_for(cls, cfg: Any, policy: nn.Module) -> float:
+        return float(cfg.cg_damping) * cls.kl_scale(cfg, policy)
+
     @classmethod
     def make_rule(cls, cfg: Any, policy: nn.Module) -> StepRule:
         return TrustRegionRule(
-            max_kl=cfg.max_kl,
+            max_kl=cfg.max_kl * cls.kl_scale(cfg, policy),
             cg_iters=cfg.cg_iters,
             backtrack_ratio=cfg.backtrack_ratio,
             max_backtracks=cfg.max_backtracks,

@@ -114,6 +114,19 @@ class FactoredCategoricalPolicy(nn.Module):
         return FactoredCategorical(self.logits_net(_prep(obs, self.flatten)), self.sizes)
 
 
+def action_factors(policy: nn.Module) -> int:
+    """|A|: the independent factors of ``policy``'s action distribution — the action dimension of
+    a Gaussian, the number of categorical factors (1 for a plain categorical). The per-factor
+    KL (``kl_units=per_factor``) is the joint KL divided by it."""
+    if isinstance(policy, GaussianPolicy):
+        return int(policy.log_std.numel())
+    if isinstance(policy, FactoredCategoricalPolicy):
+        return len(policy.sizes)
+    if isinstance(policy, CategoricalPolicy):
+        return 1
+    raise TypeError(f"action_factors: unknown policy type {type(policy).__name__}")
+
+
 def make_policy(
     observation_space: gym.Space,
     action_space: gym.Space,

@@ -111,7 +111,7 @@ def build_algorithm(cfg: Any, env: VecEnv) -> tuple[Any, int | None]:
         fitter=fitter,
         kl=cfg.kl if cls.uses_kl else "mean",
         fisher=cfg.fisher,
-        damping=cfg.cg_damping,
+        damping=(cls.damping_for(cfg, policy) if hasattr(cls, "damping_for") else cfg.cg_damping),
         fvp_subsample=cfg.fvp_subsample,
         normalize_advantages=cfg.normalize_advantages,
         obs_norm_preserve=cfg.obs_norm_preserve,
