@@ -15,6 +15,7 @@ from optexp.algos import get_algorithm
 from optexp.config import make_config
 from optexp.core.distributions import DiagGaussian
 from optexp.envs.make import make_env
+from optexp.errors import ConfigError
 from optexp.models.policies import (
     CategoricalPolicy,
     FactoredCategoricalPolicy,
@@ -30,6 +31,11 @@ def test_action_factors() -> None:
     assert action_factors(FactoredCategoricalPolicy(obs_dim=3, sizes=(3, 3, 2), hidden=(4,))) == 3
     with pytest.raises(TypeError, match="unknown policy type Linear"):
         action_factors(torch.nn.Linear(2, 2))
+    trpo = get_algorithm("trpo")
+    cfg = make_config({"kl_units": "per_factor"})
+    with pytest.raises(ConfigError, match=r"kl_units=per_factor: .*Linear; use --kl-units sum"):
+        trpo.kl_scale(cfg, torch.nn.Linear(2, 2))
+    assert trpo.kl_scale(make_config({}), torch.nn.Linear(2, 2)) == 1.0  # sum: never asks
 
 
 def test_per_factor_kl_is_sb3_contribs_kl() -> None:

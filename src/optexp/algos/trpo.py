@@ -16,6 +16,7 @@ from optexp.algos.base import register
 from optexp.algos.policy_gradient import PolicyGradientAlgorithm, PolicyGradientOptions
 from optexp.algos.problem import FisherOptions, surrogate_loss
 from optexp.algos.steps import StepRule, TrustRegionRule
+from optexp.errors import ConfigError
 from optexp.models.policies import action_factors
 from optexp.options import Choice, Int, Real, option
 
@@ -87,7 +88,12 @@ class TRPO(PolicyGradientAlgorithm):
     def kl_scale(cfg: Any, policy: nn.Module) -> float:
         """1, or |A| under ``kl_units=per_factor``: KL/|A| ≤ δ is KL ≤ δ·|A|, and CG on
         F/|A| + λI takes the direction of F + λ|A|·I with the same step (Eq. 14's units)."""
-        return float(action_factors(policy)) if cfg.kl_units == "per_factor" else 1.0
+        if cfg.kl_units != "per_factor":
+            return 1.0
+        try:
+            return float(action_factors(policy))
+        except TypeError as e:
+            raise ConfigError(f"kl_units=per_factor: {e}; use --kl-units sum") from None
 
     @classmethod
     def damping_for(cls, cfg: Any, policy: nn.Module) -> float:
