@@ -87,6 +87,8 @@ EFFECTIVE = {
 # documented limitation, not a silent no-op on the tasks it is for
 NOT_HERE = {
     "vine_enumerate_max": "only discrete action spaces are enumerated",
+    "kl_units": "one action dimension here (|A| = 1): per_factor equals sum; "
+    "tests/test_kl_units.py checks it on Reacher-v5 (|A| = 2)",
 }
 COMBOS = [
     {"algo": "trpo", "sampling": "single_path", "baseline": "value_function"},
