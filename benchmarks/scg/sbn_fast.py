@@ -65,9 +65,9 @@ class UniformBernoulli(Bernoulli):
 def log_bernoulli(logits: Tensor, value: Tensor) -> Tensor:
     """``Σ_j log Bern(value_j; σ(logits_j))`` over the last dimension: ``[B, d] → [B]``.
 
-    ``v·l − softplus(l) = −BCE_with_logits(l, v)``: torch's one fused kernel (forward and
-    backward) is 18% faster on ``[100, 784]`` than the three-op form (forward and backward,
-    1 thread, median of 30 rounds: 340 against 413 µs).
+    ``v·l − softplus(l) = −BCE_with_logits(l, v)``: torch's one fused kernel, forward and
+    backward, instead of the three-op form (faster on ``[100, 784]`` in a one-off timing of
+    2026-12-18, not kept as a benchmark; BENCHMARKS.md's step ratios are the measured effect).
     """
     return -nnf.binary_cross_entropy_with_logits(logits, value, reduction="none").sum(-1)
 
