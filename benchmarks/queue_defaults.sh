@@ -64,11 +64,19 @@ T11="$D0 log_std_init=-1.0 lam=0.9 obs_norm_preserve=true obs_norm_absorb=floor"
 # are δ = 0.01·|A| and damping 0.1·|A| on the summed KL of Eq. (14) (Ant-v5: 0.08 and 0.8).
 # With those two alone optexp learns Ant-v5 from σ₀ = 1 as SB3-contrib does (docs/tuning.md).
 T12="$T8"
+# T13: T12 with T10's observation-statistics move (obs_norm_preserve + obs_norm_absorb=floor):
+# T10 held InvertedDoublePendulum-v5 at its maximum from all 100 starts on seed 0 (T8: 13 and 91
+# falls), and |A| = 1 there makes T13 = T10 on that task.
+T13="$T12 obs_norm_preserve=true obs_norm_absorb=floor"
+# T13K: T13 with the issue's 5,000-step batches (8 envs); run as TASKS="InvertedPendulum-v5 ..."
+# EVIDENCE="t13k" for the stability goal (the issue's second batch size), 1M steps like the rest.
+T13K="$T13 steps_per_iter=5000 num_envs=8"
 klscale() {  # max_kl and cg_damping × the task's action dimension (T12's cells only)
   local d
   case "$1" in
     Hopper-v5) d=3 ;; Walker2d-v5) d=6 ;; Swimmer-v5) d=2 ;; Ant-v5) d=8 ;; Reacher-v5) d=2 ;;
-    Pusher-v5) d=7 ;; InvertedDoublePendulum-v5) d=1 ;;
+    Pusher-v5) d=7 ;; InvertedDoublePendulum-v5 | InvertedPendulum-v5) d=1 ;;
+    HalfCheetah-v5) d=6 ;; Humanoid-v5) d=17 ;;
     *) echo "max_kl=no-action-size-for-$1"; return ;;  # the run refuses the value, loudly
   esac
   echo "max_kl=$(python3 -c "print(0.01 * $d)") cg_damping=$(python3 -c "print(0.1 * $d)")"
@@ -118,7 +126,7 @@ for s in 0 1 2 3 4; do
     for tag in ${EVIDENCE:-}; do
       var=$(echo "$tag" | tr a-z A-Z)
       extra=""
-      [ "$tag" = t12 ] && extra=$(klscale "$env")
+      case "$tag" in t12 | t13 | t13k) extra=$(klscale "$env") ;; esac
       cells+=("-$tag $env $s 1000000 ${!var} $extra $(horizon $env)")
     done
   done
