@@ -77,8 +77,8 @@ def _evals(
     out = []
     for s, f in _finals(task, tags, seeds):
         if wide:
-            wide = [OUT / task / f"{t}-s{s}" / "eval100.json" for t in tags]
-            found = [json.loads(p.read_text()) for p in wide if p.is_file()]
+            files = [OUT / task / f"{t}-s{s}" / "eval100.json" for t in tags]
+            found = [json.loads(p.read_text()) for p in files if p.is_file()]
             if not found:
                 continue  # no 100-episode evaluation for this cell (yet)
             out.append((s, float(found[0]["deterministic"]["return_mean"])))
@@ -105,15 +105,22 @@ def main() -> None:
         help="the mean-action evaluation: final.json's 10 episodes or eval100.json's 100 "
         "(reevaluate.py; cells without one are left out)",
     )
+    ap.add_argument("--tasks", nargs="+", default=list(DEV), help="default: the development set")
+    ap.add_argument(
+        "--versus",
+        default=None,
+        help="another candidate's tag for one more column (e.g. optexp-d0, the old default)",
+    )
     args = ap.parse_args()
     wide = args.episodes == 100
     seeds = set(args.seeds)
     print(
         f"| task | {args.tag}: every seed | mean ± s.e. | SB3-contrib defaults (same script) "
         "| vs SB3 | best published | vs published | tuned preset | vs preset |"
+        + (f" {args.versus} | vs it |" if args.versus else "")
     )
-    print("|---|---|---|---|---|---|---|---|---|")
-    for task in DEV:
+    print("|---|---|---|---|---|---|---|---|---|" + ("---|---|" if args.versus else ""))
+    for task in args.tasks:
         ours = _evals(task, [args.tag], seeds, wide)
         if not ours:
             print(f"| {task} | not run | | | | | | | |")
@@ -142,9 +149,17 @@ def main() -> None:
             pre_cell, vs_pre = f"{_fmt(mp)} ({len(pre)})", compare(m, mp)
         else:
             pre_cell, vs_pre = "none", ""
+        versus = ""
+        if args.versus:
+            other = _evals(task, [args.versus], seeds, wide)
+            if other:
+                mo = mean_se([v for _, v in other])
+                versus = f" {_fmt(mo)} ({len(other)}) | {compare(m, mo)} |"
+            else:
+                versus = " not run | |"
         print(
             f"| {task} | {each} | {_fmt(m)} | {sb3_cell} | {vs_sb3} | {pub_cell} | {vs_pub} "
-            f"| {pre_cell} | {vs_pre} |"
+            f"| {pre_cell} | {vs_pre} |" + versus
         )
 
 

@@ -68,7 +68,7 @@ def _built(**kw: object):  # type: ignore[no-untyped-def]
 
 
 def test_per_factor_scales_delta_and_damping_by_the_action_dimension() -> None:
-    plain = _built(max_kl=0.01, cg_damping=0.1)
+    plain = _built(max_kl=0.01, cg_damping=0.1, kl_units="sum")  # MuJoCo's default is per_factor
     per = _built(max_kl=0.01, cg_damping=0.1, kl_units="per_factor")
     assert plain.rule.max_kl == pytest.approx(0.01) and plain.damping == pytest.approx(0.1)
     assert per.rule.max_kl == pytest.approx(0.02) and per.damping == pytest.approx(0.2)
@@ -82,8 +82,8 @@ def test_per_factor_step_equals_the_scaled_sum_step_bit_for_bit() -> None:
     """One iteration with ``per_factor`` moves the policy exactly as ``sum`` with δ·|A| and
     damping·|A| given by hand, and logs δ·|A| as its kl_limit."""
     a = _built(max_kl=0.01, cg_damping=0.1, kl_units="per_factor")
-    b = _built(max_kl=0.02, cg_damping=0.2)
-    c = _built(max_kl=0.01, cg_damping=0.1)
+    b = _built(max_kl=0.02, cg_damping=0.2, kl_units="sum")
+    c = _built(max_kl=0.01, cg_damping=0.1, kl_units="sum")
     sa, sb = a.iteration(), b.iteration()
     c.iteration()
     pa, pb, pc = (torch.cat([p.flatten() for p in x.policy.parameters()]) for x in (a, b, c))

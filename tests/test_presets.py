@@ -61,7 +61,8 @@ def test_presets_command_prints_each_file_path(capsys, tmp_path):
     [
         ("Pusher-v5", "the mujoco family's shared preset"),  # issue #24: was the generic one
         ("Walker2d-v5", "the mujoco family's shared preset"),
-        ("Hopper-v5", "its own preset over the mujoco family's"),
+        ("Hopper-v5", "the mujoco family's shared preset"),  # its own preset went in #24
+        ("Swimmer-v5", "its own preset over the mujoco family's"),
         ("CartPole-v1", "its own preset"),
         ("Acrobot-v1", "the generic preset"),
     ],
@@ -75,3 +76,27 @@ def test_which_preset_a_task_gets(env, source):
     if env == "Pusher-v5":
         assert preset_for(env) == preset_for("Walker2d-v5")
         assert make_config({"env": env}).steps_per_iter == 2048
+
+
+def test_trpo_on_mujoco_gets_the_shared_trust_region_and_its_conditional_keys():
+    """Issue #24's shared default: TRPO on a MuJoCo task without a preset of its own (and on the
+    tasks whose presets went) takes δ and damping per action dimension and the floor-shared
+    absorption of the observation statistics. ``obs_norm_absorb`` is read only with
+    ``obs_norm_preserve``: the preset's value must reach the run (it did not while the key
+    filter saw only the selectors), and a run that turns preservation off must not be refused
+    for the preset's absorb value."""
+    for env in ("Ant-v5", "Hopper-v5", "Pusher-v5", "HalfCheetah-v5"):
+        cfg = make_config({"env": env})
+        assert (cfg.kl_units, cfg.obs_norm_preserve, cfg.obs_norm_absorb) == (
+            "per_factor",
+            True,
+            "floor",
+        ), env
+        assert (cfg.lam, cfg.log_std_init, cfg.max_kl, cfg.cg_damping) == (0.9, -0.5, 0.01, 0.1)
+    off = make_config({"env": "Ant-v5", "obs_norm_preserve": False})
+    assert not off.obs_norm_preserve and off.obs_norm_absorb == "all"
+    sw = make_config({"env": "Swimmer-v5"})
+    assert (sw.gamma, sw.lam, sw.kl_units) == (0.9999, 0.99, "per_factor")
+    # the TRPO-only keys stay TRPO's: other algorithms keep the thesis's units and no preservation
+    npg = make_config({"env": "Ant-v5", "algo": "npg"})
+    assert (npg.kl_units, npg.obs_norm_preserve) == ("sum", False)

@@ -322,7 +322,7 @@ def _plot(args: argparse.Namespace) -> None:
 
 
 def _presets(args: argparse.Namespace) -> None:
-    from optexp.config.presets import preset_source
+    from optexp.config.presets import algo_additions, preset_source
 
     print(
         "Per-environment presets, as the flags that set them (applied under --config and "
@@ -332,6 +332,9 @@ def _presets(args: argparse.Namespace) -> None:
         keys = " ".join(_as_flag(k, v) for k, v in p.items()) or "(field defaults)"
         print(f"  {env:<28} {keys}")
         if not env.startswith("("):
+            for algo, extra in algo_additions(env).items():
+                flags = " ".join(_as_flag(k, v) for k, v in extra.items())
+                print(f"  {'':<28} {algo} adds: {flags}")
             print(f"  {'':<28} (gets {preset_source(env)}; config/defaults.toml)")
     named = named_presets()
     print("\nNamed presets (optexp train --config NAME; copy a file to edit it):")

@@ -201,10 +201,6 @@ def _keys(*classes: type) -> set[str]:
     return {f.name for c in classes for f in fields(c)}
 
 
-# the keys that decide which components (and so which other keys) a run reads
-SELECTORS: tuple[str, ...] = ("algo", "sampling", "baseline", "advantage", "vf_fit")
-
-
 def owners() -> dict[str, str]:
     """Key -> the component that declares it (for messages and docs)."""
     out: dict[str, str] = {}
@@ -241,9 +237,15 @@ def owned_keys(cfg: Any) -> dict[str, str]:
 def owned_only(values: dict[str, Any]) -> dict[str, Any]:
     """The keys of ``values`` that a run of its algorithm / sampler / baseline reads (an
     experiment grid's cells carry some keys for every curve alike; each run takes its own)."""
-    probe = TrainConfig(**{k: _coerce(k, values[k]) for k in SELECTORS if k in values})
-    owned = owned_keys(probe)
+    owned = owned_keys(_probe(values))
     return {k: v for k, v in values.items() if k in owned}
+
+
+def _probe(values: dict[str, Any]) -> TrainConfig:
+    """A config with ``values`` (field defaults elsewhere), for asking which keys a run reads.
+    Every value goes in, not only the selectors: an options class may skip keys on another key
+    (``obs_norm_absorb`` is read only with ``obs_norm_preserve``)."""
+    return TrainConfig(**{k: _coerce(k, v) for k, v in values.items() if k in _FIELDS})
 
 
 def unowned_message(cfg: Any, name: str, value: Any, default: Any) -> str:
@@ -353,10 +355,8 @@ def make_config(
     values: dict[str, Any] = {}
     algo = _coerce("algo", explicit.get("algo", _default("algo")))
     full_preset = preset_for(env, algo)
-    # the keys that decide which components a run selects, as the run will have them
-    chosen = {**full_preset, **explicit}
-    probe = TrainConfig(**{k: _coerce(k, chosen[k]) for k in SELECTORS if k in chosen})
-    owned = owned_keys(probe)
+    # the keys the run will read, with the values it will have
+    owned = owned_keys(_probe({**full_preset, **explicit}))
     preset = {k: v for k, v in full_preset.items() if k in owned}
     for source in (preset, file_values, overrides):
         for k, v in source.items():

@@ -88,6 +88,18 @@ def preset_source(env_id: str) -> str:
     return "the generic preset"
 
 
+def algo_additions(env_id: str) -> dict[str, dict[str, Any]]:
+    """Algorithm -> what the entries limited to it add for ``env_id`` over :func:`preset_for`'s
+    values (``optexp presets``: MuJoCo's TRPO-only trust-region units)."""
+    out: dict[str, dict[str, Any]] = {}
+    for want in ("family", "env"):
+        for e in _data().get("preset", []):
+            a = e.get("algo", "*")
+            if a != "*" and _matches(e, env_id, a) == want:
+                out.setdefault(a, {}).update(_tuples(e.get("values", {})))
+    return out
+
+
 def all_presets() -> dict[str, dict[str, Any]]:
     """Every id named by an entry or a family -> its preset (for ``optexp presets``)."""
     ids: list[str] = []
