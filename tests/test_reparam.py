@@ -399,3 +399,54 @@ def test_the_move_is_measured_on_unclipped_states_only():
     with pytest.raises(ValueError, match="unclipped rows"):
         move_kl(pol, before, z, old, new, clip=10.0)
     assert math.isnan(move_kl(pol, None, z[:0], old, new, clip=10.0))
+
+
+# ---- obs_norm_absorb=floor_live: live statistics after batches the floor left whole
+
+
+def test_release_makes_the_running_statistics_act_again():
+    rng = np.random.default_rng(3)
+    norm = RunningNormalizer(2)
+    norm.update(rng.normal(size=(50, 2)))
+    norm.sync()
+    frozen = norm.stats()
+    norm.update(rng.normal(loc=3.0, size=(50, 2)))
+    np.testing.assert_array_equal(norm.stats()[0], frozen[0])  # frozen: the update is not seen
+    norm.release()
+    np.testing.assert_array_equal(norm.stats()[0], norm.mean)  # live again
+    norm.update(rng.normal(loc=-3.0, size=(50, 2)))
+    np.testing.assert_array_equal(norm.stats()[0], norm.mean)
+    assert "frozen" not in norm.state_dict()  # a resumed run is live too
+
+
+def _final_policy(tmp_path, name, **kw):
+    """The policy's parameters after 4 cart-pole iterations, and the run's progress rows."""
+    out = tmp_path / name
+    res = optexp.train(iters=4, progress=False, num_envs=4, steps_per_iter=400, out=str(out), **kw)
+    net = optexp.load(str(out)).net
+    return torch.cat([p.detach().flatten() for p in net.policy.parameters()]), res.rows
+
+
+def test_floor_live_is_the_plain_normalizer_while_the_floor_leaves_the_trust_region_whole(
+    tmp_path,
+):
+    """With a floor that never binds (α = 0 on every batch) floor_live acts with live
+    statistics throughout: bit for bit the run without obs_norm_preserve. floor keeps them
+    frozen per batch and so differs; with a floor that binds on every batch (α > 0) floor_live
+    freezes as floor does and equals it bit for bit."""
+    never = {"adv_scale_floor": 1e-12}
+    plain, _ = _final_policy(tmp_path, "plain", obs_norm_preserve=False, **never)
+    live, rows = _final_policy(
+        tmp_path, "live", obs_norm_preserve=True, obs_norm_absorb="floor_live", **never
+    )
+    frozen, _ = _final_policy(
+        tmp_path, "frozen", obs_norm_preserve=True, obs_norm_absorb="floor", **never
+    )
+    assert all(r["obs_norm_absorbed"] == 0.0 for r in rows)  # the floor never bound
+    assert torch.equal(live, plain)
+    assert not torch.equal(frozen, plain)
+    always = {"adv_scale_floor": 1.0, "obs_norm_preserve": True}
+    a, rows = _final_policy(tmp_path, "live1", obs_norm_absorb="floor_live", **always)
+    assert all(r["obs_norm_absorbed"] > 0.0 for r in rows)  # the floor bound every batch
+    b, _ = _final_policy(tmp_path, "floor1", obs_norm_absorb="floor", **always)
+    assert torch.equal(a, b)

@@ -107,13 +107,15 @@ class PolicyGradientAlgorithm:
                     f"obs_norm_preserve needs the mlp torso: {', '.join(bad)} does not read the "
                     "normalized observation through a linear layer; use --no-obs-norm-preserve"
                 )
-        if obs_norm_absorb not in ("all", "floor"):
-            raise ConfigError(f"unknown obs_norm_absorb {obs_norm_absorb!r}: use one of all, floor")
-        floorless = not isinstance(rule, TrustRegionRule) or not rule.adv_scale_floor > 0.0
-        if obs_norm_absorb == "floor" and self.obs_norm_preserve and floorless:
+        if obs_norm_absorb not in ("all", "floor", "floor_live"):
             raise ConfigError(
-                "obs_norm_absorb=floor scales the absorbed move by the trust region the "
-                "information floor leaves (δ'/δ): it needs --algo trpo with adv_scale_floor "
+                f"unknown obs_norm_absorb {obs_norm_absorb!r}: use one of all, floor, floor_live"
+            )
+        floorless = not isinstance(rule, TrustRegionRule) or not rule.adv_scale_floor > 0.0
+        if obs_norm_absorb != "all" and self.obs_norm_preserve and floorless:
+            raise ConfigError(
+                f"obs_norm_absorb={obs_norm_absorb} scales the absorbed move by the trust region "
+                "the information floor leaves (δ'/δ): it needs --algo trpo with adv_scale_floor "
                 "> 0; use obs_norm_absorb=all"
             )
         self.obs_norm_absorb = obs_norm_absorb
@@ -170,7 +172,7 @@ class PolicyGradientAlgorithm:
             norm = self.source.normalizer
             assert isinstance(norm, RunningNormalizer)
             fraction = 1.0
-            if self.obs_norm_absorb == "floor":
+            if self.obs_norm_absorb in ("floor", "floor_live"):
                 assert isinstance(self.rule, TrustRegionRule)
                 fraction = absorbed_fraction(pstats.kl_limit, self.rule.max_kl)
             obs = sample.batch.obs
@@ -179,6 +181,10 @@ class PolicyGradientAlgorithm:
             with torch.no_grad():
                 before = self.policy(states) if states.shape[0] else None
             old, new = sync_preserving(norm, self._preserved, fraction)
+            if self.obs_norm_absorb == "floor_live" and fraction == 0.0:
+                # a batch with full information: the next one acts with live statistics, as
+                # without obs_norm_preserve (the running ones equal the acting ones here)
+                norm.release()
             extra = {
                 "obs_norm_absorbed": fraction,
                 "kl_obs_norm": move_kl(self.policy, before, states, old, new, norm.clip),

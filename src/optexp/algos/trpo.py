@@ -72,8 +72,11 @@ class TrustRegionOptions:
         "with obs_norm_preserve, how much of each move of the statistics the input layers "
         "absorb: all, or floor = the share 1 − √(δ'/δ) that the information floor "
         "(adv_scale_floor) took from the trust region (a batch with full information lets "
-        "the statistics move the policy, one without any does not)",
-        check=Choice(options=("all", "floor")),
+        "the statistics move the policy, one without any does not); floor_live: as floor, and "
+        "after a batch the floor left whole (share 0) the statistics stay live for the next "
+        "batch (updated on every step, as without obs_norm_preserve), frozen only after "
+        "batches it throttled",
+        check=Choice(options=("all", "floor", "floor_live")),
         default="all",
     )
 

@@ -70,6 +70,13 @@ class RunningNormalizer:
         self._cache = None
         return old, self.stats()
 
+    def release(self) -> None:
+        """Make the running statistics the acting ones again (updated on every :meth:`update`,
+        as before the first :meth:`sync`); call it right after a :meth:`sync`, when the two
+        are equal, so the acting statistics do not jump (``obs_norm_absorb=floor_live``)."""
+        self._frozen = None
+        self._cache = None
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """``[B, D] -> [B, D]`` float32, standardized by the acting statistics, clipped."""
         mean, inv_std = self.stats()
@@ -123,6 +130,13 @@ class Identity:
 
     def update(self, x: np.ndarray) -> None:
         pass
+
+    def release(self) -> None:
+        """Make the running statistics the acting ones again (updated on every :meth:`update`,
+        as before the first :meth:`sync`); call it right after a :meth:`sync`, when the two
+        are equal, so the acting statistics do not jump (``obs_norm_absorb=floor_live``)."""
+        self._frozen = None
+        self._cache = None
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x)
