@@ -100,3 +100,41 @@ def test_trpo_on_mujoco_gets_the_shared_trust_region_and_its_conditional_keys():
     # the TRPO-only keys stay TRPO's: other algorithms keep the thesis's units and no preservation
     npg = make_config({"env": "Ant-v5", "algo": "npg"})
     assert (npg.kl_units, npg.obs_norm_preserve) == ("sum", False)
+
+
+def test_trpo_on_mujoco_without_the_floor_gives_up_the_presets_floor_share():
+    """``--adv-scale-floor 0`` on MuJoCo: the TRPO preset's ``obs_norm_absorb = floor`` needs a
+    floor (the build refuses it without one), so the key is not read and the run keeps
+    preservation with all of each move absorbed (it used to fail only at the build, after
+    ``--print-config`` had shown it as valid)."""
+    from optexp.run.build import build
+
+    cfg = make_config({"env": "Hopper-v5", "adv_scale_floor": 0.0, "num_envs": 1})
+    assert (cfg.obs_norm_preserve, cfg.obs_norm_absorb) == (True, "all")
+    build(cfg)  # no ConfigError
+
+
+def test_presets_command_shows_what_an_algorithm_only_entry_adds(capsys):
+    """``optexp presets`` lists the TRPO-only MuJoCo keys under each MuJoCo id (not the
+    others), as flags, and not in the line every algorithm gets."""
+    from optexp.cli import main
+    from optexp.config.presets import algo_additions
+
+    want = "trpo adds: --kl-units per_factor --obs-norm-preserve --obs-norm-absorb floor"
+    assert algo_additions("Ant-v5") == {
+        "trpo": {"kl_units": "per_factor", "obs_norm_preserve": True, "obs_norm_absorb": "floor"}
+    }
+    assert algo_additions("CartPole-v1") == {}
+    main(["presets"])
+    lines = capsys.readouterr().out.splitlines()
+
+    def block(env: str) -> list[str]:
+        i = next(i for i, line in enumerate(lines) if line.split()[:1] == [env])
+        j = next(j for j in range(i + 1, len(lines)) if "(gets " in lines[j])
+        return lines[i : j + 1]
+
+    for env in ("Ant-v5", "Hopper-v5", "Swimmer-v5"):
+        b = block(env)
+        assert any(line.strip() == want for line in b), b
+        assert "--kl-units" not in b[0], b[0]
+    assert not any("adds:" in line for line in block("CartPole-v1"))

@@ -355,11 +355,18 @@ def test_move_kl_against_the_closed_form_gaussian_kl():
 
 
 def test_floor_absorption_needs_a_trust_region_with_a_floor():
+    import dataclasses
+
     from optexp.errors import ConfigError
 
+    # without a floor the config refuses floor as inert (below); the build guards a config
+    # made around that check
+    off = make_config({"obs_norm_preserve": True, "adv_scale_floor": 0.0})
     with pytest.raises(ConfigError, match="obs_norm_absorb=floor"):
-        build(make_config({"obs_norm_preserve": True, "obs_norm_absorb": "floor",
-                           "adv_scale_floor": 0.0}))  # fmt: skip
+        build(dataclasses.replace(off, obs_norm_absorb="floor"))
+    with pytest.raises(ConfigError, match=r"'floor' has no effect .* --adv-scale-floor > 0"):
+        make_config({"obs_norm_preserve": True, "obs_norm_absorb": "floor",
+                     "adv_scale_floor": 0.0})  # fmt: skip
     with pytest.raises(ConfigError, match="--obs-norm-absorb 'floor' has no effect"):
         make_config({"obs_norm_absorb": "floor"})  # without obs_norm_preserve
 

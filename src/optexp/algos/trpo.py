@@ -30,10 +30,14 @@ class TrustRegionOptions:
     @staticmethod
     def unread_keys(cfg: object) -> tuple[str, ...]:
         """The floor needs the sampler's running return scale: single path only; the share of a
-        move of the observation statistics it sets needs ``obs_norm_preserve``."""
+        move of the observation statistics it sets needs ``obs_norm_preserve`` and a floor
+        (``adv_scale_floor`` 0 leaves ``all`` the only choice, so a preset's ``floor`` gives
+        way to it instead of failing the build)."""
         if getattr(cfg, "sampling", "single_path") != "single_path":
             return ("adv_scale_floor", "obs_norm_absorb")  # the vine's scores are Q-values
         if not getattr(cfg, "obs_norm_preserve", False):
+            return ("obs_norm_absorb",)
+        if not getattr(cfg, "adv_scale_floor", 0.02) > 0.0:
             return ("obs_norm_absorb",)
         return ()
 

@@ -269,6 +269,8 @@ def unowned_message(cfg: Any, name: str, value: Any, default: Any) -> str:
         hint = "; it is read with --backend ray"
     if name == "obs_norm_absorb" and not getattr(cfg, "obs_norm_preserve", False):
         hint = "; it is read with --obs-norm-preserve (single path)"
+    elif name == "obs_norm_absorb" and not getattr(cfg, "adv_scale_floor", 0.02) > 0.0:
+        hint = "; it is read with --adv-scale-floor > 0 (floor takes the floor's share)"
     return (
         f"{flag} {value!r} has no effect with {ctx}: no selected component reads it (it "
         f"belongs to {owner}){hint}; leave it at {default!r}"
