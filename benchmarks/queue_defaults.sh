@@ -71,6 +71,14 @@ T13="$T12 obs_norm_preserve=true obs_norm_absorb=floor"
 # T13K: T13 with the issue's 5,000-step batches (8 envs); run as TASKS="InvertedPendulum-v5 ..."
 # EVIDENCE="t13k" for the stability goal (the issue's second batch size), 1M steps like the rest.
 T13K="$T13 steps_per_iter=5000 num_envs=8"
+# T14: T12 with obs_norm_preserve and obs_norm_absorb=floor_live (added 2026-12-18 after T13 fell
+# behind T12 on Ant-v5, 2363 / 2724 against 3050 / 4273 on seeds 0-1, where the floor never bound:
+# T13 froze the statistics for every batch, floor_live only after batches the floor throttled).
+# Where the floor never binds T14 is T12 bit for bit (tests/test_reparam.py): every Ant-v5 T12
+# seed and Walker2d-v5 seed 2 (kl_limit = δ·|A| on every iteration). Needs code with floor_live
+# (f5bc9da or later); the trust region per action dimension by kl_units, not klscale.
+T14="$T8 kl_units=per_factor obs_norm_preserve=true obs_norm_absorb=floor_live"
+T14K="$T14 steps_per_iter=5000 num_envs=8"
 klscale() {  # max_kl and cg_damping × the task's action dimension (T12's cells only)
   local d
   case "$1" in
