@@ -138,3 +138,14 @@ def test_presets_command_shows_what_an_algorithm_only_entry_adds(capsys):
         assert any(line.strip() == want for line in b), b
         assert "--kl-units" not in b[0], b[0]
     assert not any("adds:" in line for line in block("CartPole-v1"))
+
+
+def test_without_observation_normalization_preservation_is_not_read():
+    """No running statistics, nothing to preserve: MuJoCo TRPO's preset value gives way (the
+    saved config says what ran), and an explicit --obs-norm-preserve is refused as inert."""
+    from optexp.errors import ConfigError
+
+    cfg = make_config({"env": "Hopper-v5", "normalize_obs": False})
+    assert (cfg.obs_norm_preserve, cfg.obs_norm_absorb) == (False, "all")
+    with pytest.raises(ConfigError, match="it is read with --normalize-obs"):
+        make_config({"normalize_obs": False, "obs_norm_preserve": True})  # the cart-pole

@@ -242,6 +242,14 @@ class PolicyGradientOptions:
     """What every policy-gradient step reads of the batch's scores, and how its observation
     normalizer may move."""
 
+    @staticmethod
+    def unread_keys(cfg: object) -> tuple[str, ...]:
+        """Without observation normalization there are no statistics to move: a preset's
+        ``obs_norm_preserve`` gives way, an explicit one is refused as having no effect."""
+        if not getattr(cfg, "normalize_obs", True):
+            return ("obs_norm_preserve",)
+        return ()
+
     normalize_advantages: bool = option(
         "standardize advantages per batch (a deviation from Eq. 35: centering changes the "
         "direction)",

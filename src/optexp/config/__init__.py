@@ -267,7 +267,9 @@ def unowned_message(cfg: Any, name: str, value: Any, default: Any) -> str:
     hint = f"; it is read by --algo {' / '.join(readers)}" if readers else ""
     if name in ("workers", "ray_address") and getattr(cfg, "backend", "local") == "local":
         hint = "; it is read with --backend ray"
-    if name == "obs_norm_absorb" and not getattr(cfg, "obs_norm_preserve", False):
+    if name in ("obs_norm_preserve", "obs_norm_absorb") and not getattr(cfg, "normalize_obs", True):
+        hint = "; it is read with --normalize-obs (there are no statistics to move)"
+    elif name == "obs_norm_absorb" and not getattr(cfg, "obs_norm_preserve", False):
         hint = "; it is read with --obs-norm-preserve (single path)"
     elif name == "obs_norm_absorb" and not getattr(cfg, "adv_scale_floor", 0.02) > 0.0:
         hint = "; it is read with --adv-scale-floor > 0 (floor takes the floor's share)"
