@@ -457,3 +457,79 @@ def test_floor_live_is_the_plain_normalizer_while_the_floor_leaves_the_trust_reg
     assert all(r["obs_norm_absorbed"] > 0.0 for r in rows)  # the floor bound every batch
     b, _ = _final_policy(tmp_path, "floor1", obs_norm_absorb="floor", **always)
     assert torch.equal(a, b)
+
+
+def test_a_live_batchs_drift_is_absorbed_from_the_statistics_it_started_with():
+    """sync_preserving(start=S₀) after live updates moved the statistics S₀ → S₁: the layer's
+    output on raw observations is (1 − α)·(output under S₁) + α·(output under S₀), as for a
+    frozen batch's move; without ``start`` the acting statistics were already S₁ and nothing
+    is absorbed."""
+    rng = np.random.default_rng(11)
+    for with_start in (True, False):
+        torch.manual_seed(0)
+        net = GaussianPolicy(obs_dim=3, act_dim=2, hidden=())  # mean = W z + b
+        norm = RunningNormalizer(3, clip=100.0)
+        norm.update(rng.normal(size=(200, 3)))
+        norm.sync()
+        norm.release()  # live
+        s0 = tuple(a.copy() for a in norm.stats())
+        norm.update(rng.normal(loc=2.0, scale=3.0, size=(200, 3)))  # the batch's drift
+        s1 = norm.stats()
+        x = rng.normal(size=(16, 3))
+
+        def out(stats, net=net, x=x):
+            with torch.no_grad():
+                return net.mean_net(torch.from_numpy((x - stats[0]) * stats[1]).float()).double()
+
+        under0, under1 = out(s0), out(s1)
+        sync_preserving(norm, [net], 0.4, start=s0 if with_start else None)
+        after = out(norm.stats())
+        want = 0.6 * under1 + 0.4 * under0 if with_start else under1
+        torch.testing.assert_close(after, want, rtol=0, atol=1e-5)
+
+
+def test_released_survives_a_checkpoint():
+    norm = RunningNormalizer(2)
+    norm.update(np.ones((3, 2)))
+    norm.sync()
+    norm.release()
+    back = RunningNormalizer(2)
+    back.load_state_dict(norm.state_dict())
+    assert back.released and not RunningNormalizer(2).released
+    back.sync()
+    assert not back.released
+
+
+def test_floor_live_hands_the_live_batchs_start_to_the_sync(monkeypatch):
+    """The wiring: a batch after one the floor left whole (α = 0) acts live, and its sync
+    measures the move from the statistics it started with (its move KL is not measured: NaN);
+    a frozen batch's sync gets no start."""
+    import optexp.algos.policy_gradient as pg
+
+    seen = []
+    real = pg.sync_preserving
+
+    def spy(norm, nets, fraction=1.0, start=None):
+        seen.append(start)
+        return real(norm, nets, fraction, start=start)
+
+    monkeypatch.setattr(pg, "sync_preserving", spy)
+    cfg = make_config(
+        {"obs_norm_preserve": True, "obs_norm_absorb": "floor_live", "adv_scale_floor": 1e-12,
+         "num_envs": 4, "steps_per_iter": 400}
+    )  # fmt: skip
+    algo = build(cfg).algo
+    norm = algo.source.normalizer
+    first = algo.iteration()  # never released before: not live
+    assert seen[-1] is None and norm.released  # α = 0: released for the next batch
+    before = tuple(a.copy() for a in norm.stats())
+    second = algo.iteration()
+    assert seen[-1] is not None
+    for a, b in zip(seen[-1], before, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert math.isnan(second.extra["kl_obs_norm"]) and not math.isnan(first.extra["kl_obs_norm"])
+    algo.rule.adv_scale_floor = 1.0  # the floor binds: α > 0, frozen for the next batch
+    algo.iteration()
+    assert not norm.released
+    algo.iteration()
+    assert seen[-1] is None  # a frozen batch: the acting statistics are its start

@@ -12,6 +12,7 @@ is V refit to φ_i+1, so the policy step never sees a value function fitted to i
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -144,6 +145,12 @@ class PolicyGradientAlgorithm:
 
     def iteration(self) -> IterationStats:
         t0 = time.perf_counter()
+        start, live = None, False
+        if self.obs_norm_preserve:  # the statistics this batch starts from (floor_live's move)
+            norm0 = self.source.normalizer
+            assert isinstance(norm0, RunningNormalizer)
+            live = norm0.released  # floor_live, after a batch the floor left whole
+            start = tuple(a.copy() for a in norm0.stats())
         sample = self.source.collect(self.policy)
         t1 = time.perf_counter()
         problem = PolicyGradientProblem(
@@ -180,14 +187,23 @@ class PolicyGradientAlgorithm:
             states = unclipped(obs[: self.MOVE_STATES], norm.clip)
             with torch.no_grad():
                 before = self.policy(states) if states.shape[0] else None
-            old, new = sync_preserving(norm, self._preserved, fraction)
+            # floor_live: a batch that acted with live statistics moved from the ones it
+            # started with; its whole drift is absorbed in this batch's share, as a frozen
+            # batch's move would be
+            old, new = sync_preserving(
+                norm, self._preserved, fraction, start=start if live else None
+            )
             if self.obs_norm_absorb == "floor_live" and fraction == 0.0:
                 # a batch with full information: the next one acts with live statistics, as
                 # without obs_norm_preserve (the running ones equal the acting ones here)
                 norm.release()
             extra = {
                 "obs_norm_absorbed": fraction,
-                "kl_obs_norm": move_kl(self.policy, before, states, old, new, norm.clip),
+                # a live batch's states were normalized by statistics that changed during it:
+                # their raw observations cannot be recovered, so the move's KL is not measured
+                "kl_obs_norm": math.nan
+                if live
+                else move_kl(self.policy, before, states, old, new, norm.clip),
             }
         t3 = time.perf_counter()
         return IterationStats(

@@ -33,6 +33,7 @@ class RunningNormalizer:
         self._cache: tuple[np.ndarray, np.ndarray] | None = None
         # the acting statistics once frozen by sync(): (sum, sumsq, count); None: the running ones
         self._frozen: tuple[np.ndarray, np.ndarray, float] | None = None
+        self._released = False  # live again after a sync (release)
 
     @property
     def mean(self) -> np.ndarray:
@@ -68,7 +69,14 @@ class RunningNormalizer:
         old = self.stats()
         self._frozen = (self.sum.copy(), self.sumsq.copy(), self.count)
         self._cache = None
+        self._released = False
         return old, self.stats()
+
+    @property
+    def released(self) -> bool:
+        """Whether :meth:`release` made the running statistics act again since the last
+        :meth:`sync` (a batch now acts with live statistics that a sync had frozen before)."""
+        return self._released
 
     def release(self) -> None:
         """Make the running statistics the acting ones again (updated on every :meth:`update`,
@@ -76,6 +84,7 @@ class RunningNormalizer:
         are equal, so the acting statistics do not jump (``obs_norm_absorb=floor_live``)."""
         self._frozen = None
         self._cache = None
+        self._released = True
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """``[B, D] -> [B, D]`` float32, standardized by the acting statistics, clipped."""
@@ -96,6 +105,8 @@ class RunningNormalizer:
                 "sumsq": self._frozen[1].copy(),
                 "count": self._frozen[2],
             }
+        if self._released:
+            out["released"] = True
         return out
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
@@ -113,6 +124,7 @@ class RunningNormalizer:
                 float(f["count"]),
             )
         )
+        self._released = bool(s.get("released", False))
         self._cache = None
 
 
@@ -131,12 +143,19 @@ class Identity:
     def update(self, x: np.ndarray) -> None:
         pass
 
+    @property
+    def released(self) -> bool:
+        """Whether :meth:`release` made the running statistics act again since the last
+        :meth:`sync` (a batch now acts with live statistics that a sync had frozen before)."""
+        return self._released
+
     def release(self) -> None:
         """Make the running statistics the acting ones again (updated on every :meth:`update`,
         as before the first :meth:`sync`); call it right after a :meth:`sync`, when the two
         are equal, so the acting statistics do not jump (``obs_norm_absorb=floor_live``)."""
         self._frozen = None
         self._cache = None
+        self._released = True
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x)

@@ -82,11 +82,18 @@ def preserve_function(
 
 
 def sync_preserving(
-    norm: RunningNormalizer, nets: list[nn.Module], fraction: float = 1.0
+    norm: RunningNormalizer,
+    nets: list[nn.Module],
+    fraction: float = 1.0,
+    start: Stats | None = None,
 ) -> tuple[Stats, Stats]:
     """Switch ``norm``'s acting statistics to its running ones and rewrite each net's input
     layer so that none of them changes its function (``fraction`` < 1: the share α of the
-    move that the layers absorb, :func:`preserve_function`). Returns the (old, new) statistics."""
+    move that the layers absorb, :func:`preserve_function`). Returns the (old, new) statistics.
+
+    ``start``: the statistics the move is measured from, if not the acting ones (a batch that
+    acted with live statistics: the ones it started with, so that the drift during it is
+    absorbed in the same share as a frozen batch's move)."""
     layers = [input_layer(n) for n in nets]
     missing = [type(n).__name__ for n, lay in zip(nets, layers, strict=True) if lay is None]
     if missing:
@@ -94,6 +101,8 @@ def sync_preserving(
             f"obs_norm_preserve needs networks on the mlp torso; {', '.join(missing)} has none"
         )
     old, new = norm.sync()
+    if start is not None:
+        old = start
     if fraction == 0.0 or all(np.array_equal(a, b) for a, b in zip(old, new, strict=True)):
         return old, new
     for lay in layers:
