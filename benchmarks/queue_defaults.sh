@@ -79,6 +79,11 @@ T13K="$T13 steps_per_iter=5000 num_envs=8"
 # (f5bc9da or later); the trust region per action dimension by kl_units, not klscale.
 T14="$T8 kl_units=per_factor obs_norm_preserve=true obs_norm_absorb=floor_live"
 T14K="$T14 steps_per_iter=5000 num_envs=8"
+# T15: T14's settings on code 55afde5 or later, where floor_live absorbs a live batch's drift
+# from the statistics it started with (T14's code absorbed none of it; IDP seed 0 fell from 18
+# of 100 starts). Where the floor never binds, T15 is T12 bit for bit as T14 was.
+T15="$T14"
+T15K="$T14K"
 klscale() {  # max_kl and cg_damping × the task's action dimension (T12's cells only)
   local d
   case "$1" in
