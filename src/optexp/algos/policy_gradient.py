@@ -150,7 +150,8 @@ class PolicyGradientAlgorithm:
             norm0 = self.source.normalizer
             assert isinstance(norm0, RunningNormalizer)
             live = norm0.released  # floor_live, after a batch the floor left whole
-            start = tuple(a.copy() for a in norm0.stats())
+            mean0, inv_std0 = norm0.stats()
+            start = (mean0.copy(), inv_std0.copy())
         sample = self.source.collect(self.policy)
         t1 = time.perf_counter()
         problem = PolicyGradientProblem(
