@@ -90,7 +90,7 @@ def test_trpo_on_mujoco_gets_the_shared_trust_region_and_its_conditional_keys():
         assert (cfg.kl_units, cfg.obs_norm_preserve, cfg.obs_norm_absorb) == (
             "per_factor",
             True,
-            "floor",
+            "floor_live",
         ), env
         assert (cfg.lam, cfg.log_std_init, cfg.max_kl, cfg.cg_damping) == (0.9, -0.5, 0.01, 0.1)
     off = make_config({"env": "Ant-v5", "obs_norm_preserve": False})
@@ -103,7 +103,7 @@ def test_trpo_on_mujoco_gets_the_shared_trust_region_and_its_conditional_keys():
 
 
 def test_trpo_on_mujoco_without_the_floor_gives_up_the_presets_floor_share():
-    """``--adv-scale-floor 0`` on MuJoCo: the TRPO preset's ``obs_norm_absorb = floor`` needs a
+    """``--adv-scale-floor 0`` on MuJoCo: the TRPO preset's ``obs_norm_absorb = floor_live`` needs a
     floor (the build refuses it without one), so the key is not read and the run keeps
     preservation with all of each move absorbed (it used to fail only at the build, after
     ``--print-config`` had shown it as valid)."""
@@ -120,9 +120,13 @@ def test_presets_command_shows_what_an_algorithm_only_entry_adds(capsys):
     from optexp.cli import main
     from optexp.config.presets import algo_additions
 
-    want = "trpo adds: --kl-units per_factor --obs-norm-preserve --obs-norm-absorb floor"
+    want = "trpo adds: --kl-units per_factor --obs-norm-preserve --obs-norm-absorb floor_live"
     assert algo_additions("Ant-v5") == {
-        "trpo": {"kl_units": "per_factor", "obs_norm_preserve": True, "obs_norm_absorb": "floor"}
+        "trpo": {
+            "kl_units": "per_factor",
+            "obs_norm_preserve": True,
+            "obs_norm_absorb": "floor_live",
+        }
     }
     assert algo_additions("CartPole-v1") == {}
     main(["presets"])
