@@ -143,20 +143,6 @@ class Identity:
     def update(self, x: np.ndarray) -> None:
         pass
 
-    @property
-    def released(self) -> bool:
-        """Whether :meth:`release` made the running statistics act again since the last
-        :meth:`sync` (a batch now acts with live statistics that a sync had frozen before)."""
-        return self._released
-
-    def release(self) -> None:
-        """Make the running statistics the acting ones again (updated on every :meth:`update`,
-        as before the first :meth:`sync`); call it right after a :meth:`sync`, when the two
-        are equal, so the acting statistics do not jump (``obs_norm_absorb=floor_live``)."""
-        self._frozen = None
-        self._cache = None
-        self._released = True
-
     def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x)
         return x if x.dtype == np.uint8 else x.astype(np.float32, copy=False)
