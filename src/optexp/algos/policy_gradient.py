@@ -145,11 +145,11 @@ class PolicyGradientAlgorithm:
 
     def iteration(self) -> IterationStats:
         t0 = time.perf_counter()
-        start, live = None, False
-        if self.obs_norm_preserve:  # the statistics this batch starts from (floor_live's move)
-            norm0 = self.source.normalizer
-            assert isinstance(norm0, RunningNormalizer)
-            live = norm0.released  # floor_live, after a batch the floor left whole
+        # floor_live after a batch the floor left whole: this batch acts with live statistics;
+        # keep the ones it starts from, its move is measured from them
+        start = None
+        norm0 = self.source.normalizer
+        if self.obs_norm_preserve and isinstance(norm0, RunningNormalizer) and norm0.released:
             mean0, inv_std0 = norm0.stats()
             start = (mean0.copy(), inv_std0.copy())
         sample = self.source.collect(self.policy)
@@ -191,9 +191,7 @@ class PolicyGradientAlgorithm:
             # floor_live: a batch that acted with live statistics moved from the ones it
             # started with; its whole drift is absorbed in this batch's share, as a frozen
             # batch's move would be
-            old, new = sync_preserving(
-                norm, self._preserved, fraction, start=start if live else None
-            )
+            old, new = sync_preserving(norm, self._preserved, fraction, start=start)
             if self.obs_norm_absorb == "floor_live" and fraction == 0.0:
                 # a batch with full information: the next one acts with live statistics, as
                 # without obs_norm_preserve (the running ones equal the acting ones here)
@@ -203,7 +201,7 @@ class PolicyGradientAlgorithm:
                 # a live batch's states were normalized by statistics that changed during it:
                 # their raw observations cannot be recovered, so the move's KL is not measured
                 "kl_obs_norm": math.nan
-                if live
+                if start is not None
                 else move_kl(self.policy, before, states, old, new, norm.clip),
             }
         t3 = time.perf_counter()

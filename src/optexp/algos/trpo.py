@@ -35,9 +35,10 @@ class TrustRegionOptions:
         way to it instead of failing the build)."""
         if getattr(cfg, "sampling", "single_path") != "single_path":
             return ("adv_scale_floor", "obs_norm_absorb")  # the vine's scores are Q-values
-        if not getattr(cfg, "obs_norm_preserve", False) or not getattr(cfg, "normalize_obs", True):
-            return ("obs_norm_absorb",)
-        if not getattr(cfg, "adv_scale_floor", 0.02) > 0.0:
+        preserving = getattr(cfg, "obs_norm_preserve", False) and getattr(
+            cfg, "normalize_obs", True
+        )
+        if not preserving or not getattr(cfg, "adv_scale_floor", 0.02) > 0.0:
             return ("obs_norm_absorb",)
         return ()
 
